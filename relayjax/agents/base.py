@@ -1,0 +1,76 @@
+"""What every agent module provides, so that one CLI, one checkpoint format and one population
+mechanism serve SAC, TD3, PPO, SA-PPO and ATLA-PPO alike.
+
+An agent module (relayjax/agents/<name>.py) exposes an object `AGENT` with:
+
+  name: str                                  'sac', 'td3', 'ppo', ...
+  config_cls: type                           a frozen dataclass of hyperparameters
+  default_config(env_name, preset) -> cfg    preset in PRESETS; per-env defaults
+  init(cfg, env, source, key) -> state       ONE seed's training state (a pytree)
+  train_chunk(cfg, env, source, state) -> (state, metrics)
+                                             pure and jittable: `cfg.chunk_iters` iterations of
+                                             collect + update for ONE seed; metrics is a dict of
+                                             scalars (sums/counts from rollout.episode_stats plus
+                                             losses); train.py vmaps it over the seed axis
+  env_steps(cfg, state) -> jax.Array          env steps taken so far by this seed
+  export(cfg, env, state) -> ExportParts      what goes into the exported .policy file
+  value_fn(cfg, state) -> ValueFn            the agent's value of observations, for reset sources
+
+The trainer owns the env's reset source (`relayjax.rollout.D0Source`, the STA pool, the naive pool):
+it is created by the CLI and handed to init/train_chunk; the agent passes its own value function
+to the collector and never inspects the source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Protocol
+
+import jax
+
+from relayjax.envs import Env
+from relayjax.networks import Normalizer
+from relayjax.rollout import ResetSource, ValueFn
+
+PRESETS = ("default", "cpu", "paper", "tiny")
+
+
+class ExportParts(NamedTuple):
+    params: Any  # policy network params (one seed)
+    normalizer: Normalizer | None
+    critic: Any | None
+    meta: dict[str, Any]  # kind, hidden, activation, normalize, critic_kind, critic_hidden, ...
+
+
+class Agent(Protocol):
+    name: str
+    config_cls: type
+
+    def default_config(self, env_name: str, preset: str = "default") -> Any: ...
+
+    def init(self, cfg: Any, env: Env, source: ResetSource, key: jax.Array) -> Any: ...
+
+    def train_chunk(
+        self, cfg: Any, env: Env, source: ResetSource, state: Any
+    ) -> tuple[Any, dict[str, jax.Array]]: ...
+
+    def env_steps(self, cfg: Any, state: Any) -> jax.Array: ...
+
+    def export(self, cfg: Any, env: Env, state: Any) -> ExportParts: ...
+
+    def value_fn(self, cfg: Any, state: Any) -> ValueFn: ...
+
+
+def check_preset(preset: str) -> str:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    return preset
+
+
+def replace_config(cfg: Any, overrides: dict[str, Any]) -> Any:
+    """cfg with the given fields replaced; unknown names raise with the allowed ones."""
+    names = {f.name for f in dataclasses.fields(cfg)}
+    bad = sorted(set(overrides) - names)
+    if bad:
+        raise ValueError(f"unknown config field(s) {bad}; allowed: {', '.join(sorted(names))}")
+    return dataclasses.replace(cfg, **overrides)

@@ -1,0 +1,238 @@
+"""Checkpoints (orbax, for resuming training) and the one exported policy format every tool reads.
+
+Exported policy: a single `.policy` file (msgpack) holding
+  meta        json-able dict: env, algo, seed, architecture, ordinary return and failure rate, ...
+  params      the policy network's flax params
+  normalizer  running observation mean / var / count, or absent
+  critic      the critic's params (twin Q for SAC/TD3, V for PPO), or absent
+`load_policy(path)` gives it back; `act_fn` / `value_fn` rebuild the functions from `meta` alone, so
+relay evaluation, analysis and notebooks never need the trainer that made the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from relayjax import networks
+from relayjax.networks import Normalizer
+
+POLICY_FORMAT = "relayjax.policy/1"
+POLICY_SUFFIX = ".policy"
+# meta keys that must agree for policies to be stacked and run as one vmapped program
+ARCH_KEYS = ("env", "kind", "hidden", "activation", "obs_size", "action_size", "normalize")
+REQUIRED_META = ARCH_KEYS + ("algo", "seed")
+
+
+@dataclasses.dataclass
+class Policy:
+    meta: dict[str, Any]
+    params: Any
+    normalizer: Normalizer | None = None
+    critic: Any | None = None
+
+    @property
+    def name(self) -> str:
+        return str(self.meta.get("name") or f"{self.meta['algo']}_s{self.meta['seed']}")
+
+    def arch(self) -> tuple:
+        return tuple(_hashable(self.meta.get(k)) for k in ARCH_KEYS)
+
+
+def _hashable(v: Any) -> Any:
+    return tuple(v) if isinstance(v, list) else v
+
+
+def _to_numpy(tree: Any) -> Any:
+    return jax.tree.map(np.asarray, tree)
+
+
+def save_policy(path: str | os.PathLike, policy: Policy) -> Path:
+    """Write `policy` to `path` (the .policy suffix is added if missing); returns the path."""
+    missing = [k for k in REQUIRED_META if k not in policy.meta]
+    if missing:
+        raise ValueError(f"policy meta lacks {missing}")
+    path = Path(path)
+    if path.suffix != POLICY_SUFFIX:
+        path = path.with_name(path.name + POLICY_SUFFIX)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": POLICY_FORMAT, **policy.meta}
+    payload = {
+        "meta": json.dumps(meta, sort_keys=True),
+        "params": _to_numpy(serialization.to_state_dict(policy.params)),
+    }
+    if policy.normalizer is not None:
+        payload["normalizer"] = _to_numpy(policy.normalizer._asdict())
+    if policy.critic is not None:
+        payload["critic"] = _to_numpy(serialization.to_state_dict(policy.critic))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(serialization.msgpack_serialize(payload))
+    os.replace(tmp, path)  # atomic: a killed job never leaves half a policy behind
+    return path
+
+
+def load_policy(path: str | os.PathLike) -> Policy:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {path}")
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+        meta = json.loads(payload["meta"])
+    except Exception as e:  # noqa: BLE001 - any decoding failure means "not our format"
+        raise ValueError(f"{path} is not a relayjax policy file ({e})") from None
+    if meta.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: format {meta.get('format')!r}, expected {POLICY_FORMAT!r}")
+    to_jnp = lambda t: jax.tree.map(jnp.asarray, t)  # noqa: E731
+    norm = payload.get("normalizer")
+    return Policy(
+        meta=meta,
+        params=to_jnp(payload["params"]),
+        normalizer=Normalizer(**to_jnp(norm)) if norm is not None else None,
+        critic=to_jnp(payload["critic"]) if payload.get("critic") is not None else None,
+    )
+
+
+def find_policies(paths: Sequence[str | os.PathLike]) -> list[Path]:
+    """Policy files named directly, or found (recursively, sorted) under directories."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            hits = sorted(p.rglob(f"*{POLICY_SUFFIX}"))
+            if not hits:
+                raise FileNotFoundError(f"no {POLICY_SUFFIX} files under {p}")
+            found += hits
+        elif p.is_file():
+            found.append(p)
+        else:
+            raise FileNotFoundError(f"{p}: no such file or directory")
+    return found
+
+
+# --------------------------------------------------------------------------------------------
+# Functions rebuilt from meta
+
+
+def act_fn(meta: dict[str, Any]) -> Callable[[Any, Normalizer | None, jax.Array], jax.Array]:
+    """(params, normalizer, obs [..., obs_size]) -> deterministic action [..., action_size]."""
+    net = networks.policy_network(
+        meta["kind"], meta["action_size"], meta["hidden"], meta["activation"]
+    )
+    a = int(meta["action_size"])
+
+    def act(params: Any, norm: Normalizer | None, obs: jax.Array) -> jax.Array:
+        return networks.deterministic_action(net.apply(params, networks.normalize(norm, obs)), a)
+
+    return act
+
+
+def value_fn(meta: dict[str, Any]) -> Callable[[Any, Any, Normalizer | None, jax.Array], jax.Array]:
+    """(params, critic, normalizer, obs) -> the agent's own value of obs: min_i Q_i(s, pi(s)) for
+    a twin-Q critic, V(s) for a value critic. Raises if the policy was exported without a critic."""
+    kind = meta.get("critic_kind")
+    if kind is None:
+        raise ValueError(f"policy {meta.get('name')!r} was exported without a critic")
+    critic = networks.critic_network(kind, meta["critic_hidden"], meta["critic_activation"])
+    act = act_fn(meta)
+
+    def value(params: Any, critic_params: Any, norm: Normalizer | None, obs: jax.Array):
+        x = networks.normalize(norm, obs) if meta.get("critic_normalized", True) else obs
+        if kind == "twin_q":
+            q = critic.apply(critic_params, x, act(params, norm, obs))
+            return jnp.min(q, -1)
+        return critic.apply(critic_params, x)[..., 0]
+
+    return value
+
+
+@dataclasses.dataclass
+class PolicyStack:
+    """N policies of one architecture, params stacked on a leading axis for vmapped evaluation."""
+
+    meta: dict[str, Any]  # the shared architecture (of the first policy)
+    names: list[str]
+    params: Any
+    normalizer: Normalizer | None
+    critic: Any | None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def stack_policies(policies: Sequence[Policy]) -> PolicyStack:
+    if not policies:
+        raise ValueError("no policies to stack")
+    arch = policies[0].arch()
+    for p in policies[1:]:
+        if p.arch() != arch:
+            diff = {k: (a, b) for k, a, b in zip(ARCH_KEYS, arch, p.arch(), strict=True) if a != b}
+            raise ValueError(f"{p.name} differs in architecture from {policies[0].name}: {diff}")
+    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    norms = [p.normalizer for p in policies]
+    if any(n is None for n in norms) and not all(n is None for n in norms):
+        raise ValueError("some policies have an observation normaliser and some do not")
+    critics = [p.critic for p in policies]
+    return PolicyStack(
+        meta=dict(policies[0].meta),
+        names=[p.name for p in policies],
+        params=stack([p.params for p in policies]),
+        normalizer=None if norms[0] is None else stack(norms),
+        critic=stack(critics) if all(c is not None for c in critics) else None,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Training checkpoints (orbax)
+
+
+class TrainCheckpointer:
+    """Saves a training-state pytree plus a json dict under `directory/<step>/`; keeps the newest
+    `keep`. Resuming needs a template pytree of the same structure (from the trainer's init)."""
+
+    def __init__(self, directory: str | os.PathLike, keep: int = 2):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = Path(directory).absolute()
+        self._mgr = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True),
+        )
+
+    def latest_step(self) -> int | None:
+        return self._mgr.latest_step()
+
+    def save(self, step: int, state: Any, info: dict[str, Any]) -> None:
+        ocp = self._ocp
+        self._mgr.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), info=ocp.args.JsonSave(info)
+            ),
+            force=True,
+        )
+        self._mgr.wait_until_finished()
+
+    def restore(self, template: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+        ocp = self._ocp
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint under {self.directory}")
+        out = self._mgr.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(template), info=ocp.args.JsonRestore()
+            ),
+        )
+        return out["state"], dict(out["info"])
+
+    def close(self) -> None:
+        self._mgr.close()

@@ -1,0 +1,246 @@
+"""MJX environments whose full simulator state can be saved and restored exactly.
+
+`make_env(name)` returns an `Env`: a brax MJX environment (Humanoid, Walker2d, Hopper, Ant, with the
+paper's termination = the simulator's own "unhealthy" test, and a 1000-step episode limit), plus the
+small inverted pendulum used by the CPU learning tests.
+
+Snapshots and why they are exact
+--------------------------------
+A `Snapshot` holds qpos, qvel, the last control, the constraint solver's warm start
+(`qacc_warmstart`), the link transforms brax keeps in its pipeline state (`xpos`, `xquat`), the
+observation recorded at that moment and the time index t.
+
+- `mjx.step` recomputes every derived quantity (kinematics, contacts, constraint forces) from qpos,
+  qvel, ctrl and qacc_warmstart before it integrates, so those four determine the physics exactly.
+  The solver runs a bounded number of iterations from its warm start, so without `qacc_warmstart`
+  the first restored step differs at float-rounding level and Humanoid amplifies that.
+- brax stores link positions *before* integration (one substep behind qpos), and the rewards of
+  Hopper, Walker2d, Ant (forward velocity) and Humanoid (centre-of-mass velocity) difference the
+  previous state's link positions. Recomputing them from qpos at a restore changes the first reward,
+  and the Humanoid observation by up to ~10 in absolute value. We keep them instead.
+- The observation is stored as recorded, so a test agent sees exactly what the stranger saw.
+
+Measured on the CPU (jax 0.10.2, mujoco-mjx 3.17.0, float32): after `restore` or `restore_into`
+every later qpos, observation, reward and done flag is bit-identical to the original trajectory on
+all four environments (tests/test_envs.py pins this with zero tolerance over 25 steps). On a GPU,
+XLA may fuse a batch of another size differently, so replays of restored states at another batch
+shape need not be bit-exact; relay evaluation therefore measures the stranger's own reference replay
+instead of assuming it.
+
+Non-finite physics (NaN or inf in qpos, qvel, the reward or the observation) is treated as a
+termination of that env: the reward and observation are zeroed so nothing non-finite reaches a
+replay buffer, and the resets in `relayjax.resets` overwrite the whole simulator state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax import envs as brax_envs
+from brax.envs.base import State
+from flax import struct
+
+# The environments of the paper, plus a tiny one for fast CPU learning tests.
+PAPER_ENVS = ("humanoid", "walker2d", "hopper", "ant")
+TEST_ENVS = ("inverted_pendulum",)
+ENV_NAMES = PAPER_ENVS + TEST_ENVS
+EPISODE_LENGTH = 1000
+
+
+@struct.dataclass
+class Snapshot:
+    """Everything needed to restart the simulator mid-episode. Leading axes are batch axes.
+
+    Shapes for one state: qpos [nq], qvel [nv], ctrl [nu], qacc_warmstart [nv], xpos [nbody-1, 3],
+    xquat [nbody-1, 4] (brax's link transforms, world body excluded), obs [obs_size], t [] int32
+    (steps since the start of the episode the state was recorded in).
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    ctrl: jax.Array
+    qacc_warmstart: jax.Array
+    xpos: jax.Array
+    xquat: jax.Array
+    obs: jax.Array
+    t: jax.Array
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return self.t.shape
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def take(self, idx: jax.Array) -> Snapshot:
+        """Rows `idx` of a batched snapshot (gather along the leading axis)."""
+        return jax.tree.map(lambda x: x[idx], self)
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_numpy(cls, arrays: dict[str, Any], prefix: str = "") -> Snapshot:
+        names = [f.name for f in dataclasses.fields(cls)]
+        missing = [n for n in names if prefix + n not in arrays]
+        if missing:
+            raise ValueError(f"not a snapshot file: missing arrays {missing} (prefix {prefix!r})")
+        return cls(**{n: jnp.asarray(arrays[prefix + n]) for n in names})
+
+
+def snapshot(state: State, t: jax.Array | int = 0) -> Snapshot:
+    """The snapshot of a brax state (vmappable: batch the state and t together)."""
+    ps = state.pipeline_state
+    return Snapshot(
+        qpos=ps.qpos,
+        qvel=ps.qvel,
+        ctrl=ps.ctrl,
+        qacc_warmstart=ps.qacc_warmstart,
+        xpos=ps.x.pos,
+        xquat=ps.x.rot,
+        obs=state.obs,
+        t=jnp.asarray(t, jnp.int32),
+    )
+
+
+def restore_into(state: State, snap: Snapshot) -> State:
+    """Overwrite a live brax state with a snapshot, without any physics computation.
+
+    Exact because the next `mjx.step` recomputes every derived field from the ones written here.
+    This is the fast path used by the vectorised resets (a select, no forward pass).
+    """
+    ps = state.pipeline_state
+    ps = ps.replace(
+        qpos=snap.qpos,
+        q=snap.qpos,
+        qvel=snap.qvel,
+        qd=snap.qvel,
+        ctrl=snap.ctrl,
+        qacc_warmstart=snap.qacc_warmstart,
+        x=ps.x.replace(pos=snap.xpos, rot=snap.xquat),
+    )
+    zero = jnp.zeros_like(state.reward)
+    return state.replace(pipeline_state=ps, obs=snap.obs, reward=zero, done=zero)
+
+
+@dataclasses.dataclass(frozen=True)
+class Env:
+    """A paper environment on the MJX backend. Hashable, so it can be closed over by jitted code.
+
+    `step` takes actions in [-1, 1] (clipped) and returns the next brax state and a boolean
+    `terminated` (unhealthy or non-finite). Time limits are not handled here: see `relayjax.resets`.
+    """
+
+    name: str
+    brax_env: Any = dataclasses.field(compare=False, hash=False, repr=False)
+    episode_length: int = EPISODE_LENGTH
+    options: tuple[tuple[str, Any], ...] = ()  # constructor kwargs, part of the identity
+
+    @property
+    def obs_size(self) -> int:
+        return int(self.brax_env.observation_size)
+
+    @property
+    def action_size(self) -> int:
+        return int(self.brax_env.action_size)
+
+    @property
+    def dt(self) -> float:
+        return float(self.brax_env.dt)
+
+    def reset(self, key: jax.Array) -> State:
+        """A state from the initial distribution d0 (vmappable over keys)."""
+        return _as_float_reward(self.brax_env.reset(key))
+
+    def step(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
+        action = jnp.clip(action, -1.0, 1.0)
+        nxt = _as_float_reward(self.brax_env.step(state, action))
+        ps = nxt.pipeline_state
+        finite = (
+            jnp.all(jnp.isfinite(ps.qpos))
+            & jnp.all(jnp.isfinite(ps.qvel))
+            & jnp.isfinite(nxt.reward)
+            & jnp.all(jnp.isfinite(nxt.obs))
+        )
+        terminated = (nxt.done > 0) | ~finite
+        nxt = nxt.replace(
+            reward=jnp.where(finite, nxt.reward, 0.0),
+            obs=jnp.where(finite, nxt.obs, 0.0),
+            done=terminated.astype(nxt.done.dtype),
+        )
+        return nxt, terminated
+
+    def restore(self, snap: Snapshot) -> State:
+        """A fresh brax state from a snapshot (vmappable). Runs one forward pass to build every
+        derived field; the later trajectory is the same as with `restore_into`."""
+        ps = self.brax_env.pipeline_init(snap.qpos, snap.qvel, ctrl=snap.ctrl)
+        ps = ps.replace(
+            qacc_warmstart=snap.qacc_warmstart, x=ps.x.replace(pos=snap.xpos, rot=snap.xquat)
+        )
+        template = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
+        metrics = {k: jnp.zeros(v.shape, v.dtype) for k, v in template.metrics.items()}
+        info = jax.tree.map(lambda v: jnp.zeros(v.shape, v.dtype), template.info)
+        zero = jnp.zeros((), jnp.float32)
+        return State(ps, snap.obs, zero, zero, metrics, info)
+
+    def snapshot_spec(self) -> Snapshot:
+        """Shapes and dtypes of one snapshot (a pytree of ShapeDtypeStruct)."""
+        return jax.eval_shape(lambda k: snapshot(self.reset(k), 0), jax.random.PRNGKey(0))
+
+
+def _as_float_reward(state: State) -> State:
+    # Some brax envs return python-float rewards and weakly typed metrics; make every leaf a
+    # strongly typed array, so that a jitted loop's carry keeps one type and compiles once.
+    state = state.replace(
+        reward=jnp.asarray(state.reward, jnp.float32), done=jnp.asarray(state.done, jnp.float32)
+    )
+    return jax.tree.map(_strong, state)
+
+
+def _strong(x: Any) -> Any:
+    # adding a strongly typed zero is the public way to drop a weak type inside jit
+    if isinstance(x, jax.Array | float | int) and not isinstance(x, bool):
+        x = jnp.asarray(x)
+        if x.dtype != jnp.bool_:
+            return x + jnp.zeros((), x.dtype)
+    return x
+
+
+_ENV_KWARGS: dict[str, dict[str, Any]] = {
+    # brax's defaults already follow gym's v3 termination ranges; we only pin the backend.
+    "humanoid": {},
+    "walker2d": {},
+    "hopper": {},
+    "ant": {},
+    "inverted_pendulum": {},
+}
+
+
+def make_env(name: str, episode_length: int = EPISODE_LENGTH, **kwargs: Any) -> Env:
+    """The MJX environment `name` (one of ENV_NAMES). Extra kwargs go to the brax constructor."""
+    if name not in ENV_NAMES:
+        raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    if episode_length < 1:
+        raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+    options = {**_ENV_KWARGS[name], **kwargs}
+    brax_env = brax_envs.get_environment(name, backend="mjx", **options)
+    return Env(
+        name=name,
+        brax_env=brax_env,
+        episode_length=episode_length,
+        options=tuple(sorted(options.items())),
+    )
+
+
+def random_policy(action_size: int) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """A uniform random policy (obs, key) -> action, for smoke runs and benchmarks."""
+
+    def act(obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, obs.shape[:-1] + (action_size,), minval=-1.0, maxval=1.0)
+
+    return act

@@ -1,0 +1,192 @@
+"""The collector every trainer shares, the reset-source seam, and plain evaluation rollouts.
+
+Reset sources
+-------------
+A reset source decides where ended envs restart. It is a static, hashable object (its config)
+whose dynamic part is a pytree `source_state`, with three pure functions:
+
+  init(key)                                       -> source_state
+  plan(source_state, env_state, key, value_fn)    -> ResetPlan   (rows for every env; see resets)
+  observe(source_state, prev_snapshots, trans)    -> source_state (take in what was just visited)
+
+plus `metrics(source_state) -> dict` for logging. `value_fn(obs [N, obs_size]) -> [N]` is the
+learner's own value estimate (Q(s, pi(s)) for SAC/TD3, V(s) for PPO), handed in by the trainer so
+that the source knows nothing of the learner. `D0Source` (ordinary resets) lives here; the STA pool
+is in `relayjax.sta`, the naive method's pool in `relayjax.naive`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+
+from relayjax import resets
+from relayjax.envs import Env, Snapshot
+from relayjax.resets import EnvState, ResetPlan, Transition
+
+ValueFn = Callable[[jax.Array], jax.Array]
+PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]  # (obs [B, O], key) -> action [B, A]
+
+
+class ResetSource(Protocol):
+    def init(self, key: jax.Array) -> Any: ...
+
+    def plan(
+        self, source_state: Any, env_state: EnvState, key: jax.Array, value_fn: ValueFn
+    ) -> ResetPlan | None: ...
+
+    def observe(self, source_state: Any, prev: Snapshot, trans: Transition) -> Any: ...
+
+    def metrics(self, source_state: Any) -> dict[str, jax.Array]: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class D0Source:
+    """Every ended env restarts from d0 and plays a full episode."""
+
+    def init(self, key: jax.Array) -> Any:
+        return ()
+
+    def plan(self, source_state, env_state, key, value_fn) -> ResetPlan | None:
+        return None
+
+    def observe(self, source_state, prev, trans):
+        return source_state
+
+    def metrics(self, source_state) -> dict[str, jax.Array]:
+        return {}
+
+
+class RolloutState(NamedTuple):
+    env: EnvState
+    source: Any
+
+
+def collect_step(
+    env: Env,
+    source: ResetSource,
+    policy: PolicyFn,
+    value_fn: ValueFn,
+    carry: RolloutState,
+    key: jax.Array,
+) -> tuple[RolloutState, Transition]:
+    """One vectorised step: act, step, restart ended envs as the source plans, let it observe."""
+    k_act, k_plan, k_reset = jax.random.split(key, 3)
+    action = policy(carry.env.obs, k_act)
+    plan = source.plan(carry.source, carry.env, k_plan, value_fn)
+    prev = resets.current_snapshots(carry.env)
+    env_state, trans = resets.step(env, carry.env, action, k_reset, plan)
+    return RolloutState(env_state, source.observe(carry.source, prev, trans)), trans
+
+
+def collect(
+    env: Env,
+    source: ResetSource,
+    policy: PolicyFn,
+    value_fn: ValueFn,
+    carry: RolloutState,
+    key: jax.Array,
+    num_steps: int,
+) -> tuple[RolloutState, Transition]:
+    """`num_steps` vectorised steps under one scan; transitions stacked as [T, B, ...]."""
+
+    def body(c, k):
+        return collect_step(env, source, policy, value_fn, c, k)
+
+    return jax.lax.scan(body, carry, jax.random.split(key, num_steps))
+
+
+def episode_stats(trans: Transition) -> dict[str, jax.Array]:
+    """Sums over the ended segments in a batch of transitions (any leading shape).
+
+    'ordinary' = segments that started from d0; their return and termination count are the
+    learning-curve numbers. Returns sums and counts, so chunks can be added before dividing.
+    """
+    done = trans.done
+    ordinary = done & ~trans.from_pool
+    f = lambda m: jnp.sum(m.astype(jnp.float32))  # noqa: E731
+    return {
+        "episodes": f(ordinary),
+        "return_sum": jnp.sum(jnp.where(ordinary, trans.ep_return, 0.0)),
+        "length_sum": jnp.sum(jnp.where(ordinary, trans.ep_length, 0)).astype(jnp.float32),
+        "terminations": f(ordinary & trans.terminated),
+        "pool_segments": f(done & trans.from_pool),
+        "pool_terminations": f(done & trans.from_pool & trans.terminated),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Fixed-length rollouts without resets (evaluation and relay evaluation)
+
+
+class Unroll(NamedTuple):
+    """Per-env results of a fixed-length rollout from given start states, [N] each."""
+
+    ret: jax.Array  # return up to and including the first termination
+    length: jax.Array  # int32: steps until the first termination (num_steps if none)
+    terminated: jax.Array  # bool: terminated within num_steps
+    ret_at: jax.Array  # [len(checkpoints), N] return over the first c steps, up to termination
+    ret_through_at: jax.Array  # [len(checkpoints), N] same, but playing on through terminations
+
+
+def unroll(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    start: State,
+    num_steps: int,
+    checkpoints: tuple[int, ...] = (),
+) -> Unroll:
+    """Run `act(obs [N, O]) -> action [N, A]` for num_steps from `start` (a batched brax state).
+
+    Physics keeps running after a termination, so one rollout answers both the simulator-failure
+    definition and the paper's appendix variant that plays on and judges by return.
+    """
+    n = start.obs.shape[0]
+    cps = jnp.asarray(checkpoints or (num_steps,), jnp.int32)
+
+    def body(c, i):
+        core, alive, ret, length, ret_at, ret_thr, ret_thr_at = c
+        core, term = jax.vmap(env.step)(core, act(core.obs))
+        r = core.reward
+        ret = ret + jnp.where(alive, r, 0.0)
+        ret_thr = ret_thr + r
+        newly = alive & term
+        length = jnp.where(newly, i + 1, length)
+        alive = alive & ~term
+        hit = (i + 1) == cps  # [C]
+        ret_at = jnp.where(hit[:, None], ret[None], ret_at)
+        ret_thr_at = jnp.where(hit[:, None], ret_thr[None], ret_thr_at)
+        return (core, alive, ret, length, ret_at, ret_thr, ret_thr_at), None
+
+    zf = jnp.zeros((n,), jnp.float32)
+    zc = jnp.zeros((cps.shape[0], n), jnp.float32)
+    init = (start, jnp.ones((n,), bool), zf, jnp.full((n,), num_steps, jnp.int32), zc, zf, zc)
+    (_, alive, ret, length, ret_at, _, ret_thr_at), _ = jax.lax.scan(
+        body, init, jnp.arange(num_steps)
+    )
+    return Unroll(ret, length, ~alive, ret_at, ret_thr_at)
+
+
+def evaluate(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    key: jax.Array,
+    num_episodes: int,
+    num_steps: int | None = None,
+) -> dict[str, jax.Array]:
+    """Ordinary evaluation: `num_episodes` episodes from d0 with a deterministic policy.
+
+    Returns mean return, failure (termination) rate and mean length over the episodes.
+    """
+    start = jax.vmap(env.reset)(jax.random.split(key, num_episodes))
+    u = unroll(env, act, start, num_steps or env.episode_length)
+    return {
+        "eval_return": jnp.mean(u.ret),
+        "eval_failure_rate": jnp.mean(u.terminated.astype(jnp.float32)),
+        "eval_length": jnp.mean(u.length.astype(jnp.float32)),
+    }
