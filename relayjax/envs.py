@@ -34,16 +34,24 @@ replay buffer, and the resets in `relayjax.resets` overwrite the whole simulator
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax import envs as brax_envs
-from brax.envs.base import State
 from flax import struct
+
+# mujoco.mjx prints a line when its optional warp backend is missing, and brax warns on every
+# model load that its own pipelines are unmaintained (we use MJX, which is): keep both quiet.
+warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax import envs as brax_envs
+    from brax.envs.base import State
 
 # The environments of the paper, plus a tiny one for fast CPU learning tests.
 PAPER_ENVS = ("humanoid", "walker2d", "hopper", "ant")
