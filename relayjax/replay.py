@@ -1,0 +1,86 @@
+"""A device-resident ring-buffer replay of fixed capacity, as pure functions over a pytree.
+
+The buffer holds any pytree of rows (the off-policy agents store `Batch`: obs, action, reward,
+true next_obs and the *termination* flag, never `done`, so that a truncation bootstraps). All
+arrays live on the device with a leading `capacity` axis; `add` overwrites the oldest rows and
+`sample` draws rows uniformly with replacement. Inside a jitted update whose state argument is
+donated, XLA writes the new rows in place: no copy of the buffer, no host round trip.
+
+Sizes: a Humanoid transition (obs 244 + next_obs 244 + action 17 + reward + flag, float32) is about
+2 KB, so the default 1M rows take ~2 GB per seed. `nbytes` says how much a buffer takes, which the
+trainer uses to decide whether a checkpoint includes it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Batch(NamedTuple):
+    """What the off-policy learners store and sample. Leading axes are batch axes."""
+
+    obs: jax.Array  # [..., obs_size] float32
+    action: jax.Array  # [..., action_size] float32, in [-1, 1]
+    reward: jax.Array  # [...] float32
+    next_obs: jax.Array  # [..., obs_size] the true next observation (before any reset)
+    terminated: jax.Array  # [...] bool: the simulator's own termination; truncation is False
+
+
+class ReplayState(NamedTuple):
+    """A ring buffer. `data` leaves are [capacity, ...]; rows [0, size) are valid."""
+
+    data: Any
+    pos: jax.Array  # int32 []: the row the next add writes first
+    size: jax.Array  # int32 []: number of valid rows (<= capacity)
+
+    @property
+    def capacity(self) -> int:
+        return int(jax.tree.leaves(self.data)[0].shape[0])
+
+
+def init(example: Any, capacity: int) -> ReplayState:
+    """An empty buffer for rows shaped like `example` (a pytree of arrays or ShapeDtypeStructs
+    describing ONE row, without a leading axis)."""
+    if capacity < 1:
+        raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + tuple(x.shape), x.dtype), example)
+    return ReplayState(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def add(state: ReplayState, rows: Any) -> ReplayState:
+    """Append `rows` (leaves [n, ...], n <= capacity), overwriting the oldest rows when full."""
+    cap = state.capacity
+    n = int(jax.tree.leaves(rows)[0].shape[0])
+    if n > cap:
+        raise ValueError(f"cannot add {n} rows to a replay of capacity {cap}")
+    idx = (state.pos + jnp.arange(n, dtype=jnp.int32)) % cap
+    # unique_indices lets XLA emit a plain in-place scatter (no conflict handling)
+    data = jax.tree.map(
+        lambda buf, x: buf.at[idx].set(x.astype(buf.dtype), unique_indices=True), state.data, rows
+    )
+    return ReplayState(data, (state.pos + n) % cap, jnp.minimum(state.size + n, cap))
+
+
+def sample(state: ReplayState, key: jax.Array, shape: int | tuple[int, ...]) -> Any:
+    """Rows drawn uniformly with replacement from the valid ones; leaves [*shape, ...].
+
+    On an empty buffer this returns copies of row 0 (zeros): callers gate their updates on
+    `state.size`, as the off-policy trainers do.
+    """
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    idx = jax.random.randint(key, shape, 0, jnp.maximum(state.size, 1))
+    return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def nbytes(state: ReplayState) -> int:
+    """Bytes taken by the buffer's rows (works on arrays and on ShapeDtypeStructs)."""
+    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state)))
+
+
+def is_replay(x: Any) -> bool:
+    """For `jax.tree.map(..., is_leaf=is_replay)`: finds replay buffers inside a training state."""
+    return isinstance(x, ReplayState)
