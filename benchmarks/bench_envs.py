@@ -68,6 +68,8 @@ def main(argv=None) -> None:
     p.add_argument("--sizes", nargs="+", type=int, default=[1024, 4096, 8192])
     p.add_argument("--steps", type=int, default=100, help="scan length per timed call")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--variants", nargs="+", default=["brax", "ours_d0", "ours_pool"])
+    p.add_argument("--no-restore", dest="restore", action="store_false", help="skip restore timing")
     p.add_argument("--out", default=None, help="write JSON results here")
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     args = p.parse_args(argv)
@@ -78,34 +80,24 @@ def main(argv=None) -> None:
     print(info, flush=True)
     key = jax.random.PRNGKey(0)
     pool_size = 4096 if not args.quick else 16
-    jobs, inputs = {}, {}
+    rows = []
+    # One (env, size) at a time, compiled in parallel within it and printed as soon as it is
+    # measured, so that a run cut short by its time limit still leaves its finished rows.
     for name in args.envs:
         env = make_env(name)
         pool = resets.d0_bank(env, key, pool_size)
         for n in args.sizes:
             st = jax.jit(lambda k, env=env, n=n: resets.init(env, k, n))(key)
-            bst = st.core
-            inputs[name, n] = (env, st, bst, pool)
-            jobs[f"{name}/{n}/brax"] = (scan_brax(env, n, args.steps), (bst, key))
-            jobs[f"{name}/{n}/ours_d0"] = (scan_ours(env, n, args.steps, None), (st, pool, key))
-            jobs[f"{name}/{n}/ours_pool"] = (
-                scan_ours(env, n, args.steps, pool_size),
-                (st, pool, key),
-            )
-        snaps = resets.d0_bank(env, key, max(args.sizes))
-        jobs[f"{name}/restore"] = (jax.jit(jax.vmap(env.restore)), (snaps,))
-        inputs[name, "restore"] = snaps
-    compiled = compile_all(jobs)
-    print({k: round(v[1], 1) for k, v in compiled.items()}, flush=True)
-
-    rows = []
-    for name in args.envs:
-        for n in args.sizes:
-            env, st, bst, pool = inputs[name, n]
+            progs = {
+                "brax": (scan_brax(env, n, args.steps), (st.core, key)),
+                "ours_d0": (scan_ours(env, n, args.steps, None), (st, pool, key)),
+                "ours_pool": (scan_ours(env, n, args.steps, pool_size), (st, pool, key)),
+            }
+            progs = {k: v for k, v in progs.items() if k in args.variants}
+            compiled = compile_all(progs)
             row = {"env": name, "envs": n}
-            for var in ("brax", "ours_d0", "ours_pool"):
-                fn, csec = compiled[f"{name}/{n}/{var}"]
-                holder = {"s": jax.tree.map(jnp.copy, bst if var == "brax" else st)}
+            for var, (fn, csec) in compiled.items():
+                holder = {"s": jax.tree.map(jnp.copy, st.core if var == "brax" else st)}
 
                 def call(fn=fn, holder=holder, var=var, pool=pool):
                     if var == "brax":
@@ -117,14 +109,18 @@ def main(argv=None) -> None:
                 t = time_fn(call, repeats=args.repeats)
                 row[f"{var}_sps"] = n * args.steps / t["median_s"]
                 row[f"{var}_compile_s"] = csec
-            row["overhead_d0"] = 1 - row["ours_d0_sps"] / row["brax_sps"]
-            row["overhead_pool"] = 1 - row["ours_pool_sps"] / row["brax_sps"]
+            for var in ("ours_d0", "ours_pool"):
+                if f"{var}_sps" in row and "brax_sps" in row:
+                    row[f"overhead_{var[5:]}"] = 1 - row[f"{var}_sps"] / row["brax_sps"]
             rows.append(row)
             print_table([row], list(row))
-        snaps = inputs[name, "restore"]
-        fn, _ = compiled[f"{name}/restore"]
-        t = time_fn(lambda fn=fn, snaps=snaps: fn(snaps).obs, repeats=args.repeats)
-        rows.append({"env": name, "restore_per_s": len(snaps) / t["median_s"], "envs": len(snaps)})
+            write_json(args.out, {"info": info, "args": vars(args), "rows": rows})
+        if args.restore:
+            snaps = resets.d0_bank(env, key, max(args.sizes))
+            fn = jax.jit(jax.vmap(env.restore))
+            t = time_fn(lambda fn=fn, snaps=snaps: fn(snaps).obs, repeats=args.repeats)
+            rows.append({"env": name, "restore_per_s": len(snaps) / t["median_s"]})
+            print_table([rows[-1]], list(rows[-1]))
 
     cols = ["env", "envs", "brax_sps", "ours_d0_sps", "ours_pool_sps", "overhead_d0"]
     cols += ["overhead_pool", "restore_per_s"]
