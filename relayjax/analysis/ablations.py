@@ -1,0 +1,601 @@
+"""Runners for the paper's ablation tables: each trains the variants, relay-evaluates them against
+the same strangers, and writes one table (rows: stranger algorithm; columns: SAC and the
+variants; cells: failure rate, mean +- std over (stranger, test agent) pairs, as Table 1).
+
+Training ablations (`run_ablation(name, ...)`; `ABLATIONS` lists them with the paper's values):
+  n_c      STA, number of candidates N_c (1, 2, 5)                              paper Table 5
+  gamma    STA, candidate criterion gamma (1.0, 1.1, 1.3, 1.6)                  appendix C
+  l_r      naive method, steps played from a pool state L_r (50, 100, 200, 500) appendix B
+  replay   SAC with a replay buffer as large as the run ("unlimited") and STA    appendix D
+  score    STA with the average-reward score instead of the lambda-step sum      appendix E
+  n_a      naive method, number of pretrained agents N_a (1, 2, 4, 8, 16)        paper Table 3
+Failure-definition ablations (no training; `failure_definition_tables(matrix_dir)` reads one
+relay_matrix run's per-L' and per-threshold results):
+  L        failure within L' = 500 / 200 / 100 / 50 steps                      appendix G
+  thr      failure = L-step return (played on through terminations) < 500 / 1000 / 1500; the
+           first column is the simulator's own failure definition               appendix F
+
+    python -m relayjax.analysis.ablations n_c --env hopper --out results/ablations/n_c
+    python -m relayjax.analysis.ablations gamma --values 1.0 1.6 --strangers runs/hopper/sac ...
+    python -m relayjax.analysis.ablations failure --matrix results/hopper --test-group sac
+
+Layout of `out`: strangers/<algo>/ (trained strangers, unless --strangers), pretrained/ and
+pretrained_states/ (naive method's N_a agents and their state files), variants/<slug>/ (one
+training run per column), matrix/ (the relay_matrix run: all its files and caches),
+table_<name>.{md,tex,csv} and bars_<name>.png. Every step is skipped when its output exists
+(a finished run directory, a state file, cached relay pairs), so a killed runner resumes.
+
+Defaults are tiny (preset 'tiny', a few hundred env steps, a short relay protocol) so that the
+whole pipeline runs on a CPU; pass `--preset default --steps 1e6` and the paper's protocol on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relayjax.relay import Protocol
+
+# STA constants scaled down for the 'tiny' / 'cpu' presets: with the paper's (a 1000-row minimum
+# pool, 4000-step epochs) a run of a few thousand steps would never restart from the pool.
+SMALL_STA_ARGS = {"sta_min_pool": 32, "sta_epoch_env_steps": 200, "sta_capacity": 8192}
+
+# A relay protocol small enough for CPU runs of the tiny preset (the paper's is Protocol()).
+TINY_PROTOCOL = Protocol(
+    episodes=8,
+    horizon=200,
+    eta=0.5,
+    states_per_episode=2,
+    length=100,
+    lengths=(25, 50, 100),
+    thresholds=(50.0, 100.0, 150.0),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One column: a training run of `algo` with config overrides and reset-source flags."""
+
+    label: str
+    algo: str = "sac"
+    overrides: tuple[tuple[str, Any], ...] = ()
+    source_args: tuple[tuple[str, Any], ...] = ()
+    needs_pretrained: bool = False  # the naive method: --init-states from pretrained agents
+    num_pretrained: int = 0  # how many of them (N_a)
+
+    @property
+    def slug(self) -> str:
+        return "".join(c if c.isalnum() or c in "-_." else "_" for c in self.label)
+
+
+def _sta(**kw: Any) -> tuple[tuple[str, Any], ...]:
+    return tuple(sorted({"sta": True, **kw}.items()))
+
+
+def _naive(**kw: Any) -> tuple[tuple[str, Any], ...]:
+    return tuple(sorted(kw.items()))
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else str(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class Ablation:
+    name: str
+    title: str
+    values: tuple[Any, ...]  # the paper's
+    make: Callable[[Any, int], Variant]  # (value, run steps) -> variant
+    extra: tuple[Callable[[int], Variant], ...] = ()  # more columns besides SAC and the values
+
+
+def _replay_variant(value: Any, steps: int) -> Variant:
+    if value == "unlimited":
+        # as large as everything the run will collect: nothing is ever overwritten
+        return Variant("SAC_replay=inf", "sac", (("buffer_size", int(steps)),))
+    return Variant(f"SAC_replay={value}", "sac", (("buffer_size", int(value)),))
+
+
+ABLATIONS: dict[str, Ablation] = {
+    "n_c": Ablation(
+        "n_c",
+        "STA with different numbers of candidates N_c",
+        (1, 2, 5),
+        lambda v, s: Variant(f"STA_N_c={v}", "sac", (), _sta(sta_candidates=int(v))),
+    ),
+    "gamma": Ablation(
+        "gamma",
+        "STA with different candidate criteria gamma",
+        (1.0, 1.1, 1.3, 1.6),
+        lambda v, s: Variant(f"STA_gamma={_num(v)}", "sac", (), _sta(sta_gamma=float(v))),
+    ),
+    "l_r": Ablation(
+        "l_r",
+        "the naive method with different playing lengths L_r",
+        (50, 100, 200, 500),
+        lambda v, s: Variant(
+            f"Naive_L_r={v}", "sac", (), _naive(pool_steps=int(v)), True, num_pretrained=-1
+        ),
+    ),
+    "replay": Ablation(
+        "replay",
+        "SAC with an unlimited replay buffer",
+        ("unlimited",),
+        _replay_variant,
+        extra=(lambda s: Variant("STA", "sac", (), _sta()),),
+    ),
+    "score": Ablation(
+        "score",
+        "STA with the average reward as scoring function",
+        ("avg",),
+        lambda v, s: Variant(f"STA_score={v}", "sac", (), _sta(sta_score=str(v))),
+        extra=(lambda s: Variant("STA", "sac", (), _sta()),),
+    ),
+    "n_a": Ablation(
+        "n_a",
+        "the naive method with different numbers of pretrained agents N_a",
+        (1, 2, 4, 8, 16),
+        lambda v, s: Variant(f"Naive_N_a={v}", "sac", (), (), True, num_pretrained=int(v)),
+    ),
+}
+FAILURE_ABLATIONS = ("L", "thr")
+
+
+def variants_of(name: str, values: Sequence[Any] | None, steps: int) -> list[Variant]:
+    """The columns of ablation `name` besides the SAC baseline (values default to the paper's)."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; choose one of {', '.join(ABLATIONS)}")
+    ab = ABLATIONS[name]
+    vals = tuple(values) if values else ab.values
+    out = [ab.make(v, steps) for v in vals] + [f(steps) for f in ab.extra]
+    labels = [v.label for v in out]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"ablation {name}: repeated values {list(vals)}")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+
+
+@dataclasses.dataclass
+class AblationTable:
+    """Failure rate (%) per stranger group (rows) and column (SAC baseline and variants)."""
+
+    name: str
+    title: str
+    rows: list[str]
+    cols: list[str]
+    mean: np.ndarray  # [R, C], fractions
+    std: np.ndarray
+    n: np.ndarray  # pairs behind each cell
+
+    def cell(self, i: int, j: int) -> str:
+        if self.n[i, j] == 0 or not math.isfinite(self.mean[i, j]):
+            return "-"
+        return f"{100 * self.mean[i, j]:.1f} ± {100 * self.std[i, j]:.1f}"
+
+    def markdown(self) -> str:
+        head = ["Stranger \\ Test", *self.cols]
+        lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for i, r in enumerate(self.rows):
+            lines.append(
+                "| " + " | ".join([r, *(self.cell(i, j) for j in range(len(self.cols)))]) + " |"
+            )
+        return "\n".join(lines) + "\n"
+
+    def latex(self) -> str:
+        esc = lambda s: s.replace("_", r"\_").replace("%", r"\%")  # noqa: E731
+        lines = [f"% {self.title}", r"\begin{tabular}{l" + "c" * len(self.cols) + "}", r"\toprule"]
+        lines.append(" & ".join(["Stranger", *map(esc, self.cols)]) + r" \\")
+        lines.append(r"\midrule")
+        for i, r in enumerate(self.rows):
+            cells = [self.cell(i, j).replace("±", r"$\pm$") for j in range(len(self.cols))]
+            lines.append(" & ".join([esc(r), *cells]) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}"]
+        return "\n".join(lines) + "\n"
+
+    def csv_rows(self) -> list[dict[str, Any]]:
+        out = []
+        for i, r in enumerate(self.rows):
+            row: dict[str, Any] = {"stranger": r}
+            for j, c in enumerate(self.cols):
+                row[c] = 100 * self.mean[i, j]
+                row[f"{c}_std"] = 100 * self.std[i, j]
+                row[f"{c}_n"] = int(self.n[i, j])
+            out.append(row)
+        return out
+
+    def write(self, out: str | os.PathLike, bars: bool = True) -> dict[str, Path]:
+        from relayjax.analysis import plots
+        from relayjax.analysis.q_detection import write_csv
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {
+            "md": out / f"table_{self.name}.md",
+            "tex": out / f"table_{self.name}.tex",
+            "csv": out / f"table_{self.name}.csv",
+        }
+        paths["md"].write_text(self.markdown())
+        paths["tex"].write_text(self.latex())
+        write_csv(paths["csv"], self.csv_rows())
+        if bars and self.rows:
+            paths["bars"] = plots.grouped_bars(
+                self.rows,
+                self.cols,
+                100 * self.mean,
+                100 * self.std,
+                out / f"bars_{self.name}.png",
+                ylabel="relay failure rate (%)",
+                title=self.title,
+            )
+        return paths
+
+
+def table_from_pairs(
+    name: str,
+    title: str,
+    pairs: Sequence[Mapping[str, Any]],
+    columns: Sequence[tuple[str, Callable[[Mapping[str, Any]], bool], str]],
+    row_order: Sequence[str] | None = None,
+) -> AblationTable:
+    """Aggregate pairs.csv-style rows (relay_matrix) into a table.
+
+    columns: (label, which pairs belong to it, which metric of the pair to use); self pairs
+    (the reference) are never counted. Rows: the pairs' stranger groups (row_order first).
+    """
+    pairs = [p for p in pairs if not _truthy(p.get("self", False))]
+    groups = list(row_order or [])
+    for p in pairs:
+        if p["stranger_group"] not in groups:
+            groups.append(str(p["stranger_group"]))
+    shape = (len(groups), len(columns))
+    mean, std, n = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, int)
+    for j, (_, belongs, metric) in enumerate(columns):
+        for i, g in enumerate(groups):
+            vals = [_float(p[metric]) for p in pairs if p["stranger_group"] == g and belongs(p)]
+            vals = [v for v in vals if math.isfinite(v)]
+            if vals:
+                mean[i, j], std[i, j], n[i, j] = np.mean(vals), np.std(vals), len(vals)
+    keep = [i for i in range(len(groups)) if n[i].sum() > 0]
+    return AblationTable(
+        name,
+        title,
+        [groups[i] for i in keep],
+        [c[0] for c in columns],
+        mean[keep],
+        std[keep],
+        n[keep],
+    )
+
+
+def _float(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _truthy(x: Any) -> bool:
+    return x is True or str(x).strip().lower() in ("true", "1", "yes")
+
+
+def failure_definition_tables(
+    matrix_dir: str | os.PathLike,
+    test_groups: Sequence[str] = ("sac",),
+    out: str | os.PathLike | None = None,
+) -> dict[str, AblationTable]:
+    """The 'L' and 'thr' tables from one relay_matrix run (no relay run repeated): rows stranger
+    groups; columns, for each test group, failure within each L' (largest first, as the paper)
+    and failure = L-step return < each threshold after the simulator's own definition. Written
+    to `out` (default matrix_dir/ablations) as table_L.* and table_thr.*."""
+    from relayjax.analysis.q_detection import read_csv
+
+    d = Path(matrix_dir)
+    if not (d / "pairs.csv").is_file() or not (d / "summary.json").is_file():
+        raise FileNotFoundError(f"{d} is not a relay_matrix output directory (no pairs.csv)")
+    summary = json.loads((d / "summary.json").read_text())
+    proto = Protocol(**summary["protocol"])
+    pairs = read_csv(d / "pairs.csv")
+    found = sorted({p["test_group"] for p in pairs})
+    missing = [g for g in test_groups if g not in found]
+    if missing:
+        raise ValueError(f"test group(s) {missing} not in {d}; it has {found}")
+    lab = lambda g: g.upper() if g.isalnum() else g  # noqa: E731
+    is_group = lambda g: lambda p: p["test_group"] == g  # noqa: E731
+    l_cols, t_cols = [], []
+    for g in test_groups:
+        for ell in sorted(set(proto.lengths) | {proto.length}, reverse=True):
+            metric = "failure_rate" if ell == proto.length else f"failure_L{ell}"
+            l_cols.append((f"{lab(g)}_L={ell}", is_group(g), metric))
+        t_cols.append((f"{lab(g)}_Mujoco", is_group(g), "failure_rate"))
+        for thr in proto.thresholds:
+            t_cols.append((f"{lab(g)}_<{_num(thr)}", is_group(g), f"failure_ret_lt{_num(thr)}"))
+    env = summary.get("env", "?")
+    tables = {
+        "L": table_from_pairs(
+            "L", f"{env}: relay failure rate (%) within L' steps of the take-over", pairs, l_cols
+        ),
+        "thr": table_from_pairs(
+            "thr",
+            f"{env}: failure defined by the simulator (Mujoco) or by the {proto.length}-step "
+            "return below a threshold (%)",
+            pairs,
+            t_cols,
+        ),
+    }
+    dest = Path(out) if out is not None else d / "ablations"
+    for t in tables.values():
+        t.write(dest)
+    return tables
+
+
+# --------------------------------------------------------------------------------------------
+# Training runner
+
+
+@dataclasses.dataclass
+class AblationResult:
+    table: AblationTable
+    matrix_dir: Path
+    variant_dirs: dict[str, Path]
+    stranger_dirs: list[Path]
+    paths: dict[str, Path]
+
+
+def _finished(run_dir: Path) -> bool:
+    return (run_dir / "summary.json").is_file() and any((run_dir / "policies").glob("*.policy"))
+
+
+def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
+    """Train into run_dir unless it already holds a finished run; resume a started one."""
+    from relayjax import train
+
+    if _finished(run_dir):
+        return run_dir
+    if (run_dir / "run.json").is_file() and train_fn is train.train:
+        return Path(train.resume(run_dir, progress=kw.get("progress", False), tensorboard=False))
+    return Path(train_fn(out=run_dir, **kw))
+
+
+def run_ablation(
+    name: str,
+    out: str | os.PathLike,
+    *,
+    env: str = "hopper",
+    values: Sequence[Any] | None = None,
+    strangers: Sequence[str | os.PathLike] | None = None,
+    stranger_algos: Sequence[str] = ("sac", "td3"),
+    seeds: int = 2,
+    steps: int | None = None,
+    preset: str = "tiny",
+    overrides: Mapping[str, Any] | None = None,
+    protocol: Protocol | None = None,
+    num_pretrained: int = 2,
+    sta_args: Mapping[str, Any] | None = None,
+    baseline: bool = True,
+    progress: bool = False,
+    max_batch: int = 8192,
+    agents_per_call: int | None = None,
+    train_fn: Callable[..., Any] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> AblationResult:
+    """Train the variants of ablation `name`, relay-evaluate them and write its table.
+
+    strangers: run directories / policy files of the strangers; default: `stranger_algos`
+      trained here (`seeds` each). seeds: test agents per column. steps: env steps per agent
+      (default: the preset's). overrides: config fields for every run (e.g. smaller networks).
+    num_pretrained: the naive method's N_a for ablations that do not vary it (l_r).
+    sta_args: STA flags (dest names) for every STA column, under the variant's own; default
+      `SMALL_STA_ARGS` for the tiny / cpu presets, none otherwise.
+    train_fn: `relayjax.train.train` (default) or a stand-in with its signature (tests).
+    """
+    from relayjax import relay, relay_matrix, train
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    train_fn = train_fn or train.train
+    protocol = protocol or TINY_PROTOCOL
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if seeds < 1:
+        raise ValueError(f"seeds = {seeds}; allowed: >= 1")
+    spec_steps = int(steps) if steps is not None else None
+    if spec_steps is None:
+        from relayjax.agents import get_agent
+
+        spec_steps = int(get_agent("sac").default_config(env, preset).total_steps)
+    variants = variants_of(name, values, spec_steps)
+    common = dict(
+        env_name=env, steps=spec_steps, preset=preset, progress=progress, tensorboard=False
+    )
+    base_over = dict(overrides or {})
+    small = preset in ("tiny", "cpu")
+    sta_extra = dict(sta_args) if sta_args is not None else (SMALL_STA_ARGS if small else {})
+
+    # 1. strangers
+    if strangers:
+        stranger_dirs = [Path(s) for s in strangers]
+    else:
+        stranger_dirs = []
+        for k, algo in enumerate(stranger_algos):
+            d = out / "strangers" / algo
+            log(f"[{name}] stranger {algo}: {d}")
+            # stranger seeds far from the test agents' so that no test agent is a stranger's twin
+            stranger_dirs.append(
+                _train_once(
+                    train_fn,
+                    d,
+                    algo=algo,
+                    seeds=seeds,
+                    overrides=base_over,
+                    seed=1000 + 100 * k,
+                    **common,
+                )
+            )
+
+    # 2. the naive method's pretrained agents and their state files
+    need = [v for v in variants if v.needs_pretrained]
+    state_files: list[Path] = []
+    if need:
+        n_a = max(v.num_pretrained if v.num_pretrained > 0 else num_pretrained for v in need)
+        d = out / "pretrained"
+        log(f"[{name}] {n_a} pretrained SAC agents for the naive method: {d}")
+        _train_once(train_fn, d, algo="sac", seeds=n_a, overrides=base_over, seed=2000, **common)
+        from relayjax import checkpoint
+
+        files = sorted((d / "policies").glob("*.policy"))[:n_a]
+        for f in files:
+            target = out / "pretrained_states" / f"{f.stem}.{protocol.states_digest(env)}.npz"
+            if not target.is_file():
+                pol = checkpoint.load_policy(f)
+                prov = [{"policy_file": str(f), "policy_sha256": relay.file_sha256(f)}]
+                st = relay.controllable_states([pol], protocol, provenance=prov)[0]
+                relay.save_states(target, st)
+            state_files.append(target)
+
+    # 3. the columns
+    cols: list[tuple[str, Path]] = []
+    if baseline:
+        d = out / "variants" / "SAC"
+        log(f"[{name}] baseline SAC: {d}")
+        cols.append(
+            (
+                "SAC",
+                _train_once(train_fn, d, algo="sac", seeds=seeds, overrides=base_over, **common),
+            )
+        )
+    for v in variants:
+        d = out / "variants" / v.slug
+        src = dict(v.source_args)
+        if src.get("sta"):
+            src = {**dict(sta_extra), **src}
+        if v.needs_pretrained:
+            k = v.num_pretrained if v.num_pretrained > 0 else num_pretrained
+            src["init_states"] = [str(f) for f in state_files[:k]]
+        log(f"[{name}] {v.label}: {d}")
+        run = _train_once(
+            train_fn,
+            d,
+            algo=v.algo,
+            seeds=seeds,
+            overrides={**base_over, **dict(v.overrides)},
+            source_args=src,
+            **common,
+        )
+        cols.append((v.label, run))
+
+    # 4. relay evaluation: the strangers' states, every column's agents as test-only agents
+    mdir = out / "matrix"
+    result = relay_matrix.relay_matrix(
+        [str(p) for p in stranger_dirs],
+        mdir,
+        protocol,
+        test_only=[str(p) for _, p in cols],
+        progress=progress,
+        max_batch=max_batch,
+        agents_per_call=agents_per_call,
+        log=log,
+    )
+
+    # 5. the table: a pair belongs to the column whose run directory holds its test agent
+    def under(run: Path) -> Callable[[Mapping[str, Any]], bool]:
+        root = run.resolve()
+        return lambda p: root in Path(p["test_file"]).resolve().parents
+
+    columns = [(label, under(run), "failure_rate") for label, run in cols]
+    ab = ABLATIONS[name]
+    table = table_from_pairs(
+        name,
+        f"{env}: relay failure rate (%) of {ab.title} (L = {protocol.length})",
+        result.pairs,
+        columns,
+        row_order=[r for r in result.failure.rows],
+    )
+    paths = table.write(out)
+    return AblationResult(table, mdir, dict(cols), stranger_dirs, paths)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def _value(text: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.analysis.ablations",
+        description="Ablation tables of the paper: train variants, relay-evaluate, tabulate. "
+        f"Training ablations: {', '.join(ABLATIONS)}; 'failure' writes the L and threshold "
+        "tables from an existing relay_matrix run.",
+    )
+    p.add_argument("ablation", choices=(*ABLATIONS, "failure"))
+    p.add_argument("--out", default=None, help="output directory (training ablations)")
+    p.add_argument("--env", default="hopper")
+    p.add_argument("--values", nargs="+", type=_value, default=None, help="the ablated values")
+    p.add_argument("--strangers", nargs="+", default=None, help="stranger runs / policy files")
+    p.add_argument("--stranger-algos", nargs="+", default=["sac", "td3"])
+    p.add_argument("--seeds", type=int, default=2, help="agents per column (and per stranger algo)")
+    p.add_argument("--steps", type=float, default=None, help="env steps per agent")
+    p.add_argument("--preset", default="tiny", help="training preset (tiny, cpu, default, paper)")
+    p.add_argument("--num-pretrained", type=int, default=2, help="N_a for the l_r ablation")
+    p.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
+    p.add_argument("--no-baseline", action="store_true", help="no plain SAC column")
+    p.add_argument("--matrix", default=None, help="'failure': the relay_matrix output directory")
+    p.add_argument("--test-groups", nargs="+", default=["sac"], help="'failure': test groups")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.ablation == "failure":
+            if not args.matrix:
+                raise ValueError("the 'failure' tables need --matrix DIR (a relay_matrix run)")
+            tables = failure_definition_tables(args.matrix, args.test_groups, args.out)
+            for t in tables.values():
+                print(t.markdown())
+            return 0
+        if not args.out:
+            raise ValueError("--out DIR is required for training ablations")
+        res = run_ablation(
+            args.ablation,
+            args.out,
+            env=args.env,
+            values=args.values,
+            strangers=args.strangers,
+            stranger_algos=args.stranger_algos,
+            seeds=args.seeds,
+            steps=None if args.steps is None else int(args.steps),
+            preset=args.preset,
+            protocol=Protocol() if args.paper_protocol else None,
+            num_pretrained=args.num_pretrained,
+            baseline=not args.no_baseline,
+            progress=True,
+        )
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    print(res.table.markdown())
+    print("wrote " + ", ".join(str(p) for p in res.paths.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
