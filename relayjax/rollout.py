@@ -134,6 +134,9 @@ class Unroll(NamedTuple):
     ret_through_at: jax.Array  # [len(checkpoints), N] same, but playing on through terminations
 
 
+Tap = Callable[[Any, jax.Array, State, State, jax.Array], tuple[Any, Any]]
+
+
 def unroll(
     env: Env,
     act: Callable[[jax.Array], jax.Array],
@@ -146,13 +149,36 @@ def unroll(
     Physics keeps running after a termination, so one rollout answers both the simulator-failure
     definition and the paper's appendix variant that plays on and judges by return.
     """
+    return unroll_tapped(env, act, start, num_steps, checkpoints)[0]
+
+
+def unroll_tapped(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    start: State,
+    num_steps: int,
+    checkpoints: tuple[int, ...] = (),
+    tap: Tap | None = None,
+    tap_init: Any = None,
+) -> tuple[Unroll, Any, Any]:
+    """`unroll`, plus an optional tap that sees every step: the same loop, so that state
+    generation (which records snapshots and per-step rewards) and relay evaluation share it.
+
+    `tap(tap_carry, i, state, next_state, terminated) -> (tap_carry, y)` is called after step i
+    (0-based) with the batched state before the step, the state after it and the step's
+    termination flags [N]; the ys are stacked to [num_steps, ...]. Returns
+    (Unroll, final tap_carry, ys); without a tap the last two are `tap_init` and None.
+    """
     n = start.obs.shape[0]
     cps = jnp.asarray(checkpoints or (num_steps,), jnp.int32)
 
     def body(c, i):
-        core, alive, ret, length, ret_at, ret_thr, ret_thr_at = c
-        core, term = jax.vmap(env.step)(core, act(core.obs))
-        r = core.reward
+        core, alive, ret, length, ret_at, ret_thr, ret_thr_at, tc = c
+        nxt, term = jax.vmap(env.step)(core, act(core.obs))
+        y = None
+        if tap is not None:
+            tc, y = tap(tc, i, core, nxt, term)
+        r = nxt.reward
         ret = ret + jnp.where(alive, r, 0.0)
         ret_thr = ret_thr + r
         newly = alive & term
@@ -161,15 +187,16 @@ def unroll(
         hit = (i + 1) == cps  # [C]
         ret_at = jnp.where(hit[:, None], ret[None], ret_at)
         ret_thr_at = jnp.where(hit[:, None], ret_thr[None], ret_thr_at)
-        return (core, alive, ret, length, ret_at, ret_thr, ret_thr_at), None
+        return (nxt, alive, ret, length, ret_at, ret_thr, ret_thr_at, tc), y
 
     zf = jnp.zeros((n,), jnp.float32)
     zc = jnp.zeros((cps.shape[0], n), jnp.float32)
-    init = (start, jnp.ones((n,), bool), zf, jnp.full((n,), num_steps, jnp.int32), zc, zf, zc)
-    (_, alive, ret, length, ret_at, _, ret_thr_at), _ = jax.lax.scan(
+    full = jnp.full((n,), num_steps, jnp.int32)
+    init = (start, jnp.ones((n,), bool), zf, full, zc, zf, zc, tap_init)
+    (_, alive, ret, length, ret_at, _, ret_thr_at, tc), ys = jax.lax.scan(
         body, init, jnp.arange(num_steps)
     )
-    return Unroll(ret, length, ~alive, ret_at, ret_thr_at)
+    return Unroll(ret, length, ~alive, ret_at, ret_thr_at), tc, ys
 
 
 def evaluate(

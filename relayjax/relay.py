@@ -1,0 +1,902 @@
+"""Relay evaluation (paper sec. 2): a stranger agent's controllable states, its own reference
+replay of them, and test agents that take over from them.
+
+The protocol (`Protocol`; defaults are the paper's numbers, every one is a parameter)
+------------------------------------------------------------------------------------
+1. The stranger plays M = 200 episodes of T = 1000 steps from d0 with its deterministic policy
+   (all M at once, one vmapped scan; several strangers of one architecture at once too).
+2. The top eta = 0.5 of the episodes by return are kept.
+3. From each kept episode K = 5 states s_t with 1 <= t <= T - L (L = 500) are sampled. The
+   paper's definition of a controllable state also asks that the stranger played on for L steps
+   after it, so a sampled state counts only if the stranger did not terminate in steps
+   t .. t+L-1 of that episode. To get K such states without keeping all T snapshots on the
+   device, `oversample * K` candidate times are drawn per episode before the rollout (a random
+   order, without replacement), only those are snapshotted, and the first K valid candidates in
+   draw order are kept: a uniform sample of the valid times. (GPU memory: the candidate buffer is
+   [S, M, oversample*K] snapshots, ~7 MB for one Humanoid stranger, plus the [T, S, M] rewards.)
+4. Reference replay: the stranger restarts from each of its states and plays L steps. Its
+   failure rate is the "reference" column of the paper's Table 1. Replays need not be bit-exact
+   on a GPU (another batch shape fuses differently; see relayjax.envs), which is why it is
+   measured rather than assumed. A stranger whose reference failure rate is above
+   `max_reference_failure` (20%), or that has no controllable state, is flagged: a poor source.
+5. Test agents restart from the stranger's states and play L steps. By default they get only the
+   states the stranger passed in its reference replay (`keep_all_states=False`), at most
+   `max_states` of them.
+
+Failure = the simulator's own termination (unhealthy, or non-finite physics) within L steps after
+take-over. Physics keeps running after a termination, so the same L-step run also answers every
+shorter L' <= L (`Protocol.lengths`, default 50/100/200/500) and the appendix variant "failure =
+L-step return below a threshold" (`Protocol.thresholds`, default 500/1000/1500), where the return
+is summed playing on through terminations.
+
+State files (`save_states` / `load_states`, read by the naive method too)
+--------------------------------------------------------------------------
+One `.npz` per stranger, written atomically; n = number of states, M = episodes, L = length,
+C = number of checkpoints (`Protocol.checkpoints`, the sorted union of lengths and L):
+
+  snap_qpos, snap_qvel, snap_ctrl, snap_qacc_warmstart, snap_xpos, snap_xquat, snap_obs, snap_t
+                         [n, ...]  the states, as `relayjax.envs.Snapshot` fields
+  episode          [n] int32    the stranger's episode (0 .. M-1) each state comes from
+  time             [n] int32    the state's step in that episode (= snap_t), 1 <= time <= T - L
+  rewards_after    [n, L] f32   the stranger's own rewards r_t .. r_{t+L-1} after the state, in
+                                its original episode (the STA / naive score is a prefix sum)
+  episode_returns  [M] f32      return of every episode (up to termination)
+  episode_lengths  [M] int32    steps until termination (T if none)
+  kept             [M] bool     the episode is in the top eta by return
+  ref_terminated   [n] bool     the stranger's reference replay terminated within L steps
+  ref_length       [n] int32    step (1..L) of that termination, L where none
+  ref_return       [n] f32      L-step return of the replay, up to termination
+  ref_ret_at       [C, n] f32   return over the first c steps (c in checkpoints), up to termination
+  ref_ret_through_at [C, n] f32 the same, playing on through terminations
+  passed           [n] bool     = ~ref_terminated: the states test agents get by default
+  meta             0-d str      json: format, env, agent, algo, seed, policy_file, policy_sha256,
+                                protocol (all numbers), n_states, n_candidates_dropped,
+                                reference_failure_rate, flagged, flag_reason, checkpoints
+
+`load_states(path)` returns a `StateSet`; `StateSet.snapshots` is the batched Snapshot.
+
+How it runs
+-----------
+Relay runs go through one jitted kernel: P stacked policies x B states as ONE flat batch of
+P * B envs (the physics program is that of plain vectorised stepping at that batch; only the
+policy MLPs are vmapped over the P params), restored from snapshots, stepped L steps by
+`rollout.unroll`. Host loops feed it fixed [P, chunk] shapes (padding the last chunk), so a run
+of any size compiles once per (architecture, P, chunk, L), and dispatch the next chunk before
+reading the previous one back. A row's floats can depend on its position in the batch (seen on
+the CPU at float-rounding level: SIMD lanes vs remainder), so callers that need bit-identical
+reruns (relay_matrix's resume) keep the row layout canonical.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from relayjax import checkpoint, rollout
+from relayjax.checkpoint import ARCH_KEYS, Policy, PolicyStack
+from relayjax.envs import Env, Snapshot, make_env, snapshot
+
+STATES_FORMAT = "relayjax.states/1"
+SNAP_PREFIX = "snap_"
+# bump when the meaning of cached state files or pair results changes
+CACHE_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """The numbers of relay evaluation. Defaults: the paper (sec. 2.3 and the appendix tables)."""
+
+    episodes: int = 200  # M: stranger episodes per stranger
+    horizon: int = 1000  # T: steps per stranger episode
+    eta: float = 0.5  # fraction of episodes kept, by return
+    states_per_episode: int = 5  # K
+    length: int = 500  # L: steps a test agent must play after take-over
+    lengths: tuple[int, ...] = (50, 100, 200, 500)  # shorter L' answered from the same run
+    thresholds: tuple[float, ...] = (500.0, 1000.0, 1500.0)  # failure = L-step return < thr
+    max_reference_failure: float = 0.2  # strangers above this own failure rate are flagged
+    keep_all_states: bool = False  # test agents also get states the stranger failed itself
+    max_states: int | None = None  # at most this many states per stranger for test agents
+    oversample: int = 4  # candidate times drawn per kept state (see the module docstring)
+    require_survival: bool = True  # False: any t <= T-L, even after the stranger terminated
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def bad(name: str, value: Any, allowed: str) -> ValueError:
+            return ValueError(f"Protocol.{name} = {value!r}; allowed: {allowed}")
+
+        if self.episodes < 1:
+            raise bad("episodes", self.episodes, "an int >= 1")
+        if not 0.0 < self.eta <= 1.0:
+            raise bad("eta", self.eta, "0 < eta <= 1")
+        if not 1 <= self.length < self.horizon:
+            raise bad("length", self.length, f"1 <= L < horizon ({self.horizon})")
+        if not 1 <= self.states_per_episode <= self.horizon - self.length:
+            raise bad(
+                "states_per_episode",
+                self.states_per_episode,
+                f"1 <= K <= horizon - length ({self.horizon - self.length})",
+            )
+        bad_lengths = [x for x in self.lengths if not 1 <= x <= self.length]
+        if bad_lengths:
+            raise bad("lengths", self.lengths, f"each in 1 .. length ({self.length})")
+        if not all(math.isfinite(t) for t in self.thresholds):
+            raise bad("thresholds", self.thresholds, "finite numbers")
+        if self.oversample < 1:
+            raise bad("oversample", self.oversample, "an int >= 1")
+        if self.max_states is not None and self.max_states < 1:
+            raise bad("max_states", self.max_states, "None or an int >= 1")
+        # normalise sequences to tuples so that the protocol stays hashable
+        object.__setattr__(self, "lengths", tuple(int(x) for x in self.lengths))
+        object.__setattr__(self, "thresholds", tuple(float(x) for x in self.thresholds))
+
+    @property
+    def checkpoints(self) -> tuple[int, ...]:
+        """Steps at which returns are recorded: every L' in `lengths`, and L."""
+        return tuple(sorted(set(self.lengths) | {self.length}))
+
+    @property
+    def episodes_kept(self) -> int:
+        return max(1, int(self.eta * self.episodes + 0.5))
+
+    @property
+    def candidates(self) -> int:
+        """Candidate times snapshotted per episode."""
+        return min(self.oversample * self.states_per_episode, self.horizon - self.length)
+
+    def states_digest(self, env_name: str) -> str:
+        """Hash of everything a state file depends on (besides the stranger's policy file)."""
+        keys = ("episodes", "horizon", "eta", "states_per_episode", "length", "oversample")
+        keys += ("require_survival", "seed")
+        d = {k: getattr(self, k) for k in keys}
+        return _digest({"v": CACHE_VERSION, "env": env_name, "cp": self.checkpoints, **d})
+
+    def pairs_digest(self, env_name: str) -> str:
+        """Hash of everything one (stranger, test agent) result depends on, besides the two
+        policy files. Thresholds are left out: they are applied to the stored returns."""
+        d = {"keep_all_states": self.keep_all_states, "max_states": self.max_states}
+        return _digest({"states": self.states_digest(env_name), **d})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (the identity of a policy in every cache key)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Results
+
+
+@dataclasses.dataclass
+class RelayResult:
+    """Outcomes of L-step runs from given states, numpy arrays. Leading axes `...` are [P]
+    (agents) for `relay_evaluate`, none for one agent's row (`result[i]`).
+
+    terminated      [..., N] bool   terminated within L steps (the paper's failure)
+    length          [..., N] int32  step (1..L) of the first termination, L where none
+    ret             [..., N] f32    L-step return, up to termination
+    ret_at          [..., C, N] f32 return over the first c steps (c in `checkpoints`), up to
+                                    termination
+    ret_through_at  [..., C, N] f32 the same, playing on through terminations (appendix variant)
+    """
+
+    terminated: np.ndarray
+    length: np.ndarray
+    ret: np.ndarray
+    ret_at: np.ndarray
+    ret_through_at: np.ndarray
+    checkpoints: tuple[int, ...]
+
+    @property
+    def num_steps(self) -> int:
+        return max(self.checkpoints)
+
+    @property
+    def failure_step(self) -> np.ndarray:
+        """Step (1..L) of the first termination, -1 where the run did not terminate."""
+        return np.where(self.terminated, self.length, -1)
+
+    def __getitem__(self, i: Any) -> RelayResult:
+        """The rows of agent(s) i (indexing the leading agent axis)."""
+        f = lambda x: x[i]  # noqa: E731
+        return dataclasses.replace(self, **{k: f(getattr(self, k)) for k in _RESULT_ARRAYS})
+
+    def select(self, idx: Any) -> RelayResult:
+        """The results on states `idx` (indexing the last, state axis)."""
+        f = lambda x: x[..., idx]  # noqa: E731
+        return dataclasses.replace(self, **{k: f(getattr(self, k)) for k in _RESULT_ARRAYS})
+
+    def _cp(self, steps: int | None) -> int:
+        steps = self.num_steps if steps is None else int(steps)
+        if steps not in self.checkpoints:
+            raise ValueError(f"returns recorded at {self.checkpoints} steps, not at {steps}")
+        return self.checkpoints.index(steps)
+
+    def failed(self, steps: int | None = None) -> np.ndarray:
+        """[..., N] bool: terminated within `steps` (any L' <= L; default L) steps."""
+        steps = self.num_steps if steps is None else int(steps)
+        if not 1 <= steps <= self.num_steps:
+            raise ValueError(f"steps = {steps}; allowed: 1 .. {self.num_steps}")
+        return self.terminated & (self.length <= steps)
+
+    def returns(self, steps: int | None = None) -> np.ndarray:
+        """[..., N]: return over the first `steps` steps (a checkpoint), up to termination."""
+        return self.ret_at[..., self._cp(steps), :]
+
+    def returns_through(self, steps: int | None = None) -> np.ndarray:
+        """[..., N]: return over the first `steps` steps, playing on through terminations."""
+        return self.ret_through_at[..., self._cp(steps), :]
+
+    def failed_by_return(self, threshold: float, steps: int | None = None) -> np.ndarray:
+        """[..., N] bool: appendix variant, the return playing on through terminations over
+        `steps` (default L) steps is below `threshold`."""
+        return self.returns_through(steps) < threshold
+
+    def to_arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        return {prefix + k: np.asarray(getattr(self, k)) for k in _RESULT_ARRAYS}
+
+    @classmethod
+    def from_arrays(cls, arrays: Any, checkpoints: Sequence[int], prefix: str = "") -> RelayResult:
+        return cls(
+            **{k: np.asarray(arrays[prefix + k]) for k in _RESULT_ARRAYS},
+            checkpoints=tuple(int(c) for c in checkpoints),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[RelayResult], axis: str = "agents") -> RelayResult:
+        """Join results along the agent axis (`axis='agents'`) or the state axis ('states')."""
+        if axis not in ("agents", "states"):
+            raise ValueError(f"axis = {axis!r}; allowed: 'agents', 'states'")
+        cps = parts[0].checkpoints
+        out = {}
+        for k in _RESULT_ARRAYS:
+            xs = [getattr(p, k) for p in parts]
+            out[k] = np.concatenate(xs, 0 if axis == "agents" else -1)
+        return cls(**out, checkpoints=cps)
+
+
+_RESULT_ARRAYS = ("terminated", "length", "ret", "ret_at", "ret_through_at")
+
+
+@dataclasses.dataclass
+class StateSet:
+    """A stranger's controllable states with everything the state file holds (see the module
+    docstring for shapes). `reference` is None until the reference replay has run."""
+
+    snapshots: Snapshot  # numpy leaves, [n, ...]
+    episode: np.ndarray
+    time: np.ndarray
+    rewards_after: np.ndarray
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    kept: np.ndarray
+    meta: dict[str, Any]
+    reference: RelayResult | None = None
+
+    def __len__(self) -> int:
+        return int(self.time.shape[0])
+
+    @property
+    def passed(self) -> np.ndarray:
+        """[n] bool: states on which the stranger did not fail in its reference replay."""
+        if self.reference is None:
+            raise ValueError(f"{self.meta.get('agent')}: no reference replay yet")
+        return ~self.reference.terminated
+
+    @property
+    def reference_failure_rate(self) -> float:
+        """The stranger's own failure rate on its states (nan if it has none)."""
+        if self.reference is None:
+            raise ValueError(f"{self.meta.get('agent')}: no reference replay yet")
+        return float(np.mean(self.reference.terminated)) if len(self) else float("nan")
+
+    @property
+    def flagged(self) -> bool:
+        return bool(self.meta.get("flagged", False))
+
+    def test_indices(self, protocol: Protocol) -> np.ndarray:
+        """Indices of the states test agents get: the passed ones (or all with
+        `keep_all_states`), at most `max_states` of them (a random subset, seeded)."""
+        idx = np.arange(len(self)) if protocol.keep_all_states else np.flatnonzero(self.passed)
+        if protocol.max_states is not None and len(idx) > protocol.max_states:
+            rng = np.random.default_rng([protocol.seed, int(self.meta["policy_sha256"][:8], 16)])
+            idx = np.sort(rng.choice(idx, protocol.max_states, replace=False))
+        return idx
+
+    def scores(self, horizon: int) -> np.ndarray:
+        """[n]: sum of the stranger's own next `horizon` rewards after each state (STA's score
+        with lambda = horizon; 1 <= horizon <= L)."""
+        if not 1 <= horizon <= self.rewards_after.shape[1]:
+            raise ValueError(f"horizon = {horizon}; allowed: 1 .. {self.rewards_after.shape[1]}")
+        return self.rewards_after[:, :horizon].sum(1)
+
+
+def save_states(path: str | os.PathLike, states: StateSet) -> Path:
+    """Write a state file (format in the module docstring) atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {SNAP_PREFIX + k: v for k, v in _snap_numpy(states.snapshots).items()}
+    arrays.update(
+        episode=states.episode,
+        time=states.time,
+        rewards_after=states.rewards_after,
+        episode_returns=states.episode_returns,
+        episode_lengths=states.episode_lengths,
+        kept=states.kept,
+    )
+    meta = dict(states.meta)
+    if states.reference is not None:
+        arrays.update(states.reference.to_arrays("ref_"))
+        arrays["ref_return"] = arrays.pop("ref_ret")
+        arrays["passed"] = states.passed
+        meta["checkpoints"] = list(states.reference.checkpoints)
+    arrays["meta"] = np.array(json.dumps({"format": STATES_FORMAT, **meta}, sort_keys=True))
+    _atomic_savez(path, arrays)
+    return path
+
+
+def load_states(path: str | os.PathLike) -> StateSet:
+    """Read a state file written by `save_states` (e.g. for the naive method's pool)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no state file at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except Exception as e:  # noqa: BLE001 - any decoding failure means "not our format"
+        raise ValueError(f"{path} is not a relayjax state file ({e})") from None
+    if meta.get("format") != STATES_FORMAT:
+        raise ValueError(f"{path}: format {meta.get('format')!r}, expected {STATES_FORMAT!r}")
+    snaps = Snapshot.from_numpy(arrays, SNAP_PREFIX)
+    snaps = jax.tree.map(np.asarray, snaps)
+    reference = None
+    if "ref_terminated" in arrays:
+        arrays["ref_ret"] = arrays.pop("ref_return")
+        reference = RelayResult.from_arrays(arrays, meta["checkpoints"], "ref_")
+    return StateSet(
+        snapshots=snaps,
+        episode=arrays["episode"],
+        time=arrays["time"],
+        rewards_after=arrays["rewards_after"],
+        episode_returns=arrays["episode_returns"],
+        episode_lengths=arrays["episode_lengths"],
+        kept=arrays["kept"],
+        meta=meta,
+        reference=reference,
+    )
+
+
+def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    # np.savez appends ".npz" to names without it, so write through a file object; the rename
+    # makes a killed job leave either the old file or the new one, never half of one.
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _snap_numpy(s: Snapshot) -> dict[str, np.ndarray]:
+    return {f.name: np.asarray(getattr(s, f.name)) for f in dataclasses.fields(s)}
+
+
+# --------------------------------------------------------------------------------------------
+# Jitted kernels. Static arguments (env, architecture, sizes) are hashable, so jax's own cache
+# keeps one compiled program per shape; the host loops below keep shapes fixed to reuse it.
+
+
+def arch_of(meta: dict[str, Any]) -> tuple:
+    """The hashable architecture tuple of a policy's meta (see checkpoint.ARCH_KEYS)."""
+    return tuple(tuple(v) if isinstance(v, list) else v for v in (meta.get(k) for k in ARCH_KEYS))
+
+
+def _act(arch: tuple) -> Callable[[Any, Any, jax.Array], jax.Array]:
+    return checkpoint.act_fn(dict(zip(ARCH_KEYS, arch, strict=True)))
+
+
+def _grouped_act(arch: tuple, params: Any, normalizer: Any, groups: int) -> Callable:
+    """obs [G * B, O] -> actions [G * B, A], rows g * B .. (g + 1) * B - 1 acting with policy g.
+
+    The physics runs on one flat batch of G * B envs, exactly the program of plain vectorised
+    stepping at that batch; only the policy networks are vmapped over the G stacked params."""
+    act = _act(arch)
+
+    def f(obs: jax.Array) -> jax.Array:
+        o = obs.reshape((groups, -1) + obs.shape[1:])
+        return jax.vmap(act)(params, normalizer, o).reshape((obs.shape[0], -1))
+
+    return f
+
+
+def _flat(tree: Any, lead: int = 2) -> Any:
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[lead:]), tree)
+
+
+@functools.partial(jax.jit, static_argnames=("env", "arch", "num_steps", "checkpoints"))
+def _relay_kernel(
+    params: Any,
+    normalizer: Any,
+    snaps: Snapshot,
+    *,
+    env: Env,
+    arch: tuple,
+    num_steps: int,
+    checkpoints: tuple[int, ...],
+) -> rollout.Unroll:
+    """params / normalizer stacked [P]; snaps [P, B] (agent p runs from its own row of states)
+    -> Unroll with [P, B] fields ([P, C, B] for ret_at / ret_through_at)."""
+    p, b = snaps.t.shape
+    start = jax.vmap(env.restore)(_flat(snaps))
+    act = _grouped_act(arch, params, normalizer, p)
+    u = rollout.unroll(env, act, start, num_steps, checkpoints)
+    per = lambda x: x.reshape(x.shape[:-1] + (p, b))  # noqa: E731
+    return rollout.Unroll(
+        ret=per(u.ret),
+        length=per(u.length),
+        terminated=per(u.terminated),
+        ret_at=jnp.moveaxis(per(u.ret_at), 0, 1),
+        ret_through_at=jnp.moveaxis(per(u.ret_through_at), 0, 1),
+    )
+
+
+def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
+    """A stranger's key -> (d0 reset keys [M], candidate-time keys [M]) of its M episodes."""
+    k_reset, k_times = jax.random.split(key)
+    return jax.random.split(k_reset, episodes), jax.random.split(k_times, episodes)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("env", "arch", "episodes", "horizon", "candidates", "length")
+)
+def _generate_kernel(
+    params: Any,
+    normalizer: Any,
+    keys: jax.Array,
+    *,
+    env: Env,
+    arch: tuple,
+    episodes: int,
+    horizon: int,
+    candidates: int,
+    length: int,
+) -> dict[str, Any]:
+    """S strangers (params [S], keys [S]) each play `episodes` episodes of `horizon` steps from
+    d0, as one flat batch of S * M envs. Returns per stranger: returns / lengths / terminated
+    [S, M], candidate times [S, M, C] (drawn in random order from 1 .. horizon - length), their
+    snapshots [S, M, C, ...] and the per-step rewards [S, T, M]."""
+    spec = env.snapshot_spec()
+    s, m, c = keys.shape[0], episodes, candidates
+    n = s * m
+    reset_keys, time_keys = jax.vmap(lambda k: episode_keys(k, m))(keys)
+    start = jax.vmap(env.reset)(_flat(reset_keys))
+    n_times = horizon - length
+
+    def draw(k):
+        return jax.random.choice(k, n_times, (c,), replace=False).astype(jnp.int32) + 1
+
+    times = jax.vmap(draw)(_flat(time_keys))  # [S * M, C]
+    buf0 = jax.tree.map(lambda x: jnp.zeros((n, c) + x.shape, x.dtype), spec)
+    rows = jnp.arange(n)
+
+    def tap(buf, i, state, nxt, term):
+        # candidate times of one episode are distinct, so at most one slot is hit per row:
+        # a gather/scatter of S * M rows instead of a select over the whole [S * M, C] buffer
+        hit = times == i
+        slot = jnp.argmax(hit, 1)
+        any_hit = jnp.any(hit, 1)
+        snap = snapshot(state, jnp.full((n,), i, jnp.int32))
+
+        def put(b, x):
+            old = b[rows, slot]
+            mask = any_hit.reshape((n,) + (1,) * (x.ndim - 1))
+            return b.at[rows, slot].set(jnp.where(mask, x, old))
+
+        return jax.tree.map(put, buf, snap), nxt.reward
+
+    act = _grouped_act(arch, params, normalizer, s)
+    u, buf, rewards = rollout.unroll_tapped(env, act, start, horizon, (), tap, buf0)
+    per = lambda x: x.reshape((s, m) + x.shape[1:])  # noqa: E731
+    return {
+        "returns": per(u.ret),
+        "lengths": per(u.length),
+        "terminated": per(u.terminated),
+        "times": per(times),
+        "snaps": jax.tree.map(per, buf),
+        "rewards": jnp.moveaxis(rewards.reshape((horizon, s, m)), 1, 0),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Host loops
+
+
+@functools.lru_cache(maxsize=16)
+def env_obs_size(env: Env) -> int:
+    """`env.obs_size` without its cost: brax's `observation_size` runs a reset op by op (each op
+    compiled on its own: a minute or more on a busy CPU); an abstract trace gives the same number
+    in about a second. Memoised per env (Env hashes by name and options): a pure function."""
+    return int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+
+def _check_fits(env: Env, meta: dict[str, Any], name: str) -> None:
+    for key, want in (("env", env.name), ("obs_size", env_obs_size(env))):
+        if meta.get(key) != want:
+            raise ValueError(f"policy {name}: {key} = {meta.get(key)!r}, but env has {want!r}")
+    if meta.get("action_size") != env.action_size:
+        got = meta.get("action_size")
+        raise ValueError(f"policy {name}: action_size = {got!r}, env has {env.action_size}")
+
+
+def _check_states(env: Env, snaps: Snapshot) -> None:
+    # Shapes from the model's sizes (the layout of relayjax.envs.Snapshot), not from
+    # env.snapshot_spec(), which traces a reset: seconds per call on a CPU.
+    sys_ = env.brax_env.sys
+    nb = int(sys_.nbody) - 1
+    want = {
+        "qpos": (sys_.nq,),
+        "qvel": (sys_.nv,),
+        "ctrl": (sys_.nu,),
+        "qacc_warmstart": (sys_.nv,),
+        "xpos": (nb, 3),
+        "xquat": (nb, 4),
+        "obs": (env_obs_size(env),),
+        "t": (),
+    }
+    for name, shape in want.items():
+        got = tuple(np.shape(getattr(snaps, name))[1:])
+        if got != tuple(int(d) for d in shape):
+            raise ValueError(
+                f"states: {name} has shape {got} per state; env {env.name} has {shape}"
+            )
+
+
+def _pad_rows(arrays: dict[str, np.ndarray], idx: np.ndarray, size: int) -> dict[str, np.ndarray]:
+    # pad a chunk by repeating its first row: keeps one compiled shape; padded rows are dropped
+    if len(idx) < size:
+        idx = np.concatenate([idx, np.full(size - len(idx), idx[0] if len(idx) else 0)])
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+def _default_chunk(num_agents: int, num_rows: int, max_batch: int) -> int:
+    return max(1, min(max_batch // max(num_agents, 1), max(num_rows, 1)))
+
+
+def iter_relay_chunks(
+    env: Env,
+    stack: PolicyStack,
+    states: Snapshot | Sequence[Snapshot],
+    length: int,
+    checkpoints: Sequence[int] = (),
+    chunk: int | None = None,
+    max_batch: int = 8192,
+    starts: Sequence[int] | None = None,
+) -> Iterator[tuple[int, int, RelayResult]]:
+    """Relay runs in chunks: yields (start, stop, RelayResult [P, stop - start]) in order.
+
+    `states` is one batched Snapshot [N] that every agent of the stack starts from (a grid), or a
+    list of P Snapshots, agent p starting from its own states (the reference replay of several
+    strangers at once; rows past an agent's own count are padding, sliced off by the caller).
+    Every call of the kernel sees [P, chunk] states, so a run of any size is one compiled
+    program; the next chunk is dispatched before the previous one is read back so that the
+    device never waits on the host. `starts` (default: every chunk) runs only the chunks that
+    begin at those rows, in the order given.
+    """
+    cps = tuple(sorted(set(int(c) for c in checkpoints) | {int(length)}))
+    arch = arch_of(stack.meta)
+    _check_fits(env, stack.meta, ", ".join(stack.names))
+    p = len(stack)
+    per_agent = not isinstance(states, Snapshot)
+    if per_agent:
+        if len(states) != p:
+            raise ValueError(f"{len(states)} state sets for {p} agents; need one per agent")
+        for s in states:
+            _check_states(env, s)
+        sizes = [len(s) for s in states]
+        n = max(sizes)
+        # an agent with no states of its own runs padding rows (another agent's), sliced off
+        filler = next((s for s in states if len(s)), states[0])
+        arrays = [_snap_numpy(s if len(s) else filler) for s in states]
+    else:
+        _check_states(env, states)
+        arrays = [_snap_numpy(states)]
+        n = len(states)
+    if n == 0:
+        return
+    chunk = chunk or _default_chunk(p, n, max_batch)
+
+    def launch(lo: int) -> rollout.Unroll:
+        hi = min(lo + chunk, n)
+        if per_agent:
+            pairs = zip(arrays, sizes, strict=True)
+            rows = [_pad_rows(a, np.arange(lo, min(hi, na)), chunk) for a, na in pairs]
+            batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+        else:
+            one = _pad_rows(arrays[0], np.arange(lo, hi), chunk)
+            batch = {k: np.broadcast_to(v, (p,) + v.shape) for k, v in one.items()}
+        snaps = Snapshot(**{k: jnp.asarray(v) for k, v in batch.items()})
+        return _relay_kernel(
+            stack.params,
+            stack.normalizer,
+            snaps,
+            env=env,
+            arch=arch,
+            num_steps=int(length),
+            checkpoints=cps,
+        )
+
+    starts = list(range(0, n, chunk)) if starts is None else [int(x) for x in starts]
+    if not starts:
+        return
+    pending = launch(starts[0])
+    for j, lo in enumerate(starts):
+        current = pending
+        if j + 1 < len(starts):
+            pending = launch(starts[j + 1])
+        hi = min(lo + chunk, n)
+        u = jax.tree.map(lambda x, w=hi - lo: np.asarray(x)[..., :w], current)
+        yield lo, hi, RelayResult(u.terminated, u.length, u.ret, u.ret_at, u.ret_through_at, cps)
+
+
+def relay_evaluate(
+    policies: PolicyStack | Sequence[Policy],
+    states: Snapshot,
+    L: int = 500,
+    *,
+    env: Env | None = None,
+    checkpoints: Sequence[int] = (50, 100, 200, 500),
+    max_batch: int = 8192,
+    chunk: int | None = None,
+) -> RelayResult:
+    """Every test policy takes over from every state and plays L steps.
+
+    policies: a PolicyStack, or a list of policies (grouped into stacks by architecture
+      automatically; results come back in the list's order).
+    states: a batched Snapshot [N] (e.g. `load_states(f).snapshots`).
+    Returns a RelayResult with [P, N] fields ([P, C, N] for returns at the checkpoints, the
+    checkpoints being those <= L, and L). States are run in chunks of `chunk` (default: as many
+    as fit `max_batch` envs with the P agents), so any N fits in memory.
+    """
+    cps = tuple(c for c in checkpoints if c <= L)
+    if isinstance(policies, PolicyStack):
+        stacks, order = [policies], None
+    else:
+        groups = group_by_arch(list(policies))
+        stacks = [checkpoint.stack_policies([policies[i] for i in g]) for g in groups]
+        order = np.argsort(np.concatenate([np.asarray(g) for g in groups]), kind="stable")
+    if env is None:
+        env = make_env(stacks[0].meta["env"])
+    parts = []
+    for st in stacks:
+        chunks = [r for _, _, r in iter_relay_chunks(env, st, states, L, cps, chunk, max_batch)]
+        if not chunks:
+            raise ValueError("no states to evaluate")
+        parts.append(RelayResult.concatenate(chunks, axis="states"))
+    result = RelayResult.concatenate(parts, axis="agents")
+    return result if order is None else result[order]
+
+
+def group_by_arch(policies: Sequence[Policy]) -> list[list[int]]:
+    """Indices of `policies` grouped by architecture (first-appearance order)."""
+    groups: dict[tuple, list[int]] = {}
+    for i, p in enumerate(policies):
+        groups.setdefault(arch_of(p.meta), []).append(i)
+    return list(groups.values())
+
+
+# --------------------------------------------------------------------------------------------
+# Controllable states
+
+
+def stranger_key(protocol: Protocol, policy_sha256: str) -> jax.Array:
+    """The PRNG key of a stranger's episodes: the protocol's seed folded with its file hash, so
+    that strangers draw independent d0 starts and the same file always gets the same states."""
+    return jax.random.fold_in(jax.random.PRNGKey(protocol.seed), int(policy_sha256[:7], 16))
+
+
+def sample_states(
+    env: Env,
+    stack: PolicyStack,
+    keys: jax.Array,
+    protocol: Protocol = Protocol(),
+    max_batch: int = 8192,
+) -> list[StateSet]:
+    """Steps 1-3 of the protocol for every stranger of a stack (keys [S], one per stranger).
+
+    Strangers are run `max(1, max_batch // M)` at a time (padded to that many, so every call is
+    one compiled shape). Returns one StateSet per stranger, without a reference replay yet; its
+    meta holds the protocol and the episode statistics.
+    """
+    _check_fits(env, stack.meta, ", ".join(stack.names))
+    s_total = len(stack)
+    keys = jnp.asarray(keys)
+    if keys.shape[0] != s_total:
+        raise ValueError(f"{keys.shape[0]} keys for {s_total} strangers; need one per stranger")
+    per_call = max(1, min(s_total, max_batch // protocol.episodes))
+    arch = arch_of(stack.meta)
+    out: list[StateSet] = []
+    for lo in range(0, s_total, per_call):
+        idx = np.arange(lo, min(lo + per_call, s_total))
+        pad = np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
+        take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
+        res = _generate_kernel(
+            take(stack.params),
+            take(stack.normalizer),
+            keys[pad],
+            env=env,
+            arch=arch,
+            episodes=protocol.episodes,
+            horizon=protocol.horizon,
+            candidates=protocol.candidates,
+            length=protocol.length,
+        )
+        res = jax.tree.map(np.asarray, res)
+        for j in range(len(idx)):
+            one = jax.tree.map(lambda x, j=j: x[j], res)
+            out.append(_select_states(one, protocol, stack.names[idx[j]]))
+    return out
+
+
+def _select_states(res: dict[str, Any], protocol: Protocol, name: str) -> StateSet:
+    """Top-eta episodes, then the first K valid candidate times of each (host-side numpy)."""
+    returns, lengths, term = res["returns"], res["lengths"], res["terminated"]
+    times, rewards = res["times"], res["rewards"]  # [M, C], [T, M]
+    big_l, k = protocol.length, protocol.states_per_episode
+    order = np.argsort(-returns, kind="stable")
+    kept_idx = np.sort(order[: protocol.episodes_kept])
+    kept = np.zeros(returns.shape, bool)
+    kept[kept_idx] = True
+    ep, slot = [], []
+    dropped = 0
+    for m in kept_idx:
+        # valid: the stranger did not terminate on steps t .. t+L-1, i.e. first termination
+        # step (1-based) > t + L
+        valid = ~term[m] | (lengths[m] > times[m] + big_l)
+        if not protocol.require_survival:
+            valid = np.ones_like(valid)
+        good = np.flatnonzero(valid)[:k]
+        dropped += k - len(good)
+        ep += [m] * len(good)
+        slot += list(good)
+    ep_a, slot_a = np.asarray(ep, np.int64), np.asarray(slot, np.int64)
+    snaps = jax.tree.map(lambda x: x[ep_a, slot_a], res["snaps"])
+    t = times[ep_a, slot_a].astype(np.int32)
+    # rewards r_t .. r_{t+L-1} of the same episode: index [t + j, m]
+    rows = t[:, None] + np.arange(big_l)[None, :]
+    rewards_after = rewards[rows, ep_a[:, None]].astype(np.float32)
+    meta = {
+        "agent": name,
+        "protocol": protocol.to_dict(),
+        "n_states": int(len(t)),
+        "n_candidates_dropped": int(dropped),
+        "episodes_kept": int(len(kept_idx)),
+        "mean_episode_return": float(np.mean(returns)),
+        "mean_kept_return": float(np.mean(returns[kept_idx])),
+        "episode_failure_rate": float(np.mean(term)),
+    }
+    return StateSet(
+        snapshots=snaps,
+        episode=ep_a.astype(np.int32),
+        time=t,
+        rewards_after=rewards_after.reshape(len(t), big_l),
+        episode_returns=returns.astype(np.float32),
+        episode_lengths=lengths.astype(np.int32),
+        kept=kept,
+        meta=meta,
+    )
+
+
+def reference_replay(
+    env: Env,
+    stack: PolicyStack,
+    state_sets: Sequence[StateSet],
+    protocol: Protocol = Protocol(),
+    chunk: int | None = None,
+    max_batch: int = 8192,
+) -> list[StateSet]:
+    """Step 4: each stranger of the stack replays its own states for L steps (all strangers in
+    one vmapped program). Returns the state sets with `reference` filled in and `flagged` set in
+    their meta (reference failure rate > max_reference_failure, or no states at all)."""
+    if len(state_sets) != len(stack):
+        raise ValueError(f"{len(state_sets)} state sets for {len(stack)} strangers")
+    n = [len(s) for s in state_sets]
+    cps = protocol.checkpoints
+    parts: list[list[RelayResult]] = [[] for _ in state_sets]
+    if max(n) > 0:
+        snaps = [s.snapshots for s in state_sets]
+        chunk = chunk or _default_chunk(len(stack), max(n), max_batch)
+        for lo, _, r in iter_relay_chunks(env, stack, snaps, protocol.length, cps, chunk):
+            for p in range(len(stack)):
+                keep = max(0, min(n[p] - lo, r.terminated.shape[-1]))
+                parts[p].append(r[p].select(slice(0, keep)))
+    out = []
+    for s, ps in zip(state_sets, parts, strict=True):
+        if ps:
+            ref = RelayResult.concatenate(ps, axis="states")
+        else:
+            c = len(cps)
+            ref = RelayResult(
+                np.zeros(0, bool),
+                np.zeros(0, np.int32),
+                np.zeros(0, np.float32),
+                np.zeros((c, 0), np.float32),
+                np.zeros((c, 0), np.float32),
+                cps,
+            )
+        s = dataclasses.replace(s, reference=ref, meta=dict(s.meta))
+        rate = s.reference_failure_rate
+        if len(s) == 0:
+            reason = "no controllable states (no kept episode lasted L steps past a sample time)"
+        elif rate > protocol.max_reference_failure:
+            reason = (
+                f"fails {100 * rate:.1f}% of its own states "
+                f"(> {100 * protocol.max_reference_failure:.0f}%)"
+            )
+        else:
+            reason = ""
+        s.meta.update(reference_failure_rate=rate, flagged=bool(reason), flag_reason=reason)
+        out.append(s)
+    return out
+
+
+def controllable_states(
+    policies: Sequence[Policy],
+    protocol: Protocol = Protocol(),
+    *,
+    env: Env | None = None,
+    keys: jax.Array | None = None,
+    max_batch: int = 8192,
+    chunk: int | None = None,
+    provenance: Sequence[dict[str, Any]] | None = None,
+) -> list[StateSet]:
+    """Steps 1-4 for strangers of any architectures: their state sets with reference replays,
+    in the input order. `keys` [S] default to `stranger_key` of each policy's content (a hash
+    of its params, or `provenance[i]['policy_sha256']` when given); `provenance[i]` is merged
+    into the state set's meta (e.g. policy_file, policy_sha256)."""
+    if not policies:
+        raise ValueError("no stranger policies given")
+    env = env or make_env(policies[0].meta["env"])
+    for p in policies:
+        _check_fits(env, p.meta, p.name)
+    prov = [dict(pv) for pv in provenance] if provenance is not None else [{} for _ in policies]
+    for pol, pv in zip(policies, prov, strict=True):
+        pv.setdefault("policy_sha256", _params_sha256(pol))
+    if keys is None:
+        keys = jnp.stack([stranger_key(protocol, pv["policy_sha256"]) for pv in prov])
+    out: list[StateSet | None] = [None] * len(policies)
+    for g in group_by_arch(policies):
+        stack = checkpoint.stack_policies([policies[i] for i in g])
+        sets = sample_states(env, stack, keys[np.asarray(g)], protocol, max_batch)
+        sets = reference_replay(env, stack, sets, protocol, chunk, max_batch)
+        for i, s in zip(g, sets, strict=True):
+            m = policies[i].meta
+            s.meta.update(env=env.name, algo=m.get("algo"), seed=m.get("seed"), **prov[i])
+            out[i] = s
+    return out  # type: ignore[return-value]
+
+
+def _params_sha256(policy: Policy) -> str:
+    h = hashlib.sha256(json.dumps(policy.meta, sort_keys=True, default=str).encode())
+    for leaf in jax.tree.leaves((policy.params, policy.normalizer)):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()

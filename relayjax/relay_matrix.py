@@ -1,0 +1,814 @@
+"""The relay failure-rate matrix of saved agents of one env (the paper's Table 1), as a CLI and
+a Python API.
+
+    python -m relayjax.relay_matrix runs/hopper/sac runs/hopper/td3 --out results/hopper
+
+Every agent is a stranger (its controllable states are generated and replayed by itself: the
+Reference column) and a test agent of every other stranger's states; `--test-only` agents are
+only tested (e.g. STA agents against the original strangers, as in the paper's sec. 3.3).
+Cell (B, A) = mean +- std over (stranger of group B, test agent of group A) pairs of the failure
+rate, same-agent pairs excluded; the Reference column = mean +- std over the strangers of group B
+of their own failure rate on their full sample. std is the population std (ddof = 0). Groups are
+the policies' `algo` (or other meta keys, `--group-by`).
+
+Output in --out:
+  pairs.csv             one row per (stranger, test agent) pair, self pairs (the reference) too:
+                        n_states, failure_rate, mean_return, failure_L<l>, return_L<l> for each L'
+                        in --lengths, failure_ret_lt<thr> for each threshold (fractions, returns)
+  strangers.csv         per stranger: states, reference failure, flagged and why, returns
+  matrix_failure.{md,tex,csv}   failure rate (%), rows stranger group, columns Reference + test
+  matrix_return.{md,tex,csv}    mean L-step return, same layout
+  matrix_variants.{md,csv}      failure (%) for every L' and every return threshold
+  heatmap_failure.png   the failure matrix as a heatmap
+  summary.json          protocol, agents, flagged strangers, timings
+  states/*.npz          state files (cache; `relayjax.relay.load_states`)
+  pairs/*.npz           per-pair per-state results (cache)
+
+Resumable: a state file is keyed by the stranger's file hash and the protocol; a pair result by
+both agents' file hashes and the protocol. Both are written atomically as soon as they are done,
+so a killed run continues where it stopped, losing at most the pairs of the chunk in flight.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from relayjax import checkpoint, relay
+from relayjax.checkpoint import Policy
+from relayjax.envs import Env, make_env
+from relayjax.relay import Protocol, RelayResult, StateSet
+
+_ALGO_ORDER = ("sac", "td3", "ppo", "sappo", "sa_ppo", "sa-ppo", "atla", "atla_ppo", "atla-ppo")
+PAIRS_FORMAT = "relayjax.pair/1"
+
+
+@dataclasses.dataclass
+class Agent:
+    """One policy file taking part in the matrix."""
+
+    path: Path
+    sha256: str
+    policy: Policy
+    label: str  # unique display name
+    group: str  # its row / column in the matrix
+    stranger: bool  # False for test-only agents
+
+    @property
+    def key(self) -> str:
+        return self.sha256[:16]
+
+
+def _group_key(group: str) -> tuple:
+    base = group.split("+")[0].lower()
+    return (_ALGO_ORDER.index(base) if base in _ALGO_ORDER else len(_ALGO_ORDER), group)
+
+
+def load_agents(
+    paths: Sequence[str | os.PathLike],
+    test_only: Sequence[str | os.PathLike] = (),
+    group_by: Sequence[str] = ("algo",),
+) -> tuple[Env, list[Agent]]:
+    """Policy files (or directories searched recursively) -> the env and the agents.
+
+    Raises ValueError / FileNotFoundError with a one-line message for unknown files, files that
+    are not policies, policies of several envs, and policies whose sizes do not fit the env.
+    """
+    if not paths:
+        raise ValueError("no agents given: pass run directories or .policy files")
+    entries = [(p, True) for p in checkpoint.find_policies(paths)]
+    if test_only:
+        entries += [(p, False) for p in checkpoint.find_policies(test_only)]
+    agents: list[Agent] = []
+    seen: dict[str, Agent] = {}
+    for path, is_stranger in entries:
+        sha = relay.file_sha256(path)
+        if sha in seen:  # the same file twice (e.g. a directory and a file in it): once
+            seen[sha].stranger |= is_stranger
+            continue
+        pol = checkpoint.load_policy(path)
+        parts = [str(pol.meta[k]) for k in group_by if pol.meta.get(k) not in (None, "")]
+        if not parts:
+            raise ValueError(f"{path}: meta has none of the --group-by keys {list(group_by)}")
+        a = Agent(Path(path), sha, pol, pol.name, "+".join(parts), is_stranger)
+        seen[sha] = a
+        agents.append(a)
+    envs: dict[str, list[str]] = {}
+    for a in agents:
+        envs.setdefault(str(a.policy.meta.get("env")), []).append(a.path.name)
+    if len(envs) > 1:
+        desc = "; ".join(
+            f"{e} ({len(v)}: {', '.join(v[:3])}{', ...' if len(v) > 3 else ''})"
+            for e, v in envs.items()
+        )
+        raise ValueError(f"policies are for different envs: {desc}; a matrix needs one env")
+    env = make_env(next(iter(envs)))
+    for a in agents:
+        m = a.policy.meta
+        sizes = (("obs_size", relay.env_obs_size(env)), ("action_size", env.action_size))
+        for k, want in sizes:
+            if m.get(k) != want:
+                raise ValueError(
+                    f"{a.path}: policy has {k} {m.get(k)!r} but env {env.name} has {want}"
+                )
+    # unique labels: a name seen twice gets its hash appended
+    counts: dict[str, int] = {}
+    for a in agents:
+        counts[a.label] = counts.get(a.label, 0) + 1
+    for a in agents:
+        if counts[a.label] > 1:
+            a.label = f"{a.label}@{a.sha256[:8]}"
+    if not any(a.stranger for a in agents):
+        raise ValueError("no stranger agents: every agent was given with --test-only")
+    return env, agents
+
+
+# --------------------------------------------------------------------------------------------
+# Caches
+
+
+def states_path(out: Path, agent: Agent, env: Env, protocol: Protocol) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in agent.policy.name)
+    return out / "states" / f"{safe}.{agent.key}.{protocol.states_digest(env.name)}.npz"
+
+
+def pair_path(out: Path, stranger: Agent, test: Agent, env: Env, protocol: Protocol) -> Path:
+    return out / "pairs" / f"{stranger.key}-{test.key}-{protocol.pairs_digest(env.name)}.npz"
+
+
+def _save_pair(
+    path: Path, stranger: Agent, test: Agent, idx: np.ndarray, res: RelayResult, proto: Protocol
+) -> None:
+    meta = {
+        "format": PAIRS_FORMAT,
+        "stranger": stranger.label,
+        "test": test.label,
+        "stranger_sha256": stranger.sha256,
+        "test_sha256": test.sha256,
+        "checkpoints": list(res.checkpoints),
+        "protocol": proto.to_dict(),
+    }
+    arrays = {"state_index": idx.astype(np.int32), **res.to_arrays()}
+    arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    relay._atomic_savez(path, arrays)
+
+
+def _load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    return arrays["state_index"], RelayResult.from_arrays(arrays, meta["checkpoints"])
+
+
+def _pad_list(items: list, size: int) -> list:
+    return items + [items[0]] * (size - len(items))
+
+
+def _ensure_states(
+    env: Env,
+    strangers: list[Agent],
+    protocol: Protocol,
+    out: Path,
+    stack_size: dict[tuple, int],
+    chunk_of: dict[tuple, int],
+    max_batch: int,
+    log: Callable[[str], None],
+) -> dict[str, StateSet]:
+    """State files of every stranger: loaded from the cache, or generated (grouped by
+    architecture, padded to the matrix's stack size so the reference replay reuses the relay
+    kernel's compiled shape) and saved."""
+    sets: dict[str, StateSet] = {}
+    by_arch: dict[tuple, list[Agent]] = {}
+    for a in strangers:
+        by_arch.setdefault(relay.arch_of(a.policy.meta), []).append(a)
+    for arch, group in by_arch.items():
+        size = stack_size[arch]
+        # canonical parts of the architecture's strangers (not of the missing ones): a resumed
+        # run regenerates a part exactly as a fresh run would (row position changes floats)
+        for lo in range(0, len(group), size):
+            part = group[lo : lo + size]
+            paths = [states_path(out, a, env, protocol) for a in part]
+            if all(p.is_file() for p in paths):
+                for a, p in zip(part, paths, strict=True):
+                    sets[a.sha256] = relay.load_states(p)
+                continue
+            log(f"generating controllable states for {len(part)} stranger(s)")
+            keys = jax.numpy.stack([relay.stranger_key(protocol, a.sha256) for a in part])
+            stack = checkpoint.stack_policies([a.policy for a in part])
+            sampled = relay.sample_states(env, stack, keys, protocol, max_batch)
+            # the replay stack is padded to the matrix's stack size (padding strangers get no
+            # states): the same compiled program as the test runs of this architecture
+            padded = checkpoint.stack_policies(_pad_list([a.policy for a in part], size))
+            sets_in = sampled + [_empty_set(sampled[0])] * (size - len(part))
+            replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])
+            for a, s, p in zip(part, replayed[: len(part)], paths, strict=True):
+                if p.is_file():
+                    sets[a.sha256] = relay.load_states(p)
+                    continue
+                m = a.policy.meta
+                s.meta.update(
+                    env=env.name,
+                    agent=a.label,
+                    algo=m.get("algo"),
+                    seed=m.get("seed"),
+                    policy_file=str(a.path),
+                    policy_sha256=a.sha256,
+                )
+                relay.save_states(p, s)
+                sets[a.sha256] = s
+    return sets
+
+
+def _empty_set(s: StateSet) -> StateSet:
+    none = np.zeros(0, np.int64)
+    return dataclasses.replace(
+        s,
+        snapshots=jax.tree.map(lambda x: np.asarray(x)[none], s.snapshots),
+        episode=s.episode[none],
+        time=s.time[none],
+        rewards_after=s.rewards_after[none],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics and tables
+
+
+def pair_metrics(res: RelayResult | None, protocol: Protocol) -> dict[str, float]:
+    """The per-pair numbers of pairs.csv (failure rates as fractions) from per-state results."""
+    n = 0 if res is None else int(res.terminated.shape[-1])
+    out: dict[str, float] = {"n_states": n}
+    nan = float("nan")
+    mean = lambda x: float(np.mean(x)) if n else nan  # noqa: E731
+    out["failure_rate"] = mean(res.failed()) if n else nan
+    out["mean_return"] = mean(res.returns()) if n else nan
+    out["mean_return_through"] = mean(res.returns_through()) if n else nan
+    for ell in protocol.lengths:
+        out[f"failure_L{ell}"] = mean(res.failed(ell)) if n else nan
+        out[f"return_L{ell}"] = mean(res.returns(ell)) if n else nan
+    for thr in protocol.thresholds:
+        out[f"failure_ret_lt{_num(thr)}"] = mean(res.failed_by_return(thr)) if n else nan
+    return out
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else str(x)
+
+
+@dataclasses.dataclass
+class Table:
+    """An aggregated matrix: rows stranger groups, columns 'Reference' + test groups."""
+
+    title: str
+    metric: str
+    rows: list[str]
+    cols: list[str]
+    mean: np.ndarray  # [R, C]
+    std: np.ndarray
+    n: np.ndarray  # pairs (strangers for Reference) behind each cell
+    scale: float = 1.0  # 100 for rates shown in %
+
+    def cell(self, i: int, j: int, digits: int = 1) -> str:
+        if self.n[i, j] == 0 or not math.isfinite(self.mean[i, j]):
+            return "-"
+        m, s = self.scale * self.mean[i, j], self.scale * self.std[i, j]
+        return f"{m:.{digits}f} ± {s:.{digits}f}"
+
+    def markdown(self) -> str:
+        head = ["Stranger \\ Test", *self.cols]
+        lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |"]
+        lines.append("|" + "---|" * len(head))
+        for i, r in enumerate(self.rows):
+            cells = [self.cell(i, j) for j in range(len(self.cols))]
+            lines.append("| " + " | ".join([r, *cells]) + " |")
+        return "\n".join(lines) + "\n"
+
+    def latex(self) -> str:
+        esc = lambda s: s.replace("_", r"\_").replace("%", r"\%")  # noqa: E731
+        cols = "l" + "c" * len(self.cols)
+        lines = [f"% {self.title}", rf"\begin{{tabular}}{{{cols}}}", r"\toprule"]
+        lines.append(" & ".join(["Stranger", *map(esc, self.cols)]) + r" \\")
+        lines.append(r"\midrule")
+        for i, r in enumerate(self.rows):
+            cells = [self.cell(i, j).replace("±", r"$\pm$") for j in range(len(self.cols))]
+            lines.append(" & ".join([esc(r), *cells]) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}"]
+        return "\n".join(lines) + "\n"
+
+    def csv_rows(self) -> list[dict[str, Any]]:
+        rows = []
+        for i, r in enumerate(self.rows):
+            row: dict[str, Any] = {"stranger": r}
+            for j, c in enumerate(self.cols):
+                row[c] = self.scale * self.mean[i, j]
+                row[f"{c}_std"] = self.scale * self.std[i, j]
+                row[f"{c}_n"] = int(self.n[i, j])
+            rows.append(row)
+        return rows
+
+
+def aggregate(
+    pairs: list[dict[str, Any]],
+    strangers: list[dict[str, Any]],
+    metric: str,
+    title: str,
+    scale: float = 1.0,
+    test_groups: Sequence[str] | None = None,
+) -> Table:
+    """Mean +- std of `metric` over pairs by (stranger group, test group); the Reference column
+    from the included strangers' self pairs."""
+    rows = sorted({s["group"] for s in strangers if s["included"]}, key=_group_key)
+    groups = test_groups or sorted({p["test_group"] for p in pairs}, key=_group_key)
+    cols = ["Reference", *groups]
+    vals: dict[tuple[int, int], list[float]] = {}
+    for p in pairs:
+        if p["stranger_group"] not in rows:
+            continue
+        i = rows.index(p["stranger_group"])
+        j = 0 if p["self"] else 1 + groups.index(p["test_group"])
+        v = p[metric]
+        if v is not None and math.isfinite(v):
+            vals.setdefault((i, j), []).append(float(v))
+    shape = (len(rows), len(cols))
+    mean, std, n = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, int)
+    for (i, j), v in vals.items():
+        mean[i, j], std[i, j], n[i, j] = np.mean(v), np.std(v), len(v)
+    return Table(title, metric, rows, cols, mean, std, n, scale)
+
+
+@dataclasses.dataclass
+class MatrixResult:
+    """Everything relay_matrix computed: per-pair rows, per-stranger rows, aggregated tables."""
+
+    protocol: Protocol
+    env: str
+    pairs: list[dict[str, Any]]
+    strangers: list[dict[str, Any]]
+    failure: Table
+    returns: Table
+    variants: list[Table]
+    timings: dict[str, float]
+
+    def pair(self, stranger: str, test: str) -> dict[str, Any]:
+        for p in self.pairs:
+            if p["stranger"] == stranger and p["test"] == test:
+                return p
+        raise KeyError(f"no pair ({stranger!r}, {test!r})")
+
+    def write(self, out: str | os.PathLike, heatmap: bool = True) -> None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_csv(out / "pairs.csv", self.pairs)
+        _write_csv(out / "strangers.csv", self.strangers)
+        for name, t in (("failure", self.failure), ("return", self.returns)):
+            (out / f"matrix_{name}.md").write_text(t.markdown())
+            (out / f"matrix_{name}.tex").write_text(t.latex())
+            _write_csv(out / f"matrix_{name}.csv", t.csv_rows())
+        (out / "matrix_variants.md").write_text("\n".join(t.markdown() for t in self.variants))
+        long = []
+        for t in self.variants:
+            for r in t.csv_rows():
+                for c in t.cols:
+                    long.append(
+                        {
+                            "metric": t.metric,
+                            "stranger": r["stranger"],
+                            "test": c,
+                            "mean": r[c],
+                            "std": r[f"{c}_std"],
+                            "n": r[f"{c}_n"],
+                        }
+                    )
+        _write_csv(out / "matrix_variants.csv", long)
+        summary = {
+            "env": self.env,
+            "protocol": self.protocol.to_dict(),
+            "flagged": [s["stranger"] for s in self.strangers if s["flagged"]],
+            "excluded": [s["stranger"] for s in self.strangers if not s["included"]],
+            "n_pairs": sum(not p["self"] for p in self.pairs),
+            "timings_s": self.timings,
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
+        if heatmap:
+            plot_heatmap(self.failure, out / "heatmap_failure.png")
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    fields: list[str] = []
+    for r in rows:
+        fields += [k for k in r if k not in fields]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float | np.floating):
+        return "nan" if not math.isfinite(v) else f"{float(v):.6g}"
+    return v
+
+
+def plot_heatmap(table: Table, path: str | os.PathLike) -> None:
+    """The failure matrix as an annotated heatmap (matplotlib, Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r, c = table.mean.shape
+    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * c, 1.0 + 0.6 * r))
+    im = ax.imshow(table.scale * table.mean, cmap="Reds", vmin=0, vmax=100, aspect="auto")
+    ax.set_xticks(range(c), table.cols)
+    ax.set_yticks(range(r), table.rows)
+    ax.set_xlabel("test agent")
+    ax.set_ylabel("stranger")
+    ax.axvline(0.5, color="k", lw=1)
+    for i in range(r):
+        for j in range(c):
+            ax.text(
+                j, i, table.cell(i, j).replace(" ± ", "\n± "), ha="center", va="center", fontsize=8
+            )
+    fig.colorbar(im, ax=ax, label="failure rate (%)")
+    ax.set_title(table.title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def relay_matrix(
+    paths: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    protocol: Protocol | None = None,
+    *,
+    test_only: Sequence[str | os.PathLike] = (),
+    group_by: Sequence[str] = ("algo",),
+    keep_bad_strangers: bool = False,
+    max_batch: int = 8192,
+    agents_per_call: int | None = None,
+    progress: bool = True,
+    on_pair_done: Callable[[str, str], None] | None = None,
+    write: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> MatrixResult:
+    """Compute (or continue) the relay matrix of the agents under `paths`, caching in `out`.
+
+    protocol: the relay numbers (relayjax.relay.Protocol; default: the paper's).
+    max_batch: envs per device call (agents x states); agents_per_call: test agents of one
+      architecture run together (default: all of them).
+    on_pair_done(stranger_label, test_label): called after each pair's result is on disk (a hook
+      for progress reporting, or for tests that simulate a kill).
+    Returns a MatrixResult and, with `write`, writes every output file into `out`.
+    """
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    protocol = protocol or Protocol()
+    t0 = time.perf_counter()
+    env, agents = load_agents(paths, test_only, group_by)
+    out = Path(out)
+    strangers = [a for a in agents if a.stranger]
+    if agents_per_call is not None and agents_per_call < 1:
+        raise ValueError(f"agents_per_call = {agents_per_call}; allowed: None or an int >= 1")
+
+    # Test stacks per architecture, each padded to one size: one compiled relay program per
+    # architecture, shared with the reference replay of that architecture's strangers.
+    by_arch: dict[tuple, list[Agent]] = {}
+    for a in agents:
+        by_arch.setdefault(relay.arch_of(a.policy.meta), []).append(a)
+    stack_size = {k: min(agents_per_call or len(v), len(v)) for k, v in by_arch.items()}
+    per_stranger = protocol.episodes_kept * protocol.states_per_episode
+    if protocol.max_states is not None:
+        per_stranger = min(per_stranger, protocol.max_states)
+    # chunk: as many states as fit max_batch envs with the stack, evened out over the pooled
+    # rows (5000 rows at most 819 a chunk -> 7 chunks of 715, not 6 of 819 and a padded one)
+    total = max(1, len(strangers) * per_stranger)
+    chunk_of = {}
+    for k in by_arch:
+        most = max(1, max_batch // stack_size[k])
+        chunk_of[k] = -(-total // -(-total // most))
+
+    sets = _ensure_states(env, strangers, protocol, out, stack_size, chunk_of, max_batch, log)
+    t_states = time.perf_counter() - t0
+    included = [a for a in strangers if keep_bad_strangers or not sets[a.sha256].flagged]
+    for a in strangers:
+        if sets[a.sha256].flagged:
+            verb = "kept (--keep-bad-strangers)" if keep_bad_strangers else "left out"
+            log(f"stranger {a.label} flagged, {verb}: {sets[a.sha256].meta.get('flag_reason')}")
+
+    # Pending pairs, per test stack. The test rows of all included strangers are pooled in one
+    # canonical layout, whatever is cached, and a run computes only the chunks that hold a missing
+    # pair: a row's floats depend on its position in the batch (even on a CPU, at float-rounding
+    # level), so this is what makes a resumed matrix bit-identical to an uninterrupted one.
+    jobs = []
+    n_pending = 0
+    for arch, group in by_arch.items():
+        size = stack_size[arch]
+        pool = [s for s in included if len(sets[s.sha256].test_indices(protocol))]
+        for lo in range(0, len(group), size):
+            stack_agents = group[lo : lo + size]
+            missing: dict[str, list[Agent]] = {}
+            for s in pool:
+                m = [
+                    t
+                    for t in stack_agents
+                    if t is not s and not pair_path(out, s, t, env, protocol).is_file()
+                ]
+                if m:
+                    missing[s.sha256] = m
+                    n_pending += len(m)
+            if missing:
+                jobs.append((arch, stack_agents, pool, missing))
+
+    t1 = time.perf_counter()
+    bar = _progress(n_pending, progress)
+    done_runs = 0
+    for arch, stack_agents, pool, missing in jobs:
+        chunk = chunk_of[arch]
+        stack = checkpoint.stack_policies(
+            _pad_list([a.policy for a in stack_agents], stack_size[arch])
+        )
+        idx = [sets[s.sha256].test_indices(protocol) for s in pool]
+        bounds = np.cumsum([0] + [len(i) for i in idx])
+        pooled = jax.tree.map(
+            lambda *xs: np.concatenate(xs),
+            *[sets[s.sha256].snapshots.take(i) for s, i in zip(pool, idx, strict=True)],
+        )
+        parts: dict[int, list[RelayResult]] = {
+            k: [] for k, s in enumerate(pool) if s.sha256 in missing
+        }
+        # the chunks that overlap a pending stranger's rows [bounds[k], bounds[k + 1])
+        starts = sorted(
+            {c for k in parts for c in range(bounds[k] // chunk * chunk, bounds[k + 1], chunk)}
+        )
+        chunks = relay.iter_relay_chunks(
+            env, stack, pooled, protocol.length, protocol.checkpoints, chunk, starts=starts
+        )
+        for lo, hi, res in chunks:
+            done_runs += len(stack_agents) * (hi - lo)
+            for k in list(parts):
+                a, b = max(lo, bounds[k]), min(hi, bounds[k + 1])
+                if a >= b:
+                    continue
+                parts[k].append(res.select(slice(a - lo, b - lo)))
+                if b < bounds[k + 1]:
+                    continue
+                # stranger k complete (chunks come in order): write its pairs
+                s = pool[k]
+                mine = RelayResult.concatenate(parts.pop(k), axis="states")
+                for j, t in enumerate(stack_agents):
+                    # the self pair is not the reference (that is on the full sample): kept as
+                    # a check of replay noise inside the matrix batch
+                    if t is s or t in missing[s.sha256]:
+                        _save_pair(
+                            pair_path(out, s, t, env, protocol), s, t, idx[k], mine[j], protocol
+                        )
+                    if t is not s and t in missing[s.sha256]:
+                        bar.update(1)
+                        if on_pair_done is not None:
+                            on_pair_done(s.label, t.label)
+            rate = done_runs / max(time.perf_counter() - t1, 1e-9)
+            bar.set_postfix_str(f"{rate:,.0f} states/s, {rate * protocol.length:,.0f} steps/s")
+    bar.close()
+    t_eval = time.perf_counter() - t1
+
+    result = _collect(env, agents, strangers, included, sets, protocol, out)
+    result.timings.update(
+        states_s=t_states,
+        eval_s=t_eval,
+        total_s=time.perf_counter() - t0,
+        agent_state_runs=done_runs,
+        env_steps=done_runs * protocol.length,
+    )
+    if write:
+        result.write(out)
+    return result
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="pair", desc="relay pairs", disable=not enabled)
+
+
+def _collect(
+    env: Env,
+    agents: list[Agent],
+    strangers: list[Agent],
+    included: list[Agent],
+    sets: dict[str, StateSet],
+    protocol: Protocol,
+    out: Path,
+) -> MatrixResult:
+    pairs: list[dict[str, Any]] = []
+    stranger_rows: list[dict[str, Any]] = []
+    for s in strangers:
+        st = sets[s.sha256]
+        inc = s in included
+        ref = pair_metrics(st.reference, protocol)
+        selfp = pair_path(out, s, s, env, protocol)
+        recheck = pair_metrics(_load_pair(selfp)[1], protocol) if selfp.is_file() else None
+        stranger_rows.append(
+            {
+                "stranger": s.label,
+                "group": s.group,
+                "included": inc,
+                "flagged": st.flagged,
+                "flag_reason": st.meta.get("flag_reason", ""),
+                "n_states": len(st),
+                "n_test_states": int(len(st.test_indices(protocol))) if len(st) else 0,
+                "reference_failure_rate": ref["failure_rate"],
+                "reference_return": ref["mean_return"],
+                # the stranger again on its passed states, inside the matrix batch: > 0 only where
+                # replays are not bit-exact (GPU batch shapes); a measure of that noise
+                "self_recheck_failure_rate": recheck["failure_rate"] if recheck else float("nan"),
+                "mean_episode_return": st.meta.get("mean_episode_return"),
+                "mean_kept_return": st.meta.get("mean_kept_return"),
+                "file": str(s.path),
+            }
+        )
+        if not inc:
+            continue
+        pairs.append(_pair_row(s, s, True, ref))
+        for t in agents:
+            if t is s:
+                continue
+            path = pair_path(out, s, t, env, protocol)
+            res = _load_pair(path)[1] if path.is_file() else None
+            pairs.append(_pair_row(s, t, False, pair_metrics(res, protocol)))
+    groups = sorted({a.group for a in agents}, key=_group_key)
+    tab = lambda metric, title, scale=1.0: aggregate(  # noqa: E731
+        pairs, stranger_rows, metric, title, scale, groups
+    )
+    lf = f"L = {protocol.length}"
+    failure = tab("failure_rate", f"{env.name}: relay failure rate (%), {lf}", 100.0)
+    returns = tab("mean_return", f"{env.name}: mean {protocol.length}-step return")
+    variants = [
+        tab(f"failure_L{ell}", f"{env.name}: failure rate (%) within L = {ell}", 100.0)
+        for ell in protocol.lengths
+    ]
+    variants += [
+        tab(
+            f"failure_ret_lt{_num(thr)}",
+            f"{env.name}: failure = {protocol.length}-step return < {_num(thr)} (%)",
+            100.0,
+        )
+        for thr in protocol.thresholds
+    ]
+    return MatrixResult(protocol, env.name, pairs, stranger_rows, failure, returns, variants, {})
+
+
+def _pair_row(s: Agent, t: Agent, is_self: bool, metrics: dict[str, float]) -> dict[str, Any]:
+    return {
+        "stranger": s.label,
+        "stranger_group": s.group,
+        "test": t.label,
+        "test_group": t.group,
+        "self": is_self,
+        **metrics,
+        "stranger_file": str(s.path),
+        "test_file": str(t.path),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = Protocol()
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.relay_matrix",
+        description="Relay evaluation matrix (paper Table 1) of saved agents of one env.",
+    )
+    p.add_argument("agents", nargs="+", help="run directories or .policy files (strangers + tests)")
+    p.add_argument("--out", required=True, help="output and cache directory")
+    p.add_argument(
+        "--test-only",
+        nargs="+",
+        default=[],
+        metavar="PATH",
+        help="agents that are only tested, never strangers (e.g. STA agents)",
+    )
+    g = p.add_argument_group("protocol (defaults: the paper)")
+    g.add_argument("--episodes", type=int, default=d.episodes, help="M, stranger episodes")
+    g.add_argument("--horizon", type=int, default=d.horizon, help="T, steps per episode")
+    g.add_argument("--eta", type=float, default=d.eta, help="fraction of episodes kept")
+    g.add_argument("--states-per-episode", type=int, default=d.states_per_episode, help="K")
+    g.add_argument("--length", type=int, default=d.length, help="L, steps after take-over")
+    g.add_argument(
+        "--lengths",
+        type=int,
+        nargs="+",
+        default=list(d.lengths),
+        help="shorter L' reported from the same run",
+    )
+    g.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=list(d.thresholds),
+        help="failure = L-step return (played through terminations) below these",
+    )
+    g.add_argument(
+        "--max-reference-failure",
+        type=float,
+        default=d.max_reference_failure,
+        help="strangers failing more of their own states are flagged",
+    )
+    g.add_argument(
+        "--keep-bad-strangers", action="store_true", help="keep flagged strangers in the matrix"
+    )
+    g.add_argument(
+        "--keep-all-states",
+        action="store_true",
+        help="test agents also get states the stranger failed itself",
+    )
+    g.add_argument(
+        "--max-states",
+        type=int,
+        default=None,
+        help="at most this many states per stranger for test agents",
+    )
+    g.add_argument(
+        "--oversample",
+        type=int,
+        default=d.oversample,
+        help="candidate times drawn per state (to find states the stranger survived)",
+    )
+    g.add_argument("--seed", type=int, default=d.seed)
+    r = p.add_argument_group("execution")
+    r.add_argument("--max-batch", type=int, default=8192, help="envs per device call")
+    r.add_argument(
+        "--agents-per-call",
+        type=int,
+        default=None,
+        help="test agents evaluated together (default: all of one architecture)",
+    )
+    r.add_argument(
+        "--group-by",
+        default="algo",
+        help="comma-separated meta keys that name a row/column (default: algo)",
+    )
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        protocol = Protocol(
+            episodes=args.episodes,
+            horizon=args.horizon,
+            eta=args.eta,
+            states_per_episode=args.states_per_episode,
+            length=args.length,
+            lengths=tuple(args.lengths),
+            thresholds=tuple(args.thresholds),
+            max_reference_failure=args.max_reference_failure,
+            keep_all_states=args.keep_all_states,
+            max_states=args.max_states,
+            oversample=args.oversample,
+            seed=args.seed,
+        )
+        if args.max_batch < 1:
+            raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
+        result = relay_matrix(
+            args.agents,
+            args.out,
+            protocol,
+            test_only=args.test_only,
+            group_by=tuple(k.strip() for k in args.group_by.split(",") if k.strip()),
+            keep_bad_strangers=args.keep_bad_strangers,
+            max_batch=args.max_batch,
+            agents_per_call=args.agents_per_call,
+            progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    print(result.failure.markdown())
+    print(f"wrote {args.out}/pairs.csv, matrix_*.md/.tex/.csv, heatmap_failure.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
