@@ -85,7 +85,8 @@ def main(argv=None) -> None:
     # measured, so that a run cut short by its time limit still leaves its finished rows.
     for name in args.envs:
         env = make_env(name)
-        pool = resets.d0_bank(env, key, pool_size)
+        # jitted: an eager vmap of the MJX reset dispatches (and compiles) op by op on a GPU
+        pool = jax.jit(lambda k, env=env: resets.d0_bank(env, k, pool_size))(key)
         for n in args.sizes:
             st = jax.jit(lambda k, env=env, n=n: resets.init(env, k, n))(key)
             progs = {
@@ -94,7 +95,7 @@ def main(argv=None) -> None:
                 "ours_pool": (scan_ours(env, n, args.steps, pool_size), (st, pool, key)),
             }
             progs = {k: v for k, v in progs.items() if k in args.variants}
-            compiled = compile_all(progs)
+            compiled = compile_all(progs, workers=1)
             row = {"env": name, "envs": n}
             for var, (fn, csec) in compiled.items():
                 holder = {"s": jax.tree.map(jnp.copy, st.core if var == "brax" else st)}
