@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 import warnings
 from collections.abc import Callable
@@ -149,9 +150,10 @@ class Env:
     episode_length: int = EPISODE_LENGTH
     options: tuple[tuple[str, Any], ...] = ()  # constructor kwargs, part of the identity
 
-    @property
+    @functools.cached_property
     def obs_size(self) -> int:
-        return int(self.brax_env.observation_size)
+        # brax's observation_size runs a reset op by op (slow, minutes on a GPU); trace it instead
+        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
 
     @property
     def action_size(self) -> int:
