@@ -13,7 +13,7 @@ def assert_learned(run_dir, random_steps: int, seeds=(0, 1)) -> None:
         mine = [r for r in rows if r["seed"] == s]
         warm = [r["return"] for r in mine if r.get("return") and r["step"] <= random_steps]
         evals = [r for r in mine if r.get("eval_return") is not None]
-        assert warm and len(evals) == 2, (s, len(warm), len(evals))
+        assert warm and len(evals) >= 2, (s, len(warm), len(evals))
         random_return = float(np.mean(warm))
         first, last = evals[0]["eval_return"], evals[-1]["eval_return"]
         assert last > 10 * random_return, (s, random_return, last)

@@ -1,6 +1,7 @@
 """SAC: the update math on hand-made batches, bootstrapping, and learning inverted_pendulum."""
 
 import dataclasses
+import functools
 import math
 from functools import partial
 
@@ -40,8 +41,13 @@ def _batch(key, terminated=None) -> Batch:
     )
 
 
+@functools.cache
 def _learner(cfg=CFG):
-    return sac.SACLearnerFns().init_learner(cfg, OBS, ACT, jax.random.PRNGKey(1))
+    return jax.jit(partial(sac.SACLearnerFns().init_learner, cfg, OBS, ACT))(jax.random.PRNGKey(1))
+
+
+# shared by the tests below, so each shape compiles once
+_STEP = jax.jit(partial(sac.update_step, CFG))
 
 
 def _adam_first_step(p, g, lr):
@@ -137,7 +143,7 @@ def test_update_step_matches_a_hand_written_reference():
     batch = _batch(jax.random.PRNGKey(2))
     eps_next = jax.random.normal(jax.random.PRNGKey(3), (B, ACT))
     eps_pi = jax.random.normal(jax.random.PRNGKey(4), (B, ACT))
-    new, m = jax.jit(partial(sac.update_step, CFG))(lr0, batch, eps_next, eps_pi)
+    new, m = _STEP(lr0, batch, eps_next, eps_pi)
     critic, actor, log_alpha, target, loss = jax.jit(_reference_update)(
         lr0, batch, eps_next, eps_pi
     )
@@ -163,9 +169,8 @@ def test_next_obs_matters_exactly_when_not_terminated(terminated):
     base = _batch(jax.random.PRNGKey(5), terminated=jnp.full((B,), terminated))
     other = base._replace(next_obs=base.next_obs + 3.0)
     eps = jax.random.normal(jax.random.PRNGKey(6), (B, ACT))
-    step = jax.jit(partial(sac.update_step, CFG))
-    a, _ = step(lr0, base, eps, eps)
-    b, _ = step(lr0, other, eps, eps)
+    a, _ = _STEP(lr0, base, eps, eps)
+    b, _ = _STEP(lr0, other, eps, eps)
     pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
     diff = max(float(jnp.max(jnp.abs(x - y))) for x, y in pairs)
     if terminated:
@@ -183,10 +188,9 @@ def test_many_updates_scan_equals_single_steps():
     update = jax.jit(partial(sac.SACLearnerFns().update, CFG))
     got, _ = update(lr0, batches, key, jnp.zeros((), jnp.int32))
     eps = jax.random.normal(key, (3, 2, B, ACT))
-    step = jax.jit(partial(sac.update_step, CFG))
     want = lr0
     for i in range(3):
-        want, _ = step(want, jax.tree.map(lambda x, i=i: x[i], batches), *eps[i])
+        want, _ = _STEP(want, jax.tree.map(lambda x, i=i: x[i], batches), *eps[i])
     _close(got, want, atol=1e-5)
 
 
@@ -216,6 +220,7 @@ def test_paper_preset_is_spinning_up():
 def sac_run(tmp_path_factory):
     from relayjax.train import train
 
+    # the tiny preset with the evaluation of tests/test_train_cli.py: shared compiled programs
     out = tmp_path_factory.mktemp("sac") / "run"
     return train(
         "inverted_pendulum",
@@ -223,9 +228,9 @@ def sac_run(tmp_path_factory):
         seeds=2,
         steps=12_000,
         out=out,
-        preset="cpu",
-        evals=1,
-        eval_episodes=4,
+        preset="tiny",
+        evals=2,
+        eval_steps=200,
         progress=False,
         tensorboard=False,
     )
@@ -233,7 +238,7 @@ def sac_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_sac_learns_inverted_pendulum(sac_run):
-    assert_learned(sac_run, sac.AGENT.default_config("inverted_pendulum", "cpu").random_steps)
+    assert_learned(sac_run, sac.AGENT.default_config("inverted_pendulum", "tiny").random_steps)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """TD3: target smoothing, clipped double Q, delayed policy updates, bootstrapping, learning."""
 
 import dataclasses
+import functools
 from functools import partial
 
 import jax
@@ -39,10 +40,17 @@ def _batch(key, terminated=None) -> Batch:
     )
 
 
+@functools.cache
 def _learner():
-    return td3.TD3LearnerFns().init_learner(CFG, OBS, ACT, jax.random.PRNGKey(1))
+    return jax.jit(partial(td3.TD3LearnerFns().init_learner, CFG, OBS, ACT))(jax.random.PRNGKey(1))
 
 
+# shared by the tests below, so each shape compiles once
+_CRITIC = jax.jit(partial(td3.critic_step, CFG))
+_ACTOR = jax.jit(partial(td3.actor_step, CFG, action_size=ACT))
+
+
+@jax.jit
 def _perturbed(lr, key):
     # make the target networks differ from the online ones, so using the wrong one shows
     leaves, tree = jax.tree.flatten(lr)
@@ -115,11 +123,11 @@ def test_critic_and_actor_steps_match_hand_written_references():
     lr0 = _perturbed(_learner(), jax.random.PRNGKey(7))
     batch = _batch(jax.random.PRNGKey(2))
     noise = jax.random.normal(jax.random.PRNGKey(3), (B, ACT)) * 3.0  # some beyond the clip
-    new, _ = jax.jit(partial(td3.critic_step, CFG))(lr0, batch, noise)
+    new, _ = _CRITIC(lr0, batch, noise)
     _close(new.critic, jax.jit(_reference_critic)(lr0, batch, noise))
     assert _same(new.actor, lr0.actor) and _same(new.target_critic, lr0.target_critic)
 
-    new2, _ = jax.jit(partial(td3.actor_step, CFG, action_size=ACT))(lr0, batch)
+    new2, _ = _ACTOR(lr0, batch)
     actor, target_actor, target_critic = jax.jit(_reference_actor)(lr0, batch)
     _close(new2.actor, actor)
     _close(new2.target_actor, target_actor)
@@ -133,9 +141,8 @@ def test_next_obs_matters_exactly_when_not_terminated(terminated):
     base = _batch(jax.random.PRNGKey(5), terminated=jnp.full((B,), terminated))
     other = base._replace(next_obs=base.next_obs + 3.0)
     noise = jax.random.normal(jax.random.PRNGKey(6), (B, ACT))
-    step = jax.jit(partial(td3.critic_step, CFG))
-    a, _ = step(lr0, base, noise)
-    b, _ = step(lr0, other, noise)
+    a, _ = _CRITIC(lr0, base, noise)
+    b, _ = _CRITIC(lr0, other, noise)
     assert _same(a.critic, b.critic) == terminated
 
 
@@ -153,14 +160,12 @@ def test_delayed_policy_updates_grouped_and_cond_paths_agree():
     np.testing.assert_allclose(mg["actor_loss"], mc["actor_loss"], rtol=1e-5)
 
     # the schedule by hand: critic, critic + actor, critic, critic + actor
-    crit = jax.jit(partial(td3.critic_step, CFG))
-    act = jax.jit(partial(td3.actor_step, CFG, action_size=ACT))
     want = lr0
     for i in range(4):
         one = jax.tree.map(lambda x, i=i: x[i], batches)
-        want, _ = crit(want, one, noise[i])
+        want, _ = _CRITIC(want, one, noise[i])
         if i % 2 == 1:
-            want, _ = act(want, one)
+            want, _ = _ACTOR(want, one)
     _close(grouped, want, atol=1e-6)
 
     # across vectorised steps the cond path keeps the global schedule: after one update the
@@ -200,19 +205,18 @@ def test_bad_td3_config_values_are_named():
 def test_td3_learns_inverted_pendulum(tmp_path):
     from relayjax.train import train
 
-    cfg = td3.AGENT.default_config("inverted_pendulum", "cpu")
     run = train(
         "inverted_pendulum",
         "td3",
         seeds=2,
         steps=16_000,
         out=tmp_path / "run",
-        preset="cpu",
-        # a deterministic policy needs more updates per env step than SAC here (UTD 2)
-        overrides={"updates_per_step": 32},
-        evals=1,
-        eval_episodes=4,
+        preset="tiny",
+        # a deterministic policy needs more updates per env step here than SAC: UTD 2, not 0.5
+        overrides={"updates_per_step": 16},
+        evals=2,
+        eval_steps=200,
         progress=False,
         tensorboard=False,
     )
-    assert_learned(run, cfg.random_steps)
+    assert_learned(run, td3.AGENT.default_config("inverted_pendulum", "tiny").random_steps)

@@ -402,18 +402,19 @@ def common_presets(env_name: str, preset: str) -> dict[str, Any]:
             "hidden": (64, 64),
         }
     if preset == "tiny":
-        # for tests: compiles and runs in seconds
+        # for tests and notebooks: compiles and runs in seconds; still learns inverted_pendulum
+        # (SAC keeps the pole up through 200-step evaluation episodes within ~10k steps)
         return {
-            "num_envs": 4,
-            "updates_per_step": 2,
-            "batch_size": 32,
+            "num_envs": 8,
+            "updates_per_step": 4,
+            "batch_size": 64,
             "chunk_iters": 10,
-            "total_steps": 400,
-            "buffer_size": 4096,
-            "learning_starts": 64,
-            "random_steps": 64,
+            "total_steps": 12_000 if env_name == "inverted_pendulum" else 800,
+            "buffer_size": 16_384,
+            "learning_starts": 500,
+            "random_steps": 500,
             "actor_lr": 1e-3,
             "critic_lr": 1e-3,
-            "hidden": (16, 16),
+            "hidden": (32, 32),
         }
     raise ValueError(f"unknown preset {preset!r}")

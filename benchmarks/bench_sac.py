@@ -1,0 +1,357 @@
+"""Our SAC against brax's own `brax.training.agents.sac.train`, at matched settings, on a GPU.
+
+    python benchmarks/bench_sac.py --out results/sac.json                       # everything
+    python benchmarks/bench_sac.py --envs hopper --parts brax,ours --out results/sac.json
+    python benchmarks/bench_sac.py --envs hopper --parts pop,profile --out results/sac.json
+    python benchmarks/bench_sac.py --quick --out /tmp/sac_quick.json            # CPU smoke test
+
+Each call adds its results to the JSON file at --out (so the parts can run as separate commands
+under a per-command time limit) and prints a compact table.
+
+Parts (per env):
+  brax     brax's SAC on the MJX env: 128 envs, batch 512, 64 gradient updates per vectorised step
+           (the brax notebook's Hopper setting), (256, 256) ReLU policy and twin Q, normalised
+           observations, deterministic evaluation. Needs a shim for jax.device_put_replicated
+           (gone in jax >= 0.10), defined here only.
+  ours     relayjax SAC through relayjax.train's jitted population programs, same settings (lr,
+           discount, reward scale, tau = 1 - polyak, replay 2^20, min replay 8192 filled by the
+           policy itself, learned temperature with brax's target entropy -A/2).
+  pop      our steps/s per seed with --pop-seeds seeds in one program vs one seed.
+  profile  where our time goes: a chunk with 64 updates per vectorised step vs one with 1
+           (env step + collection + 1 update), giving the cost of one gradient update.
+
+Timing: steady-state env steps/s after compilation (block_until_ready around whole chunks /
+epochs); compile time separately; "train wall" excludes evaluation for both. The return
+comparison takes each run's last evaluation at or before the wall time both runs reached.
+Differences that remain: brax's tanh-Gaussian uses softplus(std) + 0.001, ours a clipped log-std
+(Spinning Up); brax updates the temperature before the critic, ours after the policy step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import device_info, print_table  # noqa: E402
+
+from relayjax import train as rtrain  # noqa: E402
+from relayjax.envs import make_env  # noqa: E402
+
+# The brax notebook's SAC Hopper setting; used for both implementations and both envs.
+MATCHED = {
+    "num_envs": 128,
+    "batch_size": 512,
+    "updates_per_step": 64,
+    "learning_rate": 6e-4,
+    "discounting": 0.997,
+    "reward_scaling": 30.0,
+    "tau": 0.005,
+    "max_replay_size": 1 << 20,
+    "min_replay_size": 8192,
+    "hidden": (256, 256),
+}
+QUICK = {
+    **MATCHED,
+    "num_envs": 8,
+    "batch_size": 32,
+    "updates_per_step": 2,
+    "max_replay_size": 4096,
+    "min_replay_size": 64,
+    "hidden": (32, 32),
+}
+
+
+def _shim_device_put_replicated() -> None:
+    # brax's trainers call jax.device_put_replicated, removed in jax 0.10
+    if not hasattr(jax, "device_put_replicated"):
+        jax.device_put_replicated = lambda x, devices: jax.device_put(  # type: ignore[attr-defined]
+            jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x)
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# brax
+
+
+def run_brax(env_name: str, s: dict[str, Any], steps: int, evals: int, eval_envs: int) -> dict:
+    import functools
+
+    from brax import envs as brax_envs
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    _shim_device_put_replicated()
+    env = brax_envs.get_environment(env_name, backend="mjx")
+    curve: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+
+    def progress(step: int, metrics: dict[str, Any]) -> None:
+        row = {"step": int(step), "host_s": time.perf_counter() - t0}
+        for k in ("training/walltime", "training/sps", "eval/episode_reward"):
+            if k in metrics:
+                row[k.split("/")[-1]] = float(metrics[k])
+        curve.append(row)
+        print(f"  brax {env_name}: {row}", flush=True)
+
+    network_factory = functools.partial(
+        sac_networks.make_sac_networks, hidden_layer_sizes=tuple(s["hidden"])
+    )
+    sac.train(
+        environment=env,
+        num_timesteps=steps,
+        episode_length=1000,
+        num_envs=s["num_envs"],
+        num_eval_envs=eval_envs,
+        learning_rate=s["learning_rate"],
+        discounting=s["discounting"],
+        batch_size=s["batch_size"],
+        num_evals=evals + 1,
+        normalize_observations=True,
+        reward_scaling=s["reward_scaling"],
+        tau=s["tau"],
+        min_replay_size=s["min_replay_size"],
+        max_replay_size=s["max_replay_size"],
+        grad_updates_per_step=s["updates_per_step"],
+        deterministic_eval=True,
+        network_factory=network_factory,
+        max_devices_per_host=1,
+        progress_fn=progress,
+        seed=0,
+    )
+    trained = [r for r in curve if "walltime" in r]
+    # the first epoch's time includes compiling it; later epochs are steady state
+    steady = [r["sps"] for r in trained[1:]] or [r["sps"] for r in trained]
+    return {
+        "impl": "brax",
+        "steps_per_s": float(np.median(steady)),
+        "final_return": curve[-1].get("episode_reward"),
+        "train_wall_s": trained[-1]["walltime"] if trained else None,
+        "curve": [
+            {"step": r["step"], "wall_s": r.get("walltime", 0.0), "return": r["episode_reward"]}
+            for r in curve
+            if "episode_reward" in r
+        ],
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# ours
+
+
+def our_overrides(s: dict[str, Any], chunk_iters: int) -> dict[str, Any]:
+    return {
+        "num_envs": s["num_envs"],
+        "batch_size": s["batch_size"],
+        "updates_per_step": s["updates_per_step"],
+        "actor_lr": s["learning_rate"],
+        "critic_lr": s["learning_rate"],
+        "gamma": s["discounting"],
+        "reward_scale": s["reward_scaling"],
+        "polyak": 1.0 - s["tau"],
+        "buffer_size": s["max_replay_size"],
+        "learning_starts": s["min_replay_size"],
+        "random_steps": 0,  # brax fills its min replay with the policy's own actions
+        "hidden": tuple(s["hidden"]),
+        "normalize_obs": True,
+        "learn_alpha": True,
+        "alpha": 1.0,
+        "alpha_lr": 3e-4,
+        "target_entropy_per_dim": -0.5,
+        "chunk_iters": chunk_iters,
+    }
+
+
+def _population(env_name, s, steps, seeds, chunk_iters, eval_episodes):
+    spec = rtrain.make_spec(
+        env_name,
+        "sac",
+        seeds,
+        steps,
+        "default",
+        our_overrides(s, chunk_iters),
+        evals=1,
+        eval_episodes=eval_episodes,
+    )
+    return rtrain.build_population(spec)
+
+
+def run_ours(
+    env_name: str, s: dict[str, Any], steps: int, evals: int, chunk_iters: int, eval_eps: int
+) -> dict:
+    pop = _population(env_name, s, steps, 1, chunk_iters, eval_eps)
+    state = jax.block_until_ready(pop.init(pop.keys))
+    per_chunk = s["num_envs"] * chunk_iters
+    eval_every = steps / evals
+    curve, chunk_times = [], []
+    wall, done, k = 0.0, 0, 0
+    while done < steps:
+        t = time.perf_counter()
+        state, metrics = pop.chunk(state)
+        jax.block_until_ready(metrics)
+        dt = time.perf_counter() - t
+        chunk_times.append(dt)
+        wall += dt
+        done += per_chunk
+        if done >= (len(curve) + 1) * eval_every or done >= steps:
+            keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, k)
+            ev = jax.device_get(pop.evaluate(state, keys))
+            k += 1
+            curve.append({"step": done, "wall_s": wall, "return": float(ev["eval_return"][0])})
+            print(f"  ours {env_name}: {curve[-1]}", flush=True)
+    steady = chunk_times[1:] or chunk_times
+    return {
+        "impl": "ours",
+        "steps_per_s": per_chunk / float(np.median(steady)),
+        "compile_s": chunk_times[0] - float(np.median(steady)),
+        "final_return": curve[-1]["return"],
+        "train_wall_s": wall,
+        "curve": curve,
+    }
+
+
+def steady_sps(env_name, s, seeds, chunk_iters, repeats) -> dict[str, float]:
+    """Env steps/s per seed of `seeds` agents in one program, after compile."""
+    pop = _population(env_name, s, 10**9, seeds, chunk_iters, 1)
+    state = jax.block_until_ready(pop.init(pop.keys))
+    t = time.perf_counter()
+    state, m = pop.chunk(state)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state, m = pop.chunk(state)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    per_chunk = s["num_envs"] * chunk_iters
+    med = float(np.median(times))
+    return {"seeds": seeds, "sps_per_seed": per_chunk / med, "chunk_s": med, "compile_s": compile_s}
+
+
+def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:
+    before = [r["return"] for r in curve if r["wall_s"] <= wall + 1e-9]
+    return before[-1] if before else None
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--envs", default="hopper,humanoid", help="comma-separated env names")
+    p.add_argument("--parts", default="brax,ours,pop,profile", help="brax, ours, pop, profile")
+    p.add_argument("--steps", type=float, default=1e6, help="env steps per training run")
+    p.add_argument("--evals", type=int, default=10, help="evaluations per training run")
+    p.add_argument("--eval-episodes", type=int, default=16)
+    p.add_argument("--chunk-iters", type=int, default=100, help="vectorised steps per chunk")
+    p.add_argument("--pop-seeds", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=5, help="timed chunks for pop / profile")
+    p.add_argument("--out", default=None, help="JSON file to add results to")
+    p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
+    args = p.parse_args(argv)
+
+    s = QUICK if args.quick else MATCHED
+    steps = int(2_000 if args.quick else args.steps)
+    evals = 2 if args.quick else args.evals
+    chunk_iters = 5 if args.quick else args.chunk_iters
+    eval_eps = 2 if args.quick else args.eval_episodes
+    pop_seeds = 2 if args.quick else args.pop_seeds
+    repeats = 2 if args.quick else args.repeats
+    envs = ["hopper"] if args.quick else [e.strip() for e in args.envs.split(",") if e.strip()]
+    parts = [x.strip() for x in args.parts.split(",") if x.strip()]
+    bad = sorted(set(parts) - {"brax", "ours", "pop", "profile"})
+    if bad:
+        raise SystemExit(f"error: unknown parts {bad}; choose from brax, ours, pop, profile")
+    for e in envs:
+        make_env(e)  # a bad name fails here, before any work
+
+    results: dict[str, Any] = {}
+    if args.out and Path(args.out).exists():
+        results = json.loads(Path(args.out).read_text())
+    results.setdefault("runs", {})
+    results["device"] = device_info()
+    results["settings"] = {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()}
+
+    def save() -> None:
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(results, indent=1, default=float))
+
+    for env_name in envs:
+        r = results["runs"].setdefault(env_name, {})
+        if "brax" in parts:
+            print(f"[{env_name}] brax SAC, {steps} steps", flush=True)
+            r["brax"] = run_brax(env_name, s, steps, evals, 128 if not args.quick else 4)
+            save()
+        if "ours" in parts:
+            print(f"[{env_name}] relayjax SAC, {steps} steps", flush=True)
+            r["ours"] = run_ours(env_name, s, steps, evals, chunk_iters, eval_eps)
+            save()
+        if "pop" in parts:
+            print(f"[{env_name}] population: {pop_seeds} seeds vs 1", flush=True)
+            one = steady_sps(env_name, s, 1, chunk_iters, repeats)
+            many = steady_sps(env_name, s, pop_seeds, chunk_iters, repeats)
+            r["pop"] = {
+                "one": one,
+                "many": many,
+                "per_seed_ratio": many["sps_per_seed"] / one["sps_per_seed"],
+            }
+            save()
+        if "profile" in parts:
+            u = s["updates_per_step"]
+            print(f"[{env_name}] profile: {u} updates per vectorised step vs 1", flush=True)
+            full = steady_sps(env_name, s, 1, chunk_iters, repeats)
+            lean = steady_sps(env_name, {**s, "updates_per_step": 1}, 1, chunk_iters, repeats)
+            it_full = full["chunk_s"] / chunk_iters
+            it_lean = lean["chunk_s"] / chunk_iters
+            per_update = (it_full - it_lean) / max(s["updates_per_step"] - 1, 1)
+            r["profile"] = {
+                "iteration_s": it_full,
+                "env_and_one_update_s": it_lean,
+                "per_update_s": per_update,
+                "update_share": 1.0 - it_lean / it_full,
+            }
+            save()
+
+    rows = []
+    for env_name, r in results["runs"].items():
+        b, o = r.get("brax"), r.get("ours")
+        row: dict[str, Any] = {"env": env_name}
+        if b:
+            row["brax sps"] = b["steps_per_s"]
+        if o:
+            row["ours sps"] = o["steps_per_s"]
+            row["ours compile s"] = o["compile_s"]
+        if b and o:
+            row["speedup"] = o["steps_per_s"] / b["steps_per_s"]
+            both = min(b["train_wall_s"] or 0.0, o["train_wall_s"])
+            row["same wall s"] = both
+            row["brax ret@wall"] = return_at_wall(b["curve"], both)
+            row["ours ret@wall"] = return_at_wall(o["curve"], both)
+            row["brax ret"] = b["final_return"]
+            row["ours ret"] = o["final_return"]
+            r["comparison"] = {k: v for k, v in row.items() if k != "env"}
+        if "pop" in r:
+            row["pop/seed ratio"] = r["pop"]["per_seed_ratio"]
+        if "profile" in r:
+            row["update share"] = r["profile"]["update_share"]
+        rows.append(row)
+    save()
+    cols = ["env", "brax sps", "ours sps", "speedup", "ours compile s", "same wall s"]
+    cols += ["brax ret@wall", "ours ret@wall", "brax ret", "ours ret", "pop/seed ratio"]
+    cols += ["update share"]
+    print(f"device: {results['device'].get('device')}  steps: {steps}")
+    print_table(rows, [c for c in cols if any(c in x for x in rows)])
+
+
+if __name__ == "__main__":
+    main()

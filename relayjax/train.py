@@ -1,0 +1,967 @@
+"""`python -m relayjax.train`: train a population of agents (one jitted program over seeds).
+
+    python -m relayjax.train --env hopper --algo sac --seeds 8
+    python -m relayjax.train --env inverted_pendulum --algo td3 --preset cpu --out runs/pend
+    python -m relayjax.train --resume runs/pend            # continue a killed run exactly
+
+Generic over algorithms: everything algorithm-specific sits behind `relayjax.agents.get_agent`
+(init / train_chunk / env_steps / export), and everything about where episodes restart behind
+`relayjax.sources` (`add_source_args` / `build_source`). `--seeds N` vmaps init and train_chunk
+over a leading seed axis, so N agents (own keys, params, buffers, envs) train in one program;
+on several devices the seed axis is sharded over them.
+
+A run directory holds
+  run.json             what was asked for (env, algo, preset, resolved config, seeds, ...)
+  metrics.jsonl        one row per seed per chunk: training stats, losses, evaluations
+  tb/seed_<s>/         TensorBoard event files, one directory per seed
+  checkpoints/         orbax checkpoints of the whole population state (every few minutes)
+  policies/*.policy    one exported policy per seed (relayjax.checkpoint.load_policy)
+  learning_curve.png   training and evaluation return per seed
+  summary.json         final evaluation per seed and the policy paths
+
+The Python entry points are `train(...)` and `resume(...)`, both returning the run directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import functools
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from relayjax import checkpoint, replay, rollout
+from relayjax.agents import ALGOS, get_agent
+from relayjax.agents.base import PRESETS, check_preset, replace_config
+from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
+from relayjax.sources import add_source_args, build_source
+
+RUN_FILE = "run.json"
+METRICS_FILE = "metrics.jsonl"
+SMALL_PRESETS = ("cpu", "tiny")
+REPLAY_MODES = ("auto", "always", "never")
+REPLAY_AUTO_LIMIT = 4 << 30  # bytes of replay (all seeds) that 'auto' still puts in checkpoints
+_EVAL_TAG = 0x5EED  # folded into each seed's key for evaluation keys, apart from training keys
+
+
+# --------------------------------------------------------------------------------------------
+# What a run is
+
+
+@dataclasses.dataclass
+class RunSpec:
+    """Everything that determines a run; saved as run.json and reloaded by --resume."""
+
+    env: str
+    algo: str
+    preset: str
+    seeds: int
+    seed: int  # seeds are seed, seed + 1, ..., seed + seeds - 1 (PRNGKey(seed + i))
+    steps: int  # env steps per seed (rounded up to whole chunks)
+    config: dict[str, Any]  # the agent's resolved config
+    overrides: dict[str, Any]
+    source_args: dict[str, Any]
+    evals: int  # evaluations over the run besides the one before training; 0 = none
+    eval_episodes: int
+    eval_steps: int
+    checkpoint_minutes: float
+    checkpoint_replay: str
+
+
+def _source_defaults() -> dict[str, Any]:
+    p = argparse.ArgumentParser(add_help=False)
+    add_source_args(p)
+    return vars(p.parse_args([]))
+
+
+def source_namespace(source_args: dict[str, Any] | argparse.Namespace | None) -> argparse.Namespace:
+    """The namespace `build_source` expects, from a dict of reset-source flags (dest names)."""
+    ns = _source_defaults()
+    given = vars(source_args) if isinstance(source_args, argparse.Namespace) else source_args
+    for k, v in (given or {}).items():
+        if k not in ns:
+            raise ValueError(f"unknown reset-source option {k!r}; allowed: {', '.join(sorted(ns))}")
+        ns[k] = v
+    return argparse.Namespace(**ns)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def config_from_dict(agent: Any, d: dict[str, Any]) -> Any:
+    """Rebuild an agent config from run.json (json lists back to tuples, so it stays hashable)."""
+    fields = {f.name for f in dataclasses.fields(agent.config_cls)}
+    bad = sorted(set(d) - fields)
+    if bad:
+        raise ValueError(f"run.json config has unknown fields {bad} for {agent.name}")
+    return agent.config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def parse_overrides(cfg: Any, items: Sequence[str]) -> dict[str, Any]:
+    """`KEY=VALUE` strings to typed config overrides, e.g. hidden=64,64 lr=3e-4 learn_alpha=false.
+
+    Values are Python literals (ints, floats, tuples, True/False/None; true/false also work),
+    coerced to the type of the field's current value.
+    """
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        key, text = (s.strip() for s in item.split("=", 1))
+        if key not in fields:
+            raise ValueError(f"unknown config field {key!r}; allowed: {', '.join(sorted(fields))}")
+        out[key] = _coerce(key, text, fields[key])
+    return out
+
+
+def _coerce(key: str, text: str, current: Any) -> Any:
+    low = text.lower()
+    if low in ("true", "false"):
+        value: Any = low == "true"
+    elif low == "none":
+        value = None
+    else:
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{key} takes true/false, got {text!r}")
+    elif isinstance(current, int) and not isinstance(current, bool):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)  # 1e6 for an int field
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ValueError(f"{key} takes an integer, got {text!r}")
+    elif isinstance(current, float):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ValueError(f"{key} takes a number, got {text!r}")
+        value = float(value)
+    elif isinstance(current, tuple) or (current is None and isinstance(value, int | list | tuple)):
+        value = (value,) if isinstance(value, int | float) else tuple(value)
+    elif isinstance(current, str) and not isinstance(value, str):
+        value = text
+    return value
+
+
+def make_spec(
+    env_name: str,
+    algo: str,
+    seeds: int = 1,
+    steps: int | None = None,
+    preset: str = "default",
+    overrides: dict[str, Any] | None = None,
+    source_args: dict[str, Any] | argparse.Namespace | None = None,
+    *,
+    seed: int = 0,
+    evals: int | None = None,
+    eval_episodes: int | None = None,
+    eval_steps: int | None = None,
+    checkpoint_minutes: float = 5.0,
+    checkpoint_replay: str = "auto",
+) -> RunSpec:
+    """Validate a request and resolve its config; raises ValueError naming the bad value."""
+    if env_name not in ENV_NAMES:
+        raise ValueError(f"unknown env {env_name!r}; choose one of {', '.join(ENV_NAMES)}")
+    agent = get_agent(algo)
+    check_preset(preset)
+    cfg = replace_config(agent.default_config(env_name, preset), dict(overrides or {}))
+    if hasattr(agent, "check"):
+        cfg = agent.check(cfg)
+    if seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {seeds}")
+    if seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {seed}")
+    steps = int(steps if steps is not None else getattr(cfg, "total_steps", 1_000_000))
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    small = preset in SMALL_PRESETS
+    evals = (4 if small else 10) if evals is None else int(evals)
+    eval_episodes = (4 if small else 16) if eval_episodes is None else int(eval_episodes)
+    if evals < 0:
+        raise ValueError(f"--evals must be >= 0, got {evals}")
+    if eval_episodes < 1:
+        raise ValueError(f"--eval-episodes must be >= 1, got {eval_episodes}")
+    eval_steps = int(eval_steps or EPISODE_LENGTH)
+    if eval_steps < 1:
+        raise ValueError(f"--eval-steps must be >= 1, got {eval_steps}")
+    if checkpoint_minutes < 0:
+        raise ValueError(f"--checkpoint-minutes must be >= 0, got {checkpoint_minutes}")
+    if checkpoint_replay not in REPLAY_MODES:
+        raise ValueError(
+            f"unknown --checkpoint-replay {checkpoint_replay!r}; choose one of "
+            + ", ".join(REPLAY_MODES)
+        )
+    ns = source_namespace(source_args)
+    return RunSpec(
+        env=env_name,
+        algo=algo,
+        preset=preset,
+        seeds=int(seeds),
+        seed=int(seed),
+        steps=steps,
+        config=_jsonable(dataclasses.asdict(cfg)),
+        overrides=_jsonable(dict(overrides or {})),
+        source_args=_jsonable(vars(ns)),
+        evals=evals,
+        eval_episodes=eval_episodes,
+        eval_steps=eval_steps,
+        checkpoint_minutes=float(checkpoint_minutes),
+        checkpoint_replay=checkpoint_replay,
+    )
+
+
+def default_run_dir(spec: RunSpec) -> Path:
+    # tag the directory with the reset-source options that differ from their defaults
+    defaults = _source_defaults()
+    tags = [k for k, v in spec.source_args.items() if v not in (None, False, defaults.get(k))]
+    name = "-".join([spec.algo, *tags, time.strftime("%Y%m%d-%H%M%S")])
+    return Path("runs") / spec.env / name
+
+
+def load_spec(run_dir: str | os.PathLike) -> RunSpec:
+    path = Path(run_dir) / RUN_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no {RUN_FILE})")
+    return RunSpec(**json.loads(path.read_text()))
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled population
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """The jitted programs of one run: init, chunk, env_steps and evaluation, over N seeds."""
+
+    agent: Any
+    cfg: Any
+    env: Env
+    source: Any
+    keys: jax.Array  # [N, 2] uint32: PRNGKey(seed + i)
+    eval_keys: jax.Array  # [N, 2]
+    sharding: Any  # of the state: the seed axis over devices, or the one device
+    init: Callable[[jax.Array], Any]
+    chunk: Callable[[Any], tuple[Any, dict[str, jax.Array]]]
+    env_steps: Callable[[Any], jax.Array]
+    evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
+
+
+def build_population(spec: RunSpec) -> Population:
+    """The programs of a run. Runs of the same env / algo / config / source / evaluation in one
+    process share their jitted functions, so a second run (a notebook cell, a resume, a test)
+    does not trace MJX again."""
+    devices = jax.devices()
+    shard = len(devices) > 1 and spec.seeds % len(devices) == 0
+    progs = _programs(
+        spec.env,
+        spec.algo,
+        json.dumps(spec.config, sort_keys=True),
+        json.dumps(spec.source_args, sort_keys=True),
+        spec.eval_episodes,
+        spec.eval_steps,
+        shard,
+    )
+    seeds = [spec.seed + i for i in range(spec.seeds)]
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    eval_keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), _EVAL_TAG) for s in seeds])
+    return dataclasses.replace(progs, keys=keys, eval_keys=eval_keys)
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(
+    env_name: str,
+    algo: str,
+    config_json: str,
+    source_json: str,
+    eval_episodes: int,
+    eval_steps: int,
+    shard: bool,
+) -> Population:
+    env = make_env(env_name)
+    agent = get_agent(algo)
+    cfg = config_from_dict(agent, json.loads(config_json))
+    source = build_source(env, source_namespace(json.loads(source_json)))
+    # An explicit sharding even on one device: the state is then always *committed* to it, from
+    # init and from a checkpoint alike, and jit does not recompile the chunk after a resume.
+    sharding: Any = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    if shard:
+        mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("seed",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+
+    def eval_one(state: Any, key: jax.Array) -> dict[str, jax.Array]:
+        parts = agent.export(cfg, env, state)
+        act = checkpoint.act_fn(parts.meta)
+        policy = partial(act, parts.params, parts.normalizer)
+        return rollout.evaluate(env, policy, key, eval_episodes, eval_steps)
+
+    none = jnp.zeros((0, 2), jnp.uint32)
+    return Population(
+        agent=agent,
+        cfg=cfg,
+        env=env,
+        source=source,
+        keys=none,
+        eval_keys=none,
+        sharding=sharding,
+        init=jax.jit(jax.vmap(partial(agent.init, cfg, env, source)), out_shardings=sharding),
+        # donating the state lets XLA update replay buffers and env states in place
+        chunk=jax.jit(jax.vmap(partial(agent.train_chunk, cfg, env, source)), donate_argnums=0),
+        env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),
+        evaluate=jax.jit(jax.vmap(eval_one)),
+    )
+
+
+def replay_bytes(state: Any) -> int:
+    """Bytes of all replay buffers (relayjax.replay.ReplayState) inside a (population) state."""
+    nodes = jax.tree.leaves(state, is_leaf=replay.is_replay)
+    return sum(replay.nbytes(n) for n in nodes if replay.is_replay(n))
+
+
+def _is_empty(x: Any) -> bool:
+    return hasattr(x, "shape") and math.prod(x.shape) == 0
+
+
+def checkpoint_payload(state: Any, with_replay: bool) -> Any:
+    """What goes into a checkpoint: `state` without zero-size leaves (orbax refuses them; MJX
+    states have some) and, unless `with_replay`, without its replay buffers (None instead)."""
+
+    def drop(n: Any) -> Any:
+        if (replay.is_replay(n) and not with_replay) or _is_empty(n):
+            return None
+        if replay.is_replay(n):
+            return jax.tree.map(lambda x: None if _is_empty(x) else x, n)
+        return n
+
+    return jax.tree.map(drop, state, is_leaf=replay.is_replay)
+
+
+def from_payload(abstract: Any, restored: Any, sharding: Any) -> Any:
+    """Undo `checkpoint_payload`: zero-size leaves and dropped replay buffers come back as zeros
+    shaped as in `abstract` (for a buffer: empty, size 0)."""
+
+    def zeros(a: Any) -> Any:
+        z = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), a)
+        return jax.device_put(z, sharding)
+
+    def fill(a: Any, r: Any) -> Any:
+        if replay.is_replay(a):
+            return zeros(a) if r is None else jax.tree.map(fill, a, r)
+        return zeros(a) if _is_empty(a) else r
+
+    return jax.tree.map(fill, abstract, restored, is_leaf=replay.is_replay)
+
+
+def _with_sharding(abstract: Any, sharding: Any) -> Any:
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract
+    )
+
+
+def unstack(tree: Any, i: int) -> Any:
+    """Seed i of a population pytree."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+# --------------------------------------------------------------------------------------------
+# Logging
+
+
+class _Logger:
+    """metrics.jsonl + TensorBoard (one writer per seed). Rows after `purge_after` (a resumed
+    run's checkpoint) are dropped, so a resumed run's logs read as an uninterrupted run's."""
+
+    def __init__(self, run_dir: Path, seeds: list[int], tensorboard: bool, purge_after: int | None):
+        self.path = run_dir / METRICS_FILE
+        if purge_after is not None and self.path.exists():
+            rows = [json.loads(x) for x in self.path.read_text().splitlines() if x.strip()]
+            keep = [r for r in rows if r.get("chunk", 0) <= purge_after]
+            self.path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+        self._file = self.path.open("a")
+        self._tb = {}
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            purge = self._purge_step(purge_after) if purge_after is not None else None
+            for s in seeds:
+                self._tb[s] = SummaryWriter(str(run_dir / "tb" / f"seed_{s}"), purge_step=purge)
+
+    def _purge_step(self, chunk: int) -> int | None:
+        rows = [json.loads(x) for x in self.path.read_text().splitlines() if x.strip()]
+        steps = [r["step"] for r in rows if r.get("chunk", 0) <= chunk]
+        return (max(steps) + 1) if steps else 0
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        for r in rows:
+            self._file.write(json.dumps(_jsonable(r)) + "\n")
+            tb = self._tb.get(r["seed"])
+            if tb is not None:
+                for k, v in r.items():
+                    if k in ("seed", "step", "chunk") or not isinstance(v, int | float):
+                        continue
+                    if math.isfinite(v):
+                        group = "eval" if k.startswith("eval_") else "train"
+                        tb.add_scalar(f"{group}/{k}", v, r["step"])
+        self._file.flush()
+        for tb in self._tb.values():
+            tb.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        for tb in self._tb.values():
+            tb.close()
+
+
+def chunk_rows(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str, Any]]:
+    """Per-seed rows from a chunk's metrics ([N] each): ratios from the episode sums."""
+    rows = []
+    for i, s in enumerate(seeds):
+        m = {k: float(np.asarray(v)[i]) for k, v in metrics.items()}
+        eps, pool = m.get("episodes", 0.0), m.get("pool_segments", 0.0)
+        row: dict[str, Any] = {"seed": s}
+        if "episodes" in m:
+            row["return"] = m["return_sum"] / eps if eps > 0 else None
+            row["length"] = m["length_sum"] / eps if eps > 0 else None
+            row["failure_rate"] = m["terminations"] / eps if eps > 0 else None
+        if "pool_segments" in m:
+            row["pool_failure_rate"] = m["pool_terminations"] / pool if pool > 0 else None
+        row.update(m)
+        rows.append(row)
+    return rows
+
+
+def read_metrics(run_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    path = Path(run_dir) / METRICS_FILE
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def plot_learning_curve(run_dir: str | os.PathLike, path: str | os.PathLike | None = None) -> Path:
+    """Training return (ordinary episodes) and deterministic evaluation per seed, to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    rows = read_metrics(run_dir)
+    spec = load_spec(run_dir)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for s in sorted({r["seed"] for r in rows}):
+        mine = [r for r in rows if r["seed"] == s]
+        tr = [(r["step"], r["return"]) for r in mine if r.get("return") is not None]
+        ev = [r for r in mine if r.get("eval_return") is not None]
+        if tr:
+            axes[0].plot(*zip(*tr, strict=True), lw=1, label=f"seed {s}")
+        if ev:
+            x = [r["step"] for r in ev]
+            axes[1].plot(x, [r["eval_return"] for r in ev], "o-", lw=1, ms=3, label=f"seed {s}")
+            axes[2].plot(x, [r["eval_failure_rate"] for r in ev], "o-", lw=1, ms=3)
+    titles = ("training return (episodes from d0)", "evaluation return", "evaluation failure rate")
+    for ax, title in zip(axes, titles, strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("env steps per seed")
+        ax.grid(alpha=0.3)
+    if len(axes[1].lines) <= 10 and axes[1].lines:
+        axes[1].legend(fontsize=7)
+    fig.suptitle(f"{spec.algo} on {spec.env} ({spec.preset} preset, {spec.seeds} seeds)")
+    fig.tight_layout()
+    out = Path(path) if path is not None else run_dir / "learning_curve.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+
+
+def train(
+    env_name: str = "hopper",
+    algo: str = "sac",
+    seeds: int = 1,
+    steps: int | None = None,
+    out: str | os.PathLike | None = None,
+    preset: str = "default",
+    overrides: dict[str, Any] | None = None,
+    source_args: dict[str, Any] | argparse.Namespace | None = None,
+    *,
+    seed: int = 0,
+    evals: int | None = None,
+    eval_episodes: int | None = None,
+    eval_steps: int | None = None,
+    checkpoint_minutes: float = 5.0,
+    checkpoint_replay: str = "auto",
+    progress: bool = True,
+    tensorboard: bool = True,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> Path:
+    """Train `seeds` agents of `algo` on `env_name` for `steps` env steps each; returns the run
+    directory (see the module docstring for what it holds).
+
+    overrides: config fields to change, e.g. {"hidden": (64, 64), "num_envs": 16}.
+    source_args: reset-source options by dest name, e.g. {"sta": True} (see relayjax.sources).
+    callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
+    metrics); for live plots in notebooks. An exception in it stops the run like a crash.
+    """
+    spec = make_spec(
+        env_name,
+        algo,
+        seeds,
+        steps,
+        preset,
+        overrides,
+        source_args,
+        seed=seed,
+        evals=evals,
+        eval_episodes=eval_episodes,
+        eval_steps=eval_steps,
+        checkpoint_minutes=checkpoint_minutes,
+        checkpoint_replay=checkpoint_replay,
+    )
+    run_dir = Path(out) if out is not None else default_run_dir(spec)
+    if (run_dir / RUN_FILE).exists():
+        raise FileExistsError(
+            f"{run_dir} already holds a run; continue it with --resume {run_dir} "
+            "or choose another --out"
+        )
+    pop = build_population(spec)  # the reset source may still reject its options here
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
+    return _run(run_dir, spec, pop, False, progress, tensorboard, callback)
+
+
+def resume(
+    run_dir: str | os.PathLike,
+    steps: int | None = None,
+    *,
+    progress: bool = True,
+    tensorboard: bool = True,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> Path:
+    """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own)."""
+    run_dir = Path(run_dir)
+    spec = load_spec(run_dir)
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {steps}")
+        spec.steps = int(steps)
+        (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
+    return _run(run_dir, spec, build_population(spec), True, progress, tensorboard, callback)
+
+
+def _run(
+    run_dir: Path,
+    spec: RunSpec,
+    pop: Population,
+    resuming: bool,
+    progress: bool,
+    tensorboard: bool,
+    callback: Callable[[dict[str, Any]], None] | None,
+) -> Path:
+    from tqdm.auto import tqdm
+
+    seeds = [spec.seed + i for i in range(spec.seeds)]
+    if spec.preset == "default" and jax.default_backend() == "cpu" and progress:
+        print(
+            "note: the 'default' preset is sized for a GPU; on a CPU try --preset cpu",
+            file=sys.stderr,
+        )
+
+    abstract = jax.eval_shape(pop.init, pop.keys)
+    rb = replay_bytes(abstract)
+    save_replay = spec.checkpoint_replay == "always" or (
+        spec.checkpoint_replay == "auto" and rb <= REPLAY_AUTO_LIMIT
+    )
+    if rb and not save_replay and progress:
+        print(
+            f"note: checkpoints leave out the replay buffers ({rb / 2**30:.1f} GiB for "
+            f"{spec.seeds} seeds); a resumed run starts with empty buffers, refills them before "
+            "updating again, and is no longer identical to an uninterrupted run "
+            "(--checkpoint-replay always keeps them)",
+            file=sys.stderr,
+        )
+    ckpt = checkpoint.TrainCheckpointer(run_dir / "checkpoints", keep=2)
+    info: dict[str, Any] = {}
+    restored = resuming and ckpt.latest_step() is not None
+    if restored:
+        template = checkpoint_payload(abstract, save_replay)
+        restored, info = ckpt.restore(_with_sharding(template, pop.sharding))
+        state = from_payload(abstract, restored, pop.sharding)
+    else:
+        if resuming and progress:
+            print(f"note: no checkpoint in {run_dir} yet; starting from scratch", file=sys.stderr)
+        state = pop.init(pop.keys)
+        info = {}
+
+    chunks = int(info.get("chunks", 0))
+    evals_done = int(info.get("evals_done", 0))
+    wall_before = float(info.get("wall_s", 0.0))
+    # a resumed run drops the log rows written after its checkpoint (all of them if none)
+    purge = (chunks if restored else -1) if resuming else None
+    logger = _Logger(run_dir, seeds, tensorboard, purge_after=purge)
+    last_eval: dict[str, list[float]] = info.get("last_eval", {})
+    eval_every = spec.steps / spec.evals if spec.evals else math.inf
+    t_start = time.time()
+    t_ckpt = t_start
+
+    def run_eval(step_rows: list[dict[str, Any]] | None, steps_now: np.ndarray) -> None:
+        nonlocal evals_done, last_eval
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_done)
+        ev = jax.device_get(pop.evaluate(state, keys))
+        last_eval = {k: [float(x) for x in v] for k, v in ev.items()}
+        evals_done += 1
+        if step_rows is None:  # the evaluation before training: rows of its own
+            step_rows = [
+                {"seed": s, "step": int(steps_now[i]), "chunk": chunks} for i, s in enumerate(seeds)
+            ]
+            for i, r in enumerate(step_rows):
+                r.update({k: v[i] for k, v in last_eval.items()})
+            logger.write(step_rows)
+            return
+        for i, r in enumerate(step_rows):
+            r.update({k: v[i] for k, v in last_eval.items()})
+
+    def save(steps_now: np.ndarray) -> None:
+        nonlocal t_ckpt
+        payload = checkpoint_payload(state, save_replay)
+        ckpt.save(
+            chunks,
+            payload,
+            {
+                "chunks": chunks,
+                "env_steps": [int(x) for x in steps_now],
+                "evals_done": evals_done,
+                "wall_s": wall_before + time.time() - t_start,
+                "replay_saved": save_replay,
+                "last_eval": last_eval,
+            },
+        )
+        t_ckpt = time.time()
+
+    steps_now = np.asarray(pop.env_steps(state))
+    if spec.evals and evals_done == 0:
+        run_eval(None, steps_now)
+    bar = tqdm(
+        total=spec.steps,
+        initial=min(int(steps_now.min()), spec.steps),
+        unit="step",
+        unit_scale=True,
+        dynamic_ncols=True,
+        disable=not progress,
+        desc=f"{spec.algo} {spec.env} x{spec.seeds}",
+    )
+    recent: list[float | None] = [None] * spec.seeds
+    try:
+        while int(steps_now.min()) < spec.steps:
+            state, metrics = pop.chunk(state)
+            metrics = jax.device_get(metrics)
+            chunks += 1
+            before = int(steps_now.min())
+            steps_now = np.asarray(pop.env_steps(state))
+            rows = chunk_rows(metrics, seeds)
+            for i, r in enumerate(rows):
+                r["step"], r["chunk"] = int(steps_now[i]), chunks
+                r["wall_s"] = wall_before + time.time() - t_start
+                if r.get("return") is not None:
+                    recent[i] = r["return"]
+            done = int(steps_now.min()) >= spec.steps
+            if spec.evals and (done or steps_now.min() >= evals_done * eval_every):
+                run_eval(rows, steps_now)
+            logger.write(rows)
+            known = [x for x in recent if x is not None]
+            bar.update(min(int(steps_now.min()), spec.steps) - before)
+            postfix = {"ret": f"{np.mean(known):.1f}" if known else "-"}
+            if last_eval:
+                postfix["eval"] = f"{np.mean(last_eval['eval_return']):.1f}"
+            bar.set_postfix(postfix, refresh=False)
+            if callback is not None:
+                callback({"chunk": chunks, "env_steps": steps_now, "rows": rows})
+            if done or time.time() - t_ckpt >= 60.0 * spec.checkpoint_minutes:
+                save(steps_now)
+        if ckpt.latest_step() != chunks:
+            save(steps_now)  # a finished run always ends on a checkpoint
+    finally:
+        bar.close()
+        logger.close()
+        ckpt.close()
+
+    _export(run_dir, spec, pop, state, steps_now, last_eval)
+    plot_learning_curve(run_dir)
+    return run_dir
+
+
+def _export(
+    run_dir: Path,
+    spec: RunSpec,
+    pop: Population,
+    state: Any,
+    steps_now: np.ndarray,
+    last_eval: dict[str, list[float]],
+) -> None:
+    summary = []
+    source_name = type(pop.source).__name__
+    for i in range(spec.seeds):
+        s = spec.seed + i
+        parts = pop.agent.export(pop.cfg, pop.env, unstack(state, i))
+        meta = dict(parts.meta)
+        meta.setdefault("env", spec.env)
+        meta.setdefault("algo", spec.algo)
+        meta.setdefault("obs_size", pop.env.obs_size)
+        meta.setdefault("action_size", pop.env.action_size)
+        meta.update(
+            seed=s,
+            name=f"{spec.algo}_s{s}",
+            preset=spec.preset,
+            train_steps=int(steps_now[i]),
+            source=source_name,
+            source_args=spec.source_args,
+            config=spec.config,
+            run_dir=str(run_dir),
+        )
+        for k, v in last_eval.items():
+            meta[k] = v[i]
+        meta["eval_episodes"] = spec.eval_episodes if last_eval else 0
+        pol = checkpoint.Policy(
+            meta=_jsonable(meta),
+            params=jax.device_get(parts.params),
+            normalizer=jax.device_get(parts.normalizer),
+            critic=jax.device_get(parts.critic),
+        )
+        path = checkpoint.save_policy(run_dir / "policies" / meta["name"], pol)
+        summary.append(
+            {
+                "seed": s,
+                "policy": str(path),
+                "env_steps": int(steps_now[i]),
+                **{k: v[i] for k, v in last_eval.items()},
+            }
+        )
+    (run_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.train",
+        description=(
+            "Train a population of RL agents on MuJoCo XLA (MJX): --seeds N agents with their "
+            "own keys, params, replay buffers and envs, in one jitted program."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog=(
+            "Config fields (network sizes, learning rates, envs per seed, updates per step, ...) "
+            "come from the preset and can be changed with --set; --list-config prints them. "
+            "Examples: --env hopper --algo sac --seeds 8 | --env inverted_pendulum --preset cpu "
+            "| --resume runs/hopper/sac-20260101-120000 --steps 2000000"
+        ),
+    )
+    p.add_argument("--env", default="hopper", help=f"environment: {', '.join(ENV_NAMES)}")
+    p.add_argument("--algo", default="sac", help=f"algorithm: {', '.join(ALGOS)}")
+    p.add_argument("--seeds", type=int, default=1, help="number of agents trained together")
+    p.add_argument("--seed", type=int, default=0, help="first seed; agent i uses PRNGKey(seed + i)")
+    p.add_argument(
+        "--steps",
+        type=float,
+        default=None,
+        help="env steps per agent (e.g. 1e6), rounded up to whole chunks; default: the preset's",
+    )
+    p.add_argument(
+        "--preset",
+        default="default",
+        help=f"hyperparameter preset: {', '.join(PRESETS)} (default: GPU-sized, paper: Spinning "
+        "Up's setting, cpu: a few minutes on a 2-core CPU, tiny: for tests)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a config field, e.g. --set hidden=64,64 --set learn_alpha=false (repeatable)",
+    )
+    p.add_argument("--list-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--out", default=None, help="run directory (default: runs/ENV/ALGO-TIME)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue the run in DIR from its last checkpoint (its settings are reused; "
+        "--steps may extend it)",
+    )
+    g = p.add_argument_group("evaluation (deterministic policy, episodes from d0)")
+    g.add_argument(
+        "--evals",
+        type=int,
+        default=None,
+        help="evaluations spread over the run, plus one before training (0: none); "
+        "default 10, or 4 with the cpu/tiny presets",
+    )
+    g.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="episodes per evaluation and seed; default 16, or 4 with the cpu/tiny presets",
+    )
+    g.add_argument(
+        "--eval-steps", type=int, default=1000, help="steps per evaluation episode (at most)"
+    )
+    g = p.add_argument_group("checkpoints and logging")
+    g.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=5.0,
+        help="minutes between orbax checkpoints (0: after every chunk); always one at the end",
+    )
+    g.add_argument(
+        "--checkpoint-replay",
+        default="auto",
+        choices=REPLAY_MODES,
+        help=f"put replay buffers in checkpoints: auto = when all seeds' buffers take "
+        f"<= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with empty buffers)",
+    )
+    g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
+    g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
+    g.add_argument(
+        "--compile-cache",
+        default=os.environ.get("RELAYJAX_JAX_CACHE", str(Path.home() / ".cache/relayjax/jax")),
+        help="JAX persistent compilation cache directory ('none' to disable); MJX compiles "
+        "slowly, so reruns start much faster with it",
+    )
+    add_source_args(p)
+    return p
+
+
+def _fail(msg: str) -> SystemExit:
+    return SystemExit(f"error: {msg}")
+
+
+def main(argv: Sequence[str] | None = None) -> Path | None:
+    """The CLI; returns the run directory (None for --list-config)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.compile_cache.lower() != "none" and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    source_keys = _source_defaults().keys()
+    source_args = {k: getattr(args, k) for k in source_keys}
+    steps = None
+    if args.steps is not None:
+        if args.steps != int(args.steps) or args.steps < 1:
+            raise _fail(f"--steps must be a positive whole number, got {args.steps}")
+        steps = int(args.steps)
+    common = dict(progress=not args.quiet, tensorboard=not args.no_tensorboard)
+
+    if args.resume is not None:
+        try:
+            spec = load_spec(args.resume)
+        except FileNotFoundError as e:
+            raise _fail(str(e)) from None
+        clash = [
+            f"--{k} {getattr(args, k)} (the run has {getattr(spec, k)})"
+            for k in ("env", "algo", "seeds", "seed", "preset")
+            if getattr(args, k) != parser.get_default(k) and getattr(args, k) != getattr(spec, k)
+        ]
+        if clash or args.overrides:
+            raise _fail(
+                "--resume reuses the run's own settings; drop "
+                + ", ".join(clash + (["--set"] if args.overrides else []))
+            )
+        try:
+            run_dir = resume(args.resume, steps, **common)
+        except ValueError as e:
+            raise _fail(str(e)) from None
+    else:
+        try:
+            agent = get_agent(args.algo)
+            if args.env not in ENV_NAMES:
+                raise ValueError(f"unknown env {args.env!r}; choose one of {', '.join(ENV_NAMES)}")
+            base = agent.default_config(args.env, check_preset(args.preset))
+            overrides = parse_overrides(base, args.overrides)
+            if args.list_config:
+                cfg = replace_config(base, overrides)
+                for f in dataclasses.fields(cfg):
+                    print(f"{f.name} = {getattr(cfg, f.name)!r}")
+                return None
+            spec = make_spec(
+                args.env,
+                args.algo,
+                args.seeds,
+                steps,
+                args.preset,
+                overrides,
+                source_args,
+                seed=args.seed,
+                evals=args.evals,
+                eval_episodes=args.eval_episodes,
+                eval_steps=args.eval_steps,
+                checkpoint_minutes=args.checkpoint_minutes,
+                checkpoint_replay=args.checkpoint_replay,
+            )
+        except (ValueError, NotImplementedError) as e:
+            raise _fail(str(e)) from None
+        out = Path(args.out) if args.out else default_run_dir(spec)
+        if (out / RUN_FILE).exists():
+            raise _fail(
+                f"{out} already holds a run; continue it with --resume {out} or choose another "
+                "--out"
+            )
+        run_dir = train(
+            spec.env,
+            spec.algo,
+            spec.seeds,
+            spec.steps,
+            out,
+            spec.preset,
+            overrides,
+            source_args,
+            seed=spec.seed,
+            evals=spec.evals,
+            eval_episodes=spec.eval_episodes,
+            eval_steps=spec.eval_steps,
+            checkpoint_minutes=spec.checkpoint_minutes,
+            checkpoint_replay=spec.checkpoint_replay,
+            **common,
+        )
+    if not args.quiet:
+        _print_summary(run_dir)
+    return run_dir
+
+
+def _print_summary(run_dir: Path) -> None:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    print(f"run: {run_dir}")
+    print(f"{'seed':>5} {'steps':>10} {'eval return':>12} {'failure rate':>13}  policy")
+    for r in summary:
+        ret, fail = r.get("eval_return"), r.get("eval_failure_rate")
+        ret_s = f"{ret:12.1f}" if ret is not None else f"{'-':>12}"
+        fail_s = f"{fail:13.2f}" if fail is not None else f"{'-':>13}"
+        print(f"{r['seed']:>5} {r['env_steps']:>10} {ret_s} {fail_s}  {r['policy']}")
+
+
+if __name__ == "__main__":
+    main()

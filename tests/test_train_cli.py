@@ -1,0 +1,195 @@
+"""The train CLI end to end on a tiny config: outputs, exported policies, crash + resume equal to
+an uninterrupted run, a population equal to single-seed runs, and one-line errors."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from relayjax import checkpoint, train
+
+# The tiny preset: 8 envs x 10 iterations = 80 steps a chunk, updates from step 500 on. Same
+# config and evaluation as tests/test_sac.py's learning run, so the compiled programs are shared.
+ENV, STEPS = "inverted_pendulum", 800
+ARGS = ["--env", ENV, "--algo", "sac", "--preset", "tiny", "--steps", str(STEPS)]
+ARGS += ["--eval-steps", "200", "--checkpoint-minutes", "0", "--quiet"]
+KWARGS = dict(preset="tiny", eval_steps=200, checkpoint_minutes=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    run_dir = train.main([*ARGS, "--seeds", "2", "--out", str(out)])
+    assert run_dir == out
+    return out
+
+
+def _policy(run_dir, seed):
+    return checkpoint.load_policy(run_dir / "policies" / f"sac_s{seed}.policy")
+
+
+def _assert_same_policy(a, b, exact=True):
+    for name in ("params", "normalizer", "critic"):
+        x_leaves, y_leaves = (jax.tree.leaves(getattr(p, name)) for p in (a, b))
+        pairs = zip(x_leaves, y_leaves, strict=True)
+        for x, y in pairs:
+            if exact:
+                np.testing.assert_array_equal(x, y, err_msg=name)
+            else:
+                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def _rows(run_dir):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in train.read_metrics(run_dir)]
+
+
+def test_cli_writes_policies_metrics_curve_and_checkpoints(cli_run):
+    assert sorted(p.name for p in (cli_run / "policies").iterdir()) == [
+        "sac_s0.policy",
+        "sac_s1.policy",
+    ]
+    assert (cli_run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any((cli_run / "tb" / "seed_0").iterdir()) and any((cli_run / "tb" / "seed_1").iterdir())
+    assert any((cli_run / "checkpoints").iterdir())
+    rows = train.read_metrics(cli_run)
+    for s in (0, 1):
+        mine = [r for r in rows if r["seed"] == s]
+        assert max(r["step"] for r in mine) == STEPS
+        assert sum(r.get("episodes", 0) for r in mine) > 0
+        assert len([r for r in mine if "eval_return" in r]) == 5  # before training + 4
+        assert any(np.isfinite(r["critic_loss"]) for r in mine if r.get("critic_loss") is not None)
+    summary = json.loads((cli_run / "summary.json").read_text())
+    assert [r["seed"] for r in summary] == [0, 1]
+
+
+def test_exported_policy_loads_and_acts(cli_run):
+    pol = _policy(cli_run, 1)
+    m = pol.meta
+    assert (m["env"], m["algo"], m["seed"], m["kind"]) == (ENV, "sac", 1, "tanh_gaussian")
+    assert (m["critic_kind"], m["hidden"], m["normalize"]) == ("twin_q", [32, 32], True)
+    assert m["train_steps"] == STEPS and 0.0 <= m["eval_failure_rate"] <= 1.0
+    assert np.isfinite(m["eval_return"])
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, m["obs_size"]))
+    a = checkpoint.act_fn(m)(pol.params, pol.normalizer, obs)
+    assert a.shape == (5, m["action_size"]) and float(jnp.max(jnp.abs(a))) <= 1.0
+    v = checkpoint.value_fn(m)(pol.params, pol.critic, pol.normalizer, obs)
+    assert v.shape == (5,) and bool(jnp.all(jnp.isfinite(v)))
+
+
+class _Crash(Exception):
+    pass
+
+
+def test_crash_then_resume_equals_uninterrupted_run(cli_run, tmp_path):
+    out = tmp_path / "crashed"
+
+    def crash_at_chunk_8(info):
+        # after chunk 8 ran and was logged, before its checkpoint: like a kill at that moment
+        # (updates started in chunk 7, so the resumed part trains)
+        if info["chunk"] == 8:
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        train.train(ENV, "sac", 2, STEPS, out, callback=crash_at_chunk_8, **KWARGS)
+    assert not (out / "policies").exists()
+    assert max(r["chunk"] for r in train.read_metrics(out)) == 8
+    assert checkpoint.TrainCheckpointer(out / "checkpoints").latest_step() == 7
+
+    train.main(["--resume", str(out), "--quiet"])
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _rows(out) == _rows(cli_run)  # no duplicated or missing rows, same numbers
+
+
+def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
+    out = tmp_path / "noreplay"
+
+    def crash(info):
+        if info["chunk"] == 8:
+            raise _Crash
+
+    kw = dict(KWARGS, checkpoint_replay="never", evals=0)
+    with pytest.raises(_Crash):
+        train.train(ENV, "sac", 2, STEPS, out, callback=crash, **kw)
+    train.resume(out, progress=False)
+    rows = [r for r in train.read_metrics(out) if r["seed"] == 0]
+    size = {r["chunk"]: r["buffer_size"] for r in rows}
+    assert size[7] == 7 * 80 and size[8] == 80  # the resumed chunk 8 began with an empty buffer
+    updates = {r["chunk"]: r["update_iters"] for r in rows}
+    assert updates[7] > 0 and updates[8] == 0  # and waits for learning_starts rows again
+    assert (out / "policies" / "sac_s0.policy").exists()
+
+
+def test_population_equals_single_seed_runs(cli_run, tmp_path):
+    for s in (0, 1):
+        out = tmp_path / f"single{s}"
+        # no evaluation: the parameters are what is compared, and it saves compiling one program
+        train.train(ENV, "sac", 1, STEPS, out, seed=s, evals=0, tensorboard=False, **KWARGS)
+        # equal up to float32 rounding (XLA orders a batched matmul's sums differently)
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=False)
+
+
+def test_existing_run_dir_is_refused_and_resume_of_finished_run_is_a_no_op(cli_run, tmp_path):
+    with pytest.raises(SystemExit, match="already holds a run"):
+        train.main([*ARGS, "--out", str(cli_run)])
+    copy = tmp_path / "copy"
+    shutil.copytree(cli_run, copy)
+    before = _policy(copy, 0)
+    train.main(["--resume", str(copy), "--quiet"])
+    _assert_same_policy(_policy(copy, 0), before)
+    with pytest.raises(SystemExit, match="reuses the run's own settings"):
+        train.main(["--resume", str(copy), "--algo", "td3"])
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "pong"], "unknown env 'pong'; choose one of humanoid"),
+        (["--algo", "dqn"], "unknown algorithm 'dqn'; choose one of sac"),
+        (["--preset", "huge"], "unknown preset 'huge'; choose one of default"),
+        (["--set", "bogus=1"], "unknown config field 'bogus'; allowed:"),
+        (["--set", "batch_size=big"], "batch_size takes an integer"),
+        (["--set", "gamma=1.5"], "gamma must be in"),
+        (["--set", "hidden"], "KEY=VALUE"),
+        (["--seeds", "0"], "--seeds must be >= 1"),
+        (["--steps", "-5"], "--steps must be a positive whole number"),
+        (["--checkpoint-minutes", "-1"], "--checkpoint-minutes must be >= 0"),
+        (["--resume", "/nonexistent/run"], "is not a run directory"),
+    ],
+)
+def test_bad_flags_give_one_line_errors(argv, message, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        train.main([*argv, "--out", str(tmp_path / "x"), "--quiet"])
+    text = str(e.value)
+    assert text.startswith("error: ") and message in text and "\n" not in text
+    assert not (tmp_path / "x").exists()
+
+
+def test_help_explains_every_flag():
+    parser = train.build_parser()
+    text = parser.format_help()
+    for action in parser._actions:
+        assert action.help, action.option_strings
+        for opt in action.option_strings:
+            assert opt in text
+
+
+def test_list_config_and_typed_overrides(capsys):
+    argv = ["--algo", "td3", "--preset", "cpu", "--set", "hidden=32,32", "--list-config"]
+    assert train.main(argv) is None
+    out = capsys.readouterr().out
+    assert "hidden = (32, 32)" in out and "policy_delay = 2" in out
+    cfg = train.get_agent("sac").default_config("hopper", "cpu")
+    got = train.parse_overrides(
+        cfg, ["hidden=64", "learn_alpha=false", "actor_lr=1", "total_steps=1e5", "activation=tanh"]
+    )
+    assert got == {
+        "hidden": (64,),
+        "learn_alpha": False,
+        "actor_lr": 1.0,
+        "total_steps": 100_000,
+        "activation": "tanh",
+    }
