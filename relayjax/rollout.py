@@ -9,7 +9,10 @@ whose dynamic part is a pytree `source_state`, with three pure functions:
   plan(source_state, env_state, key, value_fn)    -> ResetPlan   (rows for every env; see resets)
   observe(source_state, prev_snapshots, trans)    -> source_state (take in what was just visited)
 
-plus `metrics(source_state) -> dict` for logging. `value_fn(obs [N, obs_size]) -> [N]` is the
+plus `metrics(source_state) -> dict` for logging. A source may also define
+`plan_and_update(source_state, env_state, key, value_fn) -> (ResetPlan, source_state)`; the
+collector then calls it instead of `plan`, so that the source can record what it chose (the STA
+pool logs the value of its chosen candidates this way). `value_fn(obs [N, obs_size]) -> [N]` is the
 learner's own value estimate (Q(s, pi(s)) for SAC/TD3, V(s) for PPO), handed in by the trainer so
 that the source knows nothing of the learner. `D0Source` (ordinary resets) lives here; the STA pool
 is in `relayjax.sta`, the naive method's pool in `relayjax.naive`.
@@ -78,10 +81,14 @@ def collect_step(
     """One vectorised step: act, step, restart ended envs as the source plans, let it observe."""
     k_act, k_plan, k_reset = jax.random.split(key, 3)
     action = policy(carry.env.obs, k_act)
-    plan = source.plan(carry.source, carry.env, k_plan, value_fn)
+    plan_and_update = getattr(source, "plan_and_update", None)
+    if plan_and_update is not None:
+        plan, src = plan_and_update(carry.source, carry.env, k_plan, value_fn)
+    else:
+        plan, src = source.plan(carry.source, carry.env, k_plan, value_fn), carry.source
     prev = resets.current_snapshots(carry.env)
     env_state, trans = resets.step(env, carry.env, action, k_reset, plan)
-    return RolloutState(env_state, source.observe(carry.source, prev, trans)), trans
+    return RolloutState(env_state, source.observe(src, prev, trans)), trans
 
 
 def collect(

@@ -1,36 +1,232 @@
 """Builds the reset source a training run uses from its command-line flags.
 
-The CLI calls `add_source_args(parser)` and `build_source(env, args)`; nothing else in train.py
-knows which source it holds (ordinary d0 resets, the STA pool, or the naive method's pool).
+The CLI calls `add_source_args(parser)` and `build_source(env, args)`; nothing else
+in train.py knows which source it holds (ordinary d0 resets, the STA pool, or the naive method's
+pool). Every constant of STA and of the naive method is a flag; defaults are the paper's.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import Any
 
 from relayjax.envs import Env
+from relayjax.naive import NaiveSource
 from relayjax.rollout import D0Source, ResetSource
+from relayjax.sta import CHOICES, SCORES, STASource
+
+# gamma (candidates need score * gamma >= omega_max): the paper's 1.0 for Humanoid and 1.6 for
+# Walker2d / Hopper (appendix A, Table C). Ant was not tried by the paper; ours is 1.6: Ant
+# terminates only when its torso leaves a height band, so most of its states are controllable and
+# its score mostly measures speed, and a narrow band (1.0) would keep only its fastest states.
+DEFAULT_GAMMA = {"humanoid": 1.0, "walker2d": 1.6, "hopper": 1.6, "ant": 1.6}
+
+# flag -> (default, keyword of STASource.for_env); None defaults are resolved in build_source
+_STA_FLAGS: dict[str, tuple[Any, str]] = {
+    "sta_capacity": (100_000, "capacity"),
+    "sta_lambda": (50, "lam"),
+    "sta_eta": (0.75, "eta"),
+    "sta_candidates": (5, "num_candidates"),
+    "sta_gamma": (None, "gamma"),
+    "sta_min_pool": (1000, "min_pool"),
+    "sta_choice": ("q", "choice"),
+    "sta_score": ("sum", "score"),
+    "sta_epoch_env_steps": (4000, "epoch_env_steps"),
+    "sta_history": (65536, "history"),
+    "sta_stride": (1, "stride"),
+    "sta_avg_horizon": (None, "avg_horizon"),
+}
+_POOL_FLAGS = {"pool_p0": 0.9, "pool_steps": 100}
+_NAIVE_FLAGS = {"naive_eta": 0.75}
 
 
 def add_source_args(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("reset source (STA / naive method)")
+    """Adds the reset-source flags. Flags default to None so that build_source can tell a flag
+    given for the wrong method; the effective defaults are in the help texts."""
+    g = parser.add_argument_group(
+        "reset source: STA (paper sec. 3.2) or the naive method (sec. 3.1)",
+        "Without --sta / --init-states every episode starts from d0.",
+    )
     g.add_argument(
-        "--sta", action="store_true", help="Self-Trajectory Augmentation (paper sec. 3.2)"
+        "--sta",
+        action="store_true",
+        help="Self-Trajectory Augmentation: restart from the agent's own earlier states",
     )
     g.add_argument(
         "--init-states",
         nargs="+",
         metavar="FILE",
         default=None,
-        help="naive method: state files of pretrained agents to restart from",
+        help="naive method: relay state files (.npz) of N_a pretrained agents to restart from",
+    )
+    g.add_argument(
+        "--pool-p0",
+        type=float,
+        default=None,
+        metavar="P",
+        help="probability that an ended episode restarts from the pool (default 0.9)",
+    )
+    g.add_argument(
+        "--pool-steps",
+        type=int,
+        default=None,
+        metavar="L_R",
+        help="steps played from a pool state; the cut is a truncation, bootstrapped (default 100)",
+    )
+    g.add_argument(
+        "--sta-capacity",
+        type=int,
+        default=None,
+        metavar="N",
+        help="STA pool rows per seed, a FIFO ring (default 100000; a Humanoid state is 1.6 KB, "
+        "so 164 MB per seed, Hopper 25 MB)",
+    )
+    g.add_argument(
+        "--sta-lambda",
+        type=int,
+        default=None,
+        metavar="LAMBDA",
+        help="STA score = sum of the next LAMBDA rewards (default 50)",
+    )
+    g.add_argument(
+        "--sta-eta",
+        type=float,
+        default=None,
+        metavar="ETA",
+        help="STA admission: a state is admitted if its score beats omega, the threshold that the "
+        "top ETA of the latest epoch's states pass (default 0.75)",
+    )
+    g.add_argument(
+        "--sta-candidates",
+        type=int,
+        default=None,
+        metavar="N_C",
+        help="STA: candidates drawn per restart, the one with the lowest value is used (default 5)",
+    )
+    g.add_argument(
+        "--sta-gamma",
+        type=float,
+        default=None,
+        metavar="GAMMA",
+        help="STA: candidates need score * GAMMA >= omega_max (default per env: humanoid 1.0, "
+        "walker2d 1.6, hopper 1.6, ant 1.6 (ours, the paper did not run Ant), others 1.0)",
+    )
+    g.add_argument(
+        "--sta-min-pool",
+        type=int,
+        default=None,
+        metavar="N",
+        help="STA: no pool restart until N rows are candidates (default 1000)",
+    )
+    g.add_argument(
+        "--sta-choice",
+        choices=CHOICES,
+        default=None,
+        help="STA: pick the candidate with the lowest value (q, default) or the lowest value "
+        "divided by its score rate (q_rate, the original code's variant)",
+    )
+    g.add_argument(
+        "--sta-score",
+        choices=SCORES,
+        default=None,
+        help="STA score: sum of the next lambda rewards (sum, default) or the average reward to "
+        "the end of the segment (avg, the paper's appendix)",
+    )
+    g.add_argument(
+        "--sta-epoch-env-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="STA: env steps per epoch, over all envs of a seed; omega is recomputed at the end of "
+        "each epoch (default 4000, Spinning Up's epoch)",
+    )
+    g.add_argument(
+        "--sta-history",
+        type=int,
+        default=None,
+        metavar="ROWS",
+        help="STA: rows of the buffer of states waiting for their score, shared by the envs of a "
+        "seed (default 65536: Humanoid 107 MB; every state is a candidate while envs x horizon "
+        "fits, else every k-th, see --sta-stride)",
+    )
+    g.add_argument(
+        "--sta-stride",
+        type=int,
+        default=None,
+        metavar="K",
+        help="STA: at least every K-th state of each env becomes a candidate; raised "
+        "automatically until envs x ceil(horizon / K) fits --sta-history (default 1)",
+    )
+    g.add_argument(
+        "--sta-avg-horizon",
+        type=int,
+        default=None,
+        metavar="H",
+        help="STA --sta-score avg: a state is scored at its segment's end or after H steps "
+        "(default the episode length, which never binds)",
+    )
+    g.add_argument(
+        "--naive-eta",
+        type=float,
+        default=None,
+        metavar="ETA",
+        help="naive method: keep the states of each agent's top ETA episodes by return "
+        "(default 0.75)",
     )
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _given(args: argparse.Namespace, names: Any) -> list[str]:
+    return [_flag(n) for n in names if getattr(args, n, None) is not None]
+
+
 def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
-    if getattr(args, "sta", False) and getattr(args, "init_states", None):
+    """The reset source the flags ask for (`args` may hold other flags too). Bad flags exit
+    with a one-line error naming the flag and what is allowed."""
+    sta = bool(getattr(args, "sta", False))
+    files = getattr(args, "init_states", None)
+    if sta and files:
         raise SystemExit("error: --sta and --init-states are mutually exclusive")
-    if getattr(args, "sta", False):
-        raise SystemExit("error: --sta is not available yet")
-    if getattr(args, "init_states", None):
-        raise SystemExit("error: --init-states is not available yet")
-    return D0Source()
+    stray = []
+    if not sta:
+        stray += _given(args, _STA_FLAGS)
+    if not files:
+        stray += _given(args, _NAIVE_FLAGS)
+    if not sta and not files:
+        stray += _given(args, _POOL_FLAGS)
+    if stray:
+        raise SystemExit(f"error: {', '.join(stray)} need --sta or --init-states, as named")
+    pool = {
+        k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in _POOL_FLAGS.items()
+    }
+    try:
+        if sta:
+            kw = {}
+            for name, (default, key) in _STA_FLAGS.items():
+                value = getattr(args, name, None)
+                kw[key] = default if value is None else value
+            if kw["gamma"] is None:
+                kw["gamma"] = DEFAULT_GAMMA.get(env.name, 1.0)
+            src = STASource.for_env(
+                env,
+                p0=pool["pool_p0"],
+                segment_steps=pool["pool_steps"],
+                **kw,
+            )
+        elif files:
+            eta = args.naive_eta if getattr(args, "naive_eta", None) is not None else 0.75
+            src = NaiveSource.from_files(
+                env, files, eta=eta, p0=pool["pool_p0"], segment_steps=pool["pool_steps"]
+            )
+            for w in src.warnings:
+                print(f"warning: {w}", file=sys.stderr)
+        else:
+            return D0Source()
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(src.describe(), file=sys.stderr)
+    return src
