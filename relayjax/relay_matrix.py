@@ -51,7 +51,22 @@ from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
 
-_ALGO_ORDER = ("sac", "td3", "ppo", "sappo", "sa_ppo", "sa-ppo", "atla", "atla_ppo", "atla-ppo")
+# `method` (written by relayjax.train) is the algorithm, or "sta" / "naive" for SAC trained with
+# those reset sources: the columns of the paper's tables 1 and 4
+DEFAULT_GROUP_BY = ("method",)
+_ALGO_ORDER = (
+    "sac",
+    "naive",
+    "sta",
+    "td3",
+    "ppo",
+    "sappo",
+    "sa_ppo",
+    "sa-ppo",
+    "atla",
+    "atla_ppo",
+    "atla-ppo",
+)
 PAIRS_FORMAT = "relayjax.pair/1"
 
 
@@ -79,7 +94,7 @@ def _group_key(group: str) -> tuple:
 def load_agents(
     paths: Sequence[str | os.PathLike],
     test_only: Sequence[str | os.PathLike] = (),
-    group_by: Sequence[str] = ("algo",),
+    group_by: Sequence[str] = DEFAULT_GROUP_BY,
 ) -> tuple[Env, list[Agent]]:
     """Policy files (or directories searched recursively) -> the env and the agents.
 
@@ -100,6 +115,8 @@ def load_agents(
             continue
         pol = checkpoint.load_policy(path)
         parts = [str(pol.meta[k]) for k in group_by if pol.meta.get(k) not in (None, "")]
+        if not parts and tuple(group_by) == DEFAULT_GROUP_BY and pol.meta.get("algo"):
+            parts = [str(pol.meta["algo"])]  # policies exported before `method` existed
         if not parts:
             raise ValueError(f"{path}: meta has none of the --group-by keys {list(group_by)}")
         a = Agent(Path(path), sha, pol, pol.name, "+".join(parts), is_stranger)
@@ -462,7 +479,7 @@ def relay_matrix(
     protocol: Protocol | None = None,
     *,
     test_only: Sequence[str | os.PathLike] = (),
-    group_by: Sequence[str] = ("algo",),
+    group_by: Sequence[str] = DEFAULT_GROUP_BY,
     keep_bad_strangers: bool = False,
     max_batch: int = 8192,
     agents_per_call: int | None = None,
@@ -765,8 +782,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--group-by",
-        default="algo",
-        help="comma-separated meta keys that name a row/column (default: algo)",
+        default=",".join(DEFAULT_GROUP_BY),
+        help="comma-separated meta keys that name a row/column (default: method, i.e. the "
+        "algorithm, or sta / naive for SAC with those resets; falls back to algo)",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

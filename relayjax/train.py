@@ -722,6 +722,10 @@ def _export(
 ) -> None:
     summary = []
     source_name = type(pop.source).__name__
+    # what the paper's tables call the agent: its algorithm, or the reset method trained with SAC
+    # ("sta", "naive"; "td3+sta" etc. for the combinations the paper did not try)
+    tag = {"STASource": "sta", "NaiveSource": "naive"}.get(source_name)
+    method = spec.algo if tag is None else (tag if spec.algo == "sac" else f"{spec.algo}+{tag}")
     for i in range(spec.seeds):
         s = spec.seed + i
         parts = pop.agent.export(pop.cfg, pop.env, unstack(state, i))
@@ -732,10 +736,11 @@ def _export(
         meta.setdefault("action_size", pop.env.action_size)
         meta.update(
             seed=s,
-            name=f"{spec.algo}_s{s}",
+            name=f"{method}_s{s}",
             preset=spec.preset,
             train_steps=int(steps_now[i]),
             source=source_name,
+            method=method,
             source_args=spec.source_args,
             config=spec.config,
             run_dir=str(run_dir),
