@@ -99,7 +99,8 @@ class FrameRenderer:
     (or call close()) to free the GL context.
 
     camera: the name of a camera of the model (brax's Hopper / Walker2d / Ant / Humanoid have a
-    'track' camera that follows the robot), or 'free' for a tracking camera on body 1.
+    'track' camera that follows the robot), 'free' for a tracking camera on body 1, or 'auto':
+    'track' if the model has it, else 'free'.
     """
 
     def __init__(
@@ -107,7 +108,7 @@ class FrameRenderer:
         model: Any,
         width: int = 480,
         height: int = 360,
-        camera: str = "track",
+        camera: str = "auto",
         backend: str = "auto",
     ):
         import mujoco
@@ -138,6 +139,8 @@ class FrameRenderer:
         mj = self._mj
         cam = mj.MjvCamera()
         names = [self.model.camera(i).name for i in range(self.model.ncam)]
+        if camera == "auto":
+            camera = "track" if "track" in names else "free"
         if camera in names:
             cam.type = mj.mjtCamera.mjCAMERA_FIXED
             cam.fixedcamid = names.index(camera)
@@ -148,7 +151,9 @@ class FrameRenderer:
             cam.elevation = -15.0
             cam.azimuth = 90.0
         else:
-            raise ValueError(f"unknown camera {camera!r}; this model has {names + ['free']}")
+            raise ValueError(
+                f"unknown camera {camera!r}; this model has {names + ['free', 'auto']}"
+            )
         return cam
 
     def render(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
@@ -375,7 +380,7 @@ def render_relay(
     width: int = 480,
     height: int = 360,
     fps: float = 30.0,
-    camera: str = "track",
+    camera: str = "auto",
     backend: str = "auto",
     after_fail: int = 60,
     pause: int = 10,
@@ -459,7 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=480)
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--fps", type=float, default=30.0, help="target frame rate (real time)")
-    p.add_argument("--camera", default="track", help="a camera of the model, or 'free'")
+    p.add_argument(
+        "--camera", default="auto", help="a camera of the model, 'free', or 'auto' (track if any)"
+    )
     p.add_argument("--gl", default="auto", choices=("auto", *GL_BACKENDS), help="OpenGL backend")
     p.add_argument(
         "--after-fail", type=int, default=60, help="steps shown after the test agent fails (-1 all)"
