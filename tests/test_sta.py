@@ -528,12 +528,19 @@ def test_cli_errors_are_one_line(hopper):
 
 # ------------------------------------------------------------------------------ end to end
 
+# pinned here rather than taken from the 'tiny' preset, so that preset changes keep this valid:
+# 4 envs x 10 steps = 40 env steps per chunk, updates from the second chunk on
+TINY = {
+    "num_envs": 4, "chunk_iters": 10, "updates_per_step": 2, "batch_size": 32,
+    "buffer_size": 4096, "learning_starts": 64, "random_steps": 64, "hidden": (16, 16),
+}  # fmt: skip
 STA_ARGV = [
     "--env", "hopper", "--algo", "sac", "--preset", "tiny", "--sta", "--evals", "0",
     "--quiet", "--no-tensorboard", "--sta-min-pool", "10", "--sta-epoch-env-steps", "40",
     "--sta-lambda", "5", "--pool-steps", "10", "--sta-history", "64", "--sta-capacity", "256",
 ]  # fmt: skip
-STA_KEYS = ("sta_pool_size", "sta_eligible", "sta_pool_score", "sta_omega", "sta_omega_max")
+for _k, _v in TINY.items():
+    STA_ARGV += ["--set", f"{_k}={','.join(map(str, _v)) if isinstance(_v, tuple) else _v}"]
 
 
 @pytest.mark.slow
@@ -568,7 +575,7 @@ def test_sac_training_chunk_with_sta_makes_no_host_transfer():
 
     args = train.build_parser().parse_args(STA_ARGV)
     source_args = {k: getattr(args, k) for k in train._source_defaults()}
-    spec = train.make_spec("hopper", "sac", 1, 40, "tiny", {}, source_args, evals=0)
+    spec = train.make_spec("hopper", "sac", 1, 40, "tiny", TINY, source_args, evals=0)
     pop = train.build_population(spec)
     state = pop.init(pop.keys)
     state, _ = pop.chunk(state)  # compile (and a first chunk) outside the guard
