@@ -188,6 +188,11 @@ def make_spec(
     agent = get_agent(algo)
     check_preset(preset)
     cfg = replace_config(agent.default_config(env_name, preset), dict(overrides or {}))
+    # An explicit --steps is the run's budget: schedules that read cfg.total_steps (PPO's LR
+    # annealing, SA-PPO's eps ramp) must plan for it, unless total_steps was set on its own.
+    has_total = "total_steps" in {f.name for f in dataclasses.fields(cfg)}
+    if steps is not None and steps >= 1 and has_total and "total_steps" not in (overrides or {}):
+        cfg = replace_config(cfg, {"total_steps": int(steps)})
     if hasattr(agent, "check"):
         cfg = agent.check(cfg)
     if seeds < 1:
@@ -774,21 +779,34 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m relayjax.train",
         description=(
-            "Train a population of RL agents on MuJoCo XLA (MJX): --seeds N agents with their "
-            "own keys, params, replay buffers and envs, in one jitted program."
+            "Train a population of RL agents on MuJoCo XLA (MJX): --seeds N agents with their\n"
+            "own keys, params, replay buffers and envs, in one jitted program. Writes metrics,\n"
+            "TensorBoard logs, checkpoints, one .policy per seed and a learning-curve PNG to --out."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
-            "Config fields (network sizes, learning rates, envs per seed, updates per step, ...) "
-            "come from the preset and can be changed with --set; --list-config prints them. "
-            "Examples: --env hopper --algo sac --seeds 8 | --env inverted_pendulum --preset cpu "
-            "| --resume runs/hopper/sac-20260101-120000 --steps 2000000"
+            "Config fields (network sizes, learning rates, envs per seed, updates per step, ...)\n"
+            "come from the preset and can be changed with --set; --list-config prints them.\n\n"
+            "examples:\n"
+            "  python -m relayjax.train --env hopper --algo sac --seeds 8\n"
+            "  python -m relayjax.train --env inverted_pendulum --algo td3 --preset cpu\n"
+            "  python -m relayjax.train --env hopper --sta --seeds 4 --set hidden=128,128\n"
+            "  python -m relayjax.train --resume runs/hopper/sac-20260101-120000 --steps 2e6"
         ),
     )
-    p.add_argument("--env", default="hopper", help=f"environment: {', '.join(ENV_NAMES)}")
-    p.add_argument("--algo", default="sac", help=f"algorithm: {', '.join(ALGOS)}")
-    p.add_argument("--seeds", type=int, default=1, help="number of agents trained together")
-    p.add_argument("--seed", type=int, default=0, help="first seed; agent i uses PRNGKey(seed + i)")
+    p.add_argument(
+        "--env", default="hopper", help=f"environment: {', '.join(ENV_NAMES)} (default hopper)"
+    )
+    p.add_argument("--algo", default="sac", help=f"algorithm: {', '.join(ALGOS)} (default sac)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="number of agents trained together in one program (default 1)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="first seed; agent i uses PRNGKey(seed + i) (default 0)"
+    )
     p.add_argument(
         "--steps",
         type=float,
@@ -798,8 +816,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--preset",
         default="default",
-        help=f"hyperparameter preset: {', '.join(PRESETS)} (default: GPU-sized, paper: Spinning "
-        "Up's setting, cpu: a few minutes on a 2-core CPU, tiny: for tests)",
+        help=f"hyperparameter preset: {', '.join(PRESETS)}. default: sized for a GPU (the "
+        "default); paper: Spinning Up's setting; cpu: a few minutes on a 2-core CPU; tiny: tests",
     )
     p.add_argument(
         "--set",
@@ -833,20 +851,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes per evaluation and seed; default 16, or 4 with the cpu/tiny presets",
     )
     g.add_argument(
-        "--eval-steps", type=int, default=1000, help="steps per evaluation episode (at most)"
+        "--eval-steps",
+        type=int,
+        default=1000,
+        help="steps per evaluation episode, at most (default 1000)",
     )
     g = p.add_argument_group("checkpoints and logging")
     g.add_argument(
         "--checkpoint-minutes",
         type=float,
         default=5.0,
-        help="minutes between orbax checkpoints (0: after every chunk); always one at the end",
+        help="minutes between orbax checkpoints (default 5; 0: after every chunk); always one at "
+        "the end",
     )
     g.add_argument(
         "--checkpoint-replay",
         default="auto",
         choices=REPLAY_MODES,
-        help=f"put replay buffers in checkpoints: auto = when all seeds' buffers take "
+        help=f"put replay buffers in checkpoints: auto (default) = when all seeds' buffers take "
         f"<= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with empty buffers)",
     )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
@@ -854,8 +876,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--compile-cache",
         default=os.environ.get("RELAYJAX_JAX_CACHE", str(Path.home() / ".cache/relayjax/jax")),
-        help="JAX persistent compilation cache directory ('none' to disable); MJX compiles "
-        "slowly, so reruns start much faster with it",
+        help="JAX persistent compilation cache directory, 'none' to disable (default "
+        "$RELAYJAX_JAX_CACHE or ~/.cache/relayjax/jax); MJX compiles slowly, so reruns start "
+        "much faster with it",
     )
     add_source_args(p)
     return p
