@@ -16,7 +16,7 @@ Two ways in:
   evaluation itself).
 
     python -m relayjax.analysis.q_detection results/hopper --out results/hopper/q_detection
-    python -m relayjax.analysis.q_detection results/hopper --test-groups sac sac+sta --out DIR
+    python -m relayjax.analysis.q_detection results/hopper --test-groups sac sta --out DIR
 
 Output (`DetectionResult.write`): detection.{md,tex,csv} (one row per test group x stranger
 group), detection_pairs.csv (one row per pair, with its AUC), detection_states.csv (one row per
@@ -57,11 +57,17 @@ _SOURCE_TAGS = {"STASource": "sta", "NaiveSource": "naive"}
 
 
 def agent_group(meta: Mapping[str, Any]) -> str:
-    """A policy's group for tables: its algo, with '+sta' / '+naive' for agents trained with the
-    STA pool or the naive method (so that SAC and STA test agents get rows of their own)."""
+    """A policy's group for tables: its `method` as exported by relayjax.train (the algorithm, or
+    'sta' / 'naive' for SAC trained with those reset sources, 'td3+sta' etc. otherwise), so that
+    SAC and STA test agents get rows of their own; for policies without one, the same name built
+    from its algo and reset source."""
+    if meta.get("method"):
+        return str(meta["method"])
     algo = str(meta.get("algo", "?"))
     tag = _SOURCE_TAGS.get(str(meta.get("source", "")))
-    return f"{algo}+{tag}" if tag else algo
+    if tag is None:
+        return algo
+    return tag if algo == "sac" else f"{algo}+{tag}"
 
 
 def value_label(meta: Mapping[str, Any]) -> str:
@@ -356,7 +362,7 @@ def detect_from_matrix(
 
     tests: labels (as in pairs.csv) or policy file paths of the test agents to analyse; default:
       every test agent with a critic. test_groups: keep only these `agent_group`s ('sac',
-      'sac+sta', ...). A test agent that was no stranger has no state file of its own; its own
+      'sta', ...). A test agent that was no stranger has no state file of its own; its own
       states are then generated (`generate_own`) and cached under `own_cache` if given.
     """
     from relayjax import relay_matrix as rm
@@ -672,7 +678,8 @@ def plot_value_histograms(data: DetectionResult, path: str | os.PathLike) -> Pat
         v = np.concatenate([p.value for p in ps])
         f = np.concatenate([p.failed for p in ps])
         own = [o.value for o in data.own if o.test_group == tg]
-        panels[f"test {tg} / stranger {sg}  (AUC {r['auc']:.2f})"] = {
+        auc = f"{r['auc']:.2f}" if math.isfinite(r["auc"]) else "- (one class only)"
+        panels[f"test {tg} / stranger {sg}  (AUC {auc})"] = {
             "failed": v[f],
             "passed": v[~f],
             "own states": np.concatenate(own) if own else np.zeros(0),
@@ -755,7 +762,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=None,
         metavar="GROUP",
-        help="only test agents of these groups (algo, or algo+sta / algo+naive), e.g. sac sac+sta",
+        help="only test agents of these groups (their method: sac, sta, naive, td3, ...), "
+        "e.g. sac sta",
     )
     p.add_argument(
         "--no-own",
