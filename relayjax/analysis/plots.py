@@ -72,8 +72,9 @@ def scatter_groups(
 ) -> Path:
     """A 2-D scatter of points xy [N, 2], coloured by group index groups [N] (0..G-1, names [G]).
 
-    `order` is the drawing order of the groups (later ones on top); `sizes` a marker size per
-    group. Groups with no points are left out of the legend.
+    `order` is the drawing order of the groups (later ones on top); `sizes` a relative marker
+    size per group (1 = the default for N points). Groups with no points are left out of the
+    legend.
     """
     xy = np.asarray(xy)
     groups = np.asarray(groups)
@@ -82,11 +83,13 @@ def scatter_groups(
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
     colors = list(colors) if colors is not None else [color(i) for i in range(len(names))]
+    # markers sized for the number of points: dots for the paper's 30000, discs for a handful
+    base = float(np.clip(3000.0 / max(len(groups), 1), 2.0, 40.0))
     for g in order if order is not None else range(len(names)):
         m = groups == g
         if not np.any(m):
             continue
-        s = sizes[g] if sizes is not None else 4.0
+        s = base * (sizes[g] if sizes is not None else 1.0)
         ax.scatter(
             xy[m, 0],
             xy[m, 1],

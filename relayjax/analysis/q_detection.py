@@ -288,7 +288,8 @@ def detect(
     whose meta 'agent' is the test agent's name is its own: not a relay pair, but the states of
     "Q on own states" (names must be unique). `own_states[i]` overrides that for test i; with
     neither and `generate_own`, the agent's own states are generated under `protocol`.
-    Groups default to `agent_group` (tests) and the state set's meta 'algo' (strangers).
+    Groups default to `agent_group` (tests) and the state set's meta 'method' or 'algo'
+    (strangers).
     All test agents run from each stranger's states in one vmapped call (the test agent that owns
     the states too, its row dropped: one compiled shape for every stranger); `chunk` and
     `max_batch` are relay_evaluate's.
@@ -307,7 +308,7 @@ def detect(
     s_groups = (
         list(stranger_groups)
         if stranger_groups is not None
-        else [str(s.meta.get("algo", "?")) for s in state_sets]
+        else [str(s.meta.get("method") or s.meta.get("algo", "?")) for s in state_sets]
     )
     if len(t_groups) != len(tests) or len(s_groups) != len(state_sets):
         raise ValueError("test_groups / stranger_groups need one entry per test / state set")

@@ -259,7 +259,7 @@ def plot_by_agent(smap: StateMap, path: str | os.PathLike, title: str | None = N
         else:
             colors.append(plots.color(k))
             k += 1
-    sizes = [2.0 if g in extra else 4.0 for g in range(len(smap.names))]
+    sizes = [0.5 if g in extra else 1.0 for g in range(len(smap.names))]
     title = (
         title
         or f"t-SNE of states ({smap.info['backend']}, perplexity {smap.info['perplexity']:.0f})"
