@@ -219,6 +219,9 @@ def test_failure_definition_tables(matrix_dir, tmp_path):
         assert plots.check_png(tmp_path / f"bars_{name}.png")
     with pytest.raises(ValueError, match=r"test group\(s\) \['ppo'\] not in"):
         ablations.failure_definition_tables(out, ("ppo",), tmp_path)
+    assert ablations.main(["failure", "--matrix", str(out), "--out", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "table_thr.md").is_file()
+    assert ablations.main(["failure", "--out", str(tmp_path)]) == 2  # no --matrix
 
 
 def test_variants_carry_the_ablated_flags():
@@ -358,6 +361,17 @@ def test_tsne_figures_on_tiny_states(tmp_path, hopper, agents, state_sets):
     for j, a in enumerate(agents):
         got = [int(r[f"failed_{a.name}"]) for r in sorted(mine, key=lambda r: int(r["row"]))]
         np.testing.assert_array_equal(got, direct[j].astype(int))
+
+
+def test_tsne_cli(matrix_dir, tmp_path, capsys):
+    files = [str(f) for f in sorted((matrix_dir[0] / "states").glob("*.npz"))]
+    argv = ["--states", *files, "--out", str(tmp_path), "--perplexity", "3", "--backend", "sklearn"]
+    assert tsne.main(argv) == 0
+    assert plots.check_png(tmp_path / "tsne_agents.png")
+    n = sum(len(relay.load_states(f)) for f in files)
+    assert len(read_csv(tmp_path / "tsne_points.csv")) == n
+    assert tsne.main(["--states", str(tmp_path / "nope.npz"), "--out", str(tmp_path)]) == 2
+    assert "no state file" in capsys.readouterr().err
 
 
 def test_state_map_groups_and_pool(state_sets):

@@ -538,6 +538,21 @@ def _value(text: str) -> Any:
     return text
 
 
+def _cli_protocol(args: argparse.Namespace) -> Protocol:
+    # shorter L' at 1/4 and 1/2 of L, return thresholds at 1/2, 1 and 3/2 of L (rewards ~1/step)
+    ell = int(args.length)
+    lengths = tuple(sorted({max(1, ell // 4), max(1, ell // 2), ell}))
+    return Protocol(
+        episodes=args.episodes,
+        horizon=args.horizon,
+        eta=TINY_PROTOCOL.eta,
+        states_per_episode=args.states_per_episode,
+        length=ell,
+        lengths=lengths,
+        thresholds=(0.5 * ell, 1.0 * ell, 1.5 * ell),
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m relayjax.analysis.ablations",
@@ -555,7 +570,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=float, default=None, help="env steps per agent")
     p.add_argument("--preset", default="tiny", help="training preset (tiny, cpu, default, paper)")
     p.add_argument("--num-pretrained", type=int, default=2, help="N_a for the l_r ablation")
-    p.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
+    g = p.add_argument_group("relay protocol (default: a tiny one; --paper-protocol: the paper's)")
+    g.add_argument("--paper-protocol", action="store_true", help="M=200, T=1000, K=5, L=500")
+    g.add_argument("--episodes", type=int, default=TINY_PROTOCOL.episodes, help="M")
+    g.add_argument("--horizon", type=int, default=TINY_PROTOCOL.horizon, help="T")
+    g.add_argument("--length", type=int, default=TINY_PROTOCOL.length, help="L")
+    g.add_argument(
+        "--states-per-episode", type=int, default=TINY_PROTOCOL.states_per_episode, help="K"
+    )
     p.add_argument("--no-baseline", action="store_true", help="no plain SAC column")
     p.add_argument("--matrix", default=None, help="'failure': the relay_matrix output directory")
     p.add_argument("--test-groups", nargs="+", default=["sac"], help="'failure': test groups")
@@ -584,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             seeds=args.seeds,
             steps=None if args.steps is None else int(args.steps),
             preset=args.preset,
-            protocol=Protocol() if args.paper_protocol else None,
+            protocol=Protocol() if args.paper_protocol else _cli_protocol(args),
             num_pretrained=args.num_pretrained,
             baseline=not args.no_baseline,
             progress=True,
