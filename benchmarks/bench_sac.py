@@ -167,6 +167,7 @@ def our_overrides(s: dict[str, Any], chunk_iters: int) -> dict[str, Any]:
         "alpha_lr": 3e-4,
         "target_entropy_per_dim": -0.5,
         "chunk_iters": chunk_iters,
+        "update_unroll": int(s.get("unroll", 1)),
     }
 
 
@@ -255,11 +256,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--chunk-iters", type=int, default=100, help="vectorised steps per chunk")
     p.add_argument("--pop-seeds", type=int, default=8)
     p.add_argument("--repeats", type=int, default=5, help="timed chunks for pop / profile")
+    p.add_argument(
+        "--unroll",
+        default="1",
+        help="comma-separated unroll factors of our update loop to try in 'ours' (the first is "
+        "the one compared with brax and used by pop / profile), e.g. 1,4",
+    )
     p.add_argument("--out", default=None, help="JSON file to add results to")
     p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
     args = p.parse_args(argv)
 
-    s = QUICK if args.quick else MATCHED
+    unrolls = [int(u) for u in args.unroll.split(",") if u.strip()]
+    s = {**(QUICK if args.quick else MATCHED), "unroll": unrolls[0]}
     steps = int(2_000 if args.quick else args.steps)
     evals = 2 if args.quick else args.evals
     chunk_iters = 5 if args.quick else args.chunk_iters
@@ -293,9 +301,14 @@ def main(argv: list[str] | None = None) -> None:
             r["brax"] = run_brax(env_name, s, steps, evals, 128 if not args.quick else 4)
             save()
         if "ours" in parts:
-            print(f"[{env_name}] relayjax SAC, {steps} steps", flush=True)
-            r["ours"] = run_ours(env_name, s, steps, evals, chunk_iters, eval_eps)
-            save()
+            for i, u in enumerate(unrolls):
+                print(f"[{env_name}] relayjax SAC, {steps} steps, unroll {u}", flush=True)
+                key = "ours" if i == 0 else f"ours_unroll{u}"
+                r[key] = {
+                    **run_ours(env_name, {**s, "unroll": u}, steps, evals, chunk_iters, eval_eps),
+                    "unroll": u,
+                }
+                save()
         if "pop" in parts:
             print(f"[{env_name}] population: {pop_seeds} seeds vs 1", flush=True)
             one = steady_sps(env_name, s, 1, chunk_iters, repeats)
@@ -345,6 +358,11 @@ def main(argv: list[str] | None = None) -> None:
         if "profile" in r:
             row["update share"] = r["profile"]["update_share"]
         rows.append(row)
+        for key in sorted(k for k in r if k.startswith("ours_unroll")):
+            v = r[key]
+            variant = {"env": f"{env_name} ({key})", "ours sps": v["steps_per_s"]}
+            variant.update({"ours compile s": v["compile_s"], "ours ret": v["final_return"]})
+            rows.append(variant)
     save()
     cols = ["env", "brax sps", "ours sps", "speedup", "ours compile s", "same wall s"]
     cols += ["brax ret@wall", "ours ret@wall", "brax ret", "ours ret", "pop/seed ratio"]

@@ -594,6 +594,13 @@ def _run(
             file=sys.stderr,
         )
 
+    if progress:
+        print(
+            f"{spec.algo} on {spec.env}, {spec.seeds} seed(s): tracing and compiling (minutes on a "
+            "CPU the first time; the compile cache makes reruns faster)",
+            file=sys.stderr,
+            flush=True,
+        )
     abstract = jax.eval_shape(pop.init, pop.keys)
     rb = replay_bytes(abstract)
     save_replay = spec.checkpoint_replay == "always" or (

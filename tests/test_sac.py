@@ -226,7 +226,7 @@ def sac_run(tmp_path_factory):
         "inverted_pendulum",
         "sac",
         seeds=2,
-        steps=12_000,
+        steps=None,  # the tiny preset's 12000 steps
         out=out,
         preset="tiny",
         evals=2,

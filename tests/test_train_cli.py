@@ -14,9 +14,13 @@ from relayjax import checkpoint, train
 # The tiny preset: 8 envs x 10 iterations = 80 steps a chunk, updates from step 500 on. Same
 # config and evaluation as tests/test_sac.py's learning run, so the compiled programs are shared.
 ENV, STEPS = "inverted_pendulum", 800
+# (total_steps is pinned to the preset's 12000: an explicit --steps would otherwise write itself
+# into the config, and a different config means retracing the same programs)
 ARGS = ["--env", ENV, "--algo", "sac", "--preset", "tiny", "--steps", str(STEPS)]
+ARGS += ["--set", "total_steps=12000"]
 ARGS += ["--eval-steps", "200", "--checkpoint-minutes", "0", "--quiet"]
 KWARGS = dict(preset="tiny", eval_steps=200, checkpoint_minutes=0, progress=False)
+KWARGS["overrides"] = {"total_steps": 12_000}
 
 
 @pytest.fixture(scope="module")

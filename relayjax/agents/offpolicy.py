@@ -58,6 +58,10 @@ class OffPolicyConfig:
     actor_lr: float = 6e-4
     critic_lr: float = 6e-4
     reward_scale: float = 1.0
+    # loop unrolling of the gradient updates within one vectorised step: on a GPU each loop
+    # iteration costs a host round trip for its condition, so unrolling trades compile time for
+    # fewer of them (see benchmarks/bench_sac.py --unroll)
+    update_unroll: int = 1
     # networks
     hidden: tuple[int, ...] = (256, 256)
     activation: str = "relu"
@@ -77,6 +81,7 @@ class OffPolicyConfig:
 def check_config(cfg: OffPolicyConfig) -> OffPolicyConfig:
     """Raises ValueError naming the first bad field; returns cfg."""
     positive = ("num_envs", "updates_per_step", "batch_size", "chunk_iters", "buffer_size")
+    positive += ("update_unroll",)
     for name in positive:
         if int(getattr(cfg, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")

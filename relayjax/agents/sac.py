@@ -225,7 +225,7 @@ class SACLearnerFns:
             batch, e = xs
             return update_step(cfg, lr, batch, e[0], e[1])
 
-        learner, metrics = jax.lax.scan(body, learner, (batches, eps))
+        learner, metrics = jax.lax.scan(body, learner, (batches, eps), unroll=cfg.update_unroll)
         return learner, jax.tree.map(jnp.mean, metrics)
 
 

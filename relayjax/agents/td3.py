@@ -158,7 +158,7 @@ def run_updates(
             lr, loss_pi = actor_step(cfg, lr, last, a_size)
             return lr, (m, loss_pi)
 
-        learner, (m, loss_pi) = jax.lax.scan(group, learner, xs)
+        learner, (m, loss_pi) = jax.lax.scan(group, learner, xs, unroll=cfg.update_unroll)
         metrics = jax.tree.map(jnp.mean, m)
         metrics["actor_loss"] = jnp.mean(loss_pi)
         return learner, metrics
@@ -176,7 +176,9 @@ def run_updates(
         )
         return (lr, n + 1), (m, loss_pi, due)
 
-    (learner, _), (m, loss_pi, due) = jax.lax.scan(step, (learner, grad_steps), (batches, noise))
+    (learner, _), (m, loss_pi, due) = jax.lax.scan(
+        step, (learner, grad_steps), (batches, noise), unroll=cfg.update_unroll
+    )
     metrics = jax.tree.map(jnp.mean, m)
     metrics["actor_loss"] = offpolicy.masked_mean(loss_pi, due)
     return learner, metrics
