@@ -619,8 +619,8 @@ def _run(
     restored = resuming and ckpt.latest_step() is not None
     if restored:
         template = checkpoint_payload(abstract, save_replay)
-        restored, info = ckpt.restore(_with_sharding(template, pop.sharding))
-        state = from_payload(abstract, restored, pop.sharding)
+        payload, info = ckpt.restore(_with_sharding(template, pop.sharding))
+        state = from_payload(abstract, payload, pop.sharding)
     else:
         if resuming and progress:
             print(f"note: no checkpoint in {run_dir} yet; starting from scratch", file=sys.stderr)
