@@ -177,6 +177,7 @@ def evaluate(pendulum):
     }
 
 
+@pytest.mark.slow
 def test_population_seeds_differ(pendulum, setup, trained):
     agent, cfg, _, _, _ = setup
     state, _ = trained
@@ -184,6 +185,7 @@ def test_population_seeds_differ(pendulum, setup, trained):
     assert not np.allclose(a["params"]["Dense_0"]["kernel"], b["params"]["Dense_0"]["kernel"])
 
 
+@pytest.mark.slow
 def test_export_round_trip(tmp_path, pendulum, setup, trained):
     agent, cfg, _, _, _ = setup
     state = _seed(trained[0], 0)
@@ -208,6 +210,7 @@ def test_export_round_trip(tmp_path, pendulum, setup, trained):
     np.testing.assert_allclose(v_loaded, agent.value_fn(cfg, state)(obs), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_learns_inverted_pendulum(pendulum, setup, trained, evaluate):
     agent, cfg, _, _, _ = setup
     state, history = trained
@@ -230,6 +233,7 @@ def test_learns_inverted_pendulum(pendulum, setup, trained, evaluate):
     assert np.all(last > 2 * first)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, setup):
     agent, cfg, _, init, step = setup
     s0 = init(_keys(2))
