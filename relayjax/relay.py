@@ -83,7 +83,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, rollout
+from relayjax import checkpoint, rollout, sharding
 from relayjax.checkpoint import ARCH_KEYS, Policy, PolicyStack
 from relayjax.envs import Env, Snapshot, make_env, snapshot
 
@@ -433,8 +433,7 @@ def _flat(tree: Any, lead: int = 2) -> Any:
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[lead:]), tree)
 
 
-@functools.partial(jax.jit, static_argnames=("env", "arch", "num_steps", "checkpoints"))
-def _relay_kernel(
+def _relay_rows(
     params: Any,
     normalizer: Any,
     snaps: Snapshot,
@@ -444,8 +443,7 @@ def _relay_kernel(
     num_steps: int,
     checkpoints: tuple[int, ...],
 ) -> rollout.Unroll:
-    """params / normalizer stacked [P]; snaps [P, B] (agent p runs from its own row of states)
-    -> Unroll with [P, B] fields ([P, C, B] for ret_at / ret_through_at)."""
+    """The relay program on [P, B] states (all of them, or one device's share of them)."""
     p, b = snaps.t.shape
     start = jax.vmap(env.restore)(_flat(snaps))
     act = _grouped_act(arch, params, normalizer, p)
@@ -458,6 +456,41 @@ def _relay_kernel(
         ret_at=jnp.moveaxis(per(u.ret_at), 0, 1),
         ret_through_at=jnp.moveaxis(per(u.ret_through_at), 0, 1),
     )
+
+
+@functools.partial(jax.jit, static_argnames=("env", "arch", "num_steps", "checkpoints", "mesh"))
+def _relay_kernel(
+    params: Any,
+    normalizer: Any,
+    snaps: Snapshot,
+    *,
+    env: Env,
+    arch: tuple,
+    num_steps: int,
+    checkpoints: tuple[int, ...],
+    mesh: jax.sharding.Mesh | None = None,
+) -> rollout.Unroll:
+    """params / normalizer stacked [P]; snaps [P, B] (agent p runs from its own row of states)
+    -> Unroll with [P, B] fields ([P, C, B] for ret_at / ret_through_at).
+
+    With a `mesh` (relayjax.sharding.state_mesh) the state axis B (a multiple of the mesh size)
+    is split over its devices: each runs the same program on [P, B / D] states, params
+    replicated, with no communication; the outputs stay split along B."""
+    run = functools.partial(
+        _relay_rows, env=env, arch=arch, num_steps=num_steps, checkpoints=checkpoints
+    )
+    if mesh is None:
+        return run(params, normalizer, snaps)
+    rows = jax.sharding.PartitionSpec(None, sharding.STATE_AXIS)
+    at = jax.sharding.PartitionSpec(None, None, sharding.STATE_AXIS)
+    whole = jax.sharding.PartitionSpec()
+    out = rollout.Unroll(ret=rows, length=rows, terminated=rows, ret_at=at, ret_through_at=at)
+    # check_vma=False: MJX's solver has lax.conds whose branches mix per-device and replicated
+    # values; every value here is per device anyway (no collectives), so nothing is lost
+    split = jax.shard_map(
+        run, mesh=mesh, in_specs=(whole, whole, rows), out_specs=out, check_vma=False
+    )
+    return split(params, normalizer, snaps)
 
 
 def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
@@ -591,6 +624,7 @@ def iter_relay_chunks(
     chunk: int | None = None,
     max_batch: int = 8192,
     starts: Sequence[int] | None = None,
+    devices: Sequence[Any] | None = None,
 ) -> Iterator[tuple[int, int, RelayResult]]:
     """Relay runs in chunks: yields (start, stop, RelayResult [P, stop - start]) in order.
 
@@ -601,6 +635,11 @@ def iter_relay_chunks(
     program; the next chunk is dispatched before the previous one is read back so that the
     device never waits on the host. `starts` (default: every chunk) runs only the chunks that
     begin at those rows, in the order given.
+
+    On several `devices` (default: `jax.devices()`) each chunk's state axis is split over them
+    (relayjax.sharding): the kernel sees [P, chunk'] states, chunk' = chunk rounded up to a
+    multiple of the device count (the extra rows are padding, dropped). On one device the
+    kernel runs as it always did.
     """
     cps = tuple(sorted(set(int(c) for c in checkpoints) | {int(length)}))
     arch = arch_of(stack.meta)
@@ -624,25 +663,36 @@ def iter_relay_chunks(
     if n == 0:
         return
     chunk = chunk or _default_chunk(p, n, max_batch)
+    mesh = sharding.state_mesh(devices)
+    rows_per_call = sharding.padded_size(chunk, sharding.num_devices(mesh))
+    params, normalizer = stack.params, stack.normalizer
+    if mesh is not None:
+        whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+        params, normalizer = jax.device_put((params, normalizer), whole)
+        split = sharding.leading_axis_sharding(mesh, ndim_before=1)  # [P, B, ...] along B
 
     def launch(lo: int) -> rollout.Unroll:
         hi = min(lo + chunk, n)
         if per_agent:
             pairs = zip(arrays, sizes, strict=True)
-            rows = [_pad_rows(a, np.arange(lo, min(hi, na)), chunk) for a, na in pairs]
+            rows = [_pad_rows(a, np.arange(lo, min(hi, na)), rows_per_call) for a, na in pairs]
             batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
         else:
-            one = _pad_rows(arrays[0], np.arange(lo, hi), chunk)
+            one = _pad_rows(arrays[0], np.arange(lo, hi), rows_per_call)
             batch = {k: np.broadcast_to(v, (p,) + v.shape) for k, v in one.items()}
-        snaps = Snapshot(**{k: jnp.asarray(v) for k, v in batch.items()})
+        if mesh is None:
+            snaps = Snapshot(**{k: jnp.asarray(v) for k, v in batch.items()})
+        else:  # straight from the host to each device's share of the rows
+            snaps = Snapshot(**jax.device_put(batch, split))
         return _relay_kernel(
-            stack.params,
-            stack.normalizer,
+            params,
+            normalizer,
             snaps,
             env=env,
             arch=arch,
             num_steps=int(length),
             checkpoints=cps,
+            mesh=mesh,
         )
 
     starts = list(range(0, n, chunk)) if starts is None else [int(x) for x in starts]
@@ -667,6 +717,7 @@ def relay_evaluate(
     checkpoints: Sequence[int] = (50, 100, 200, 500),
     max_batch: int = 8192,
     chunk: int | None = None,
+    devices: Sequence[Any] | None = None,
 ) -> RelayResult:
     """Every test policy takes over from every state and plays L steps.
 
@@ -675,7 +726,8 @@ def relay_evaluate(
     states: a batched Snapshot [N] (e.g. `load_states(f).snapshots`).
     Returns a RelayResult with [P, N] fields ([P, C, N] for returns at the checkpoints, the
     checkpoints being those <= L, and L). States are run in chunks of `chunk` (default: as many
-    as fit `max_batch` envs with the P agents), so any N fits in memory.
+    as fit `max_batch` envs with the P agents), so any N fits in memory. On several `devices`
+    (default: all of them) each chunk's states are split over the devices.
     """
     cps = tuple(c for c in checkpoints if c <= L)
     if isinstance(policies, PolicyStack):
@@ -688,7 +740,12 @@ def relay_evaluate(
         env = make_env(stacks[0].meta["env"])
     parts = []
     for st in stacks:
-        chunks = [r for _, _, r in iter_relay_chunks(env, st, states, L, cps, chunk, max_batch)]
+        chunks = [
+            r
+            for _, _, r in iter_relay_chunks(
+                env, st, states, L, cps, chunk, max_batch, devices=devices
+            )
+        ]
         if not chunks:
             raise ValueError("no states to evaluate")
         parts.append(RelayResult.concatenate(chunks, axis="states"))

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, replay, rollout
+from relayjax import checkpoint, replay, rollout, sharding
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, replace_config
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
@@ -278,8 +278,8 @@ def build_population(spec: RunSpec) -> Population:
     """The programs of a run. Runs of the same env / algo / config / source / evaluation in one
     process share their jitted functions, so a second run (a notebook cell, a resume, a test)
     does not trace MJX again."""
-    devices = jax.devices()
-    shard = len(devices) > 1 and spec.seeds % len(devices) == 0
+    # the seed axis over all devices when they divide --seeds (else one device, with a note)
+    shard = sharding.is_sharded(sharding.seed_sharding(spec.seeds))
     progs = _programs(
         spec.env,
         spec.algo,
@@ -311,10 +311,9 @@ def _programs(
     source = build_source(env, source_namespace(json.loads(source_json)))
     # An explicit sharding even on one device: the state is then always *committed* to it, from
     # init and from a checkpoint alike, and jit does not recompile the chunk after a resume.
-    sharding: Any = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    placement: Any = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     if shard:
-        mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("seed",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+        placement = sharding.leading_axis_sharding(sharding.mesh(sharding.SEED_AXIS))
 
     def eval_one(state: Any, key: jax.Array) -> dict[str, jax.Array]:
         parts = agent.export(cfg, env, state)
@@ -330,8 +329,8 @@ def _programs(
         source=source,
         keys=none,
         eval_keys=none,
-        sharding=sharding,
-        init=jax.jit(jax.vmap(partial(agent.init, cfg, env, source)), out_shardings=sharding),
+        sharding=placement,
+        init=jax.jit(jax.vmap(partial(agent.init, cfg, env, source)), out_shardings=placement),
         # donating the state lets XLA update replay buffers and env states in place
         chunk=jax.jit(jax.vmap(partial(agent.train_chunk, cfg, env, source)), donate_argnums=0),
         env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),

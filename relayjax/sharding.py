@@ -1,0 +1,129 @@
+"""Sharding the seed and state axes over every device with `jax.sharding` (no process pool).
+
+Two axes are independent work and are split over devices:
+
+- training: the leading **seed** axis of a population (`relayjax.train`, `--seeds N`). The
+  population state is placed with `NamedSharding(Mesh(devices, ("seed",)), P("seed"))`, and the
+  jitted init / chunk programs follow that placement, so each device trains N / D of the agents
+  (D = number of devices). The rule: N must be a multiple of D; otherwise the run stays on one
+  device and says so once (`seed_sharding`).
+- relay evaluation: the **state** (row) axis of each relay chunk (`relayjax.relay`). A chunk of
+  [P agents, B states] is padded to B' = a multiple of D rows (the padded rows are dropped, as
+  for the last chunk) and run as one jitted program in which each device steps [P, B' / D] envs
+  (`jax.shard_map` over the state axis; the physics of one env never talks to another's, so
+  the program has no communication at all). Any number of states works.
+
+With one device nothing changes: `state_mesh` returns None and callers take the plain path.
+
+Several hosts
+-------------
+Run the same command on every host, after
+
+    import jax
+    jax.distributed.initialize()   # coordinator address, process count and id from the
+                                   # cluster's environment (SLURM, TPU pods, ...) or as arguments
+
+`jax.devices()` then lists the devices of *all* hosts, and the meshes built here span them: the
+seed axis is split over all D devices of all hosts (N must be a multiple of the total D), and so
+is each relay chunk's state axis. Host-side code (logging, checkpoints, the host loops that feed
+relay chunks) runs on every host alike; every host computes the same inputs from the same seeds
+and files, so no data is sent by hand. This path is documented, not yet measured on a cluster.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
+
+SEED_AXIS = "seed"
+STATE_AXIS = "state"
+
+
+def mesh(axis_name: str, devices: Sequence[Any] | None = None) -> Mesh:
+    """A 1-D mesh named `axis_name` over `devices` (default: `jax.devices()`, every host's)."""
+    devs = list(jax.devices() if devices is None else devices)
+    if not devs:
+        raise ValueError("mesh: no devices given")
+    return Mesh(np.asarray(devs), (axis_name,))
+
+
+def leading_axis_sharding(m: Mesh, ndim_before: int = 0) -> NamedSharding:
+    """Arrays split over the mesh's one axis along their dimension `ndim_before` (default: the
+    leading one); every other dimension whole on each device."""
+    (axis,) = m.axis_names
+    return NamedSharding(m, PartitionSpec(*([None] * ndim_before), axis))
+
+
+def divides(size: int, num_devices: int) -> bool:
+    """Whether an axis of `size` splits evenly over `num_devices`."""
+    return num_devices >= 1 and size % num_devices == 0
+
+
+def padded_size(size: int, num_devices: int) -> int:
+    """The smallest multiple of `num_devices` that is >= size (size itself on one device)."""
+    return max(num_devices, math.ceil(size / num_devices) * num_devices) if size else 0
+
+
+def check_divides(size: int, num_devices: int, what: str) -> None:
+    """Raise a one-line ValueError naming both sizes unless `size` splits over the devices."""
+    if not divides(size, num_devices):
+        raise ValueError(
+            f"{what} = {size} does not split over {num_devices} devices; use a multiple of "
+            f"{num_devices}"
+        )
+
+
+def shard_leading(tree: Any, sharding: Any) -> Any:
+    """`jax.device_put` every leaf of `tree` with `sharding` (its leading axis split); raises a
+    ValueError naming the sizes when a leaf's leading axis does not split over the devices."""
+    if isinstance(sharding, NamedSharding):
+        n = sharding.mesh.size
+        for leaf in jax.tree.leaves(tree):
+            shape = np.shape(leaf)
+            check_divides(shape[0] if shape else 1, n, "leading axis")
+    return jax.device_put(tree, sharding)
+
+
+@functools.cache
+def _note_once(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def seed_sharding(seeds: int, devices: Sequence[Any] | None = None, quiet: bool = False) -> Any:
+    """Where a population of `seeds` agents lives: the seed axis split over all devices when
+    there are several and they divide `seeds`, else the first device (an explicit
+    SingleDeviceSharding, so the state is always committed to it). The fallback on several
+    devices prints a note once (per seeds / device count), unless `quiet`."""
+    devs = list(jax.devices() if devices is None else devices)
+    if len(devs) > 1:
+        if divides(seeds, len(devs)):
+            return leading_axis_sharding(mesh(SEED_AXIS, devs))
+        if not quiet:
+            _note_once(
+                f"note: --seeds {seeds} does not split over the {len(devs)} devices, so training "
+                f"runs on one device; use a multiple of {len(devs)} seeds to use them all"
+            )
+    return SingleDeviceSharding(devs[0])
+
+
+def is_sharded(sharding: Any) -> bool:
+    """Whether `sharding` (from `seed_sharding`) spreads over more than one device."""
+    return len(sharding.device_set) > 1
+
+
+def state_mesh(devices: Sequence[Any] | None = None) -> Mesh | None:
+    """The mesh over which relay chunks split their state axis, or None on one device (the
+    plain, unsharded path: no extra copies)."""
+    devs = list(jax.devices() if devices is None else devices)
+    return mesh(STATE_AXIS, devs) if len(devs) > 1 else None
+
+
+def num_devices(m: Mesh | None) -> int:
+    return 1 if m is None else int(m.size)

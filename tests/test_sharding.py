@@ -1,0 +1,286 @@
+"""Sharding over several devices (relayjax.sharding): sharded results equal unsharded ones.
+
+XLA's device count is fixed when jax starts, so the multi-device checks run in a child process
+(this file run as a script) with `--xla_force_host_platform_device_count=4`: 4 CPU devices. The
+child computes each result sharded over the 4 devices and again on one device, and prints a json
+summary that the tests check. Sizes are the smallest that exercise the code (inverted_pendulum,
+tiny networks), since compiling dominates on a CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CACHE = os.environ.get("RELAYJAX_JAX_CACHE", str(ROOT / ".jax_cache"))  # as tests/conftest.py
+NDEV = 4
+
+
+def _child(what: str) -> tuple[dict, str]:
+    env = dict(os.environ)
+    env.update(
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
+        RELAYJAX_JAX_CACHE=CACHE,
+        JAX_PLATFORMS="cpu",
+        XLA_PYTHON_CLIENT_PREALLOCATE="false",
+    )
+    proc = subprocess.run(
+        [sys.executable, __file__, what], env=env, cwd=ROOT, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :]), proc.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# Pure helpers (this process, one device or whatever it has)
+
+
+def test_helpers():
+    import jax
+
+    from relayjax import sharding
+
+    assert sharding.padded_size(10, 4) == 12
+    assert sharding.padded_size(12, 4) == 12
+    assert sharding.padded_size(3, 1) == 3
+    assert sharding.padded_size(0, 4) == 0
+    assert sharding.divides(8, 4) and not sharding.divides(6, 4)
+    with pytest.raises(ValueError, match="seeds = 6 does not split over 4 devices"):
+        sharding.check_divides(6, 4, "seeds")
+    m = sharding.mesh("seed")
+    assert m.axis_names == ("seed",) and m.size == len(jax.devices())
+    s = sharding.leading_axis_sharding(m, ndim_before=1)
+    assert tuple(s.spec) == (None, "seed")
+    one = sharding.seed_sharding(3, jax.devices()[:1])
+    assert isinstance(one, jax.sharding.SingleDeviceSharding) and not sharding.is_sharded(one)
+    assert sharding.state_mesh(jax.devices()[:1]) is None
+
+
+# --------------------------------------------------------------------------------------------
+# Child processes on 4 CPU devices
+
+
+@pytest.fixture(scope="module")
+def relay_child():
+    return _child("relay")
+
+
+@pytest.fixture(scope="module")
+def train_child():
+    return _child("train")
+
+
+def test_relay_sharded_equals_unsharded(relay_child):
+    res, _ = relay_child
+    assert res["devices"] == NDEV
+    for case in res["cases"]:
+        assert case["n"] in (10, 12)
+        assert case["bool_equal"] and case["int_equal"], case
+        assert case["max_float_diff"] == 0.0, case
+    # every relay kernel call of the sharded runs returned arrays split over the 4 devices along
+    # the state axis; the unsharded runs stayed on one device
+    assert res["sharded_calls"] >= 3
+    assert all(d == NDEV for d in res["sharded_devices"])
+    assert all(s == [None, "state"] for s in res["sharded_specs"])
+    assert all(d == 1 for d in res["unsharded_devices"])
+
+
+def test_population_sharded_equals_unsharded(train_child):
+    res, err = train_child
+    assert res["devices"] == NDEV
+    assert res["state_devices"] == NDEV and res["state_spec"] == ["seed"]
+    assert res["after_chunk_devices"] == NDEV
+    assert res["int_equal"]
+    # Not bit-exact on the CPU: a device's share of the vmapped program (1 seed) is vectorised
+    # differently from the 4-seed batch, so floats differ by rounding (seen: <= 3.3e-7 relative
+    # to 1 + |x|, a few float32 ulps, after 2 chunks). 1e-5 leaves room for that and no more.
+    assert res["max_scaled_diff"] <= 1e-5, res
+    assert res["params"]["count"] > 0 and res["params"]["max_scaled_diff"] <= 1e-5, res
+    assert res["param_changed"] > 0  # the chunks did train
+    # 3 seeds do not split over 4 devices: one device, and a note that says so, once
+    assert res["fallback_devices"] == 1
+    assert err.count("--seeds 3 does not split over the 4 devices") == 1
+
+
+# --------------------------------------------------------------------------------------------
+# What the child process runs
+
+
+def _setup_jax():
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["RELAYJAX_JAX_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    assert len(jax.devices()) == NDEV, jax.devices()
+    return jax
+
+
+def _compare(a, b) -> dict:
+    import jax
+    import numpy as np
+
+    out = {"bool_equal": True, "int_equal": True, "max_float_diff": 0.0, "max_scaled_diff": 0.0}
+    out["worst"] = ""
+    flat_b = jax.tree.leaves(b)
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), flat_b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape, (x.shape, y.shape)
+        if x.dtype == bool:
+            out["bool_equal"] &= bool(np.array_equal(x, y))
+        elif np.issubdtype(x.dtype, np.floating):
+            if x.size:
+                d = np.abs(x.astype(np.float64) - y.astype(np.float64))
+                out["max_float_diff"] = max(out["max_float_diff"], float(np.nanmax(d)))
+                scaled = float(np.nanmax(d / (1.0 + np.abs(y.astype(np.float64)))))
+                if scaled > out["max_scaled_diff"]:
+                    out["max_scaled_diff"] = scaled
+                    out["worst"] = f"{jax.tree_util.keystr(path)} {float(np.nanmax(d)):.3g}"
+                out["bool_equal"] &= bool(np.array_equal(np.isnan(x), np.isnan(y)))
+        else:
+            out["int_equal"] &= bool(np.array_equal(x, y))
+    return out
+
+
+def _run_relay() -> dict:
+    jax = _setup_jax()
+    import jax.numpy as jnp
+
+    from relayjax import networks, relay
+    from relayjax.checkpoint import Policy, stack_policies
+    from relayjax.envs import make_env
+
+    env = make_env("inverted_pendulum")
+    obs, act = relay.env_obs_size(env), env.action_size
+
+    def policy(seed: int, scale: float) -> Policy:
+        net = networks.policy_network("deterministic", act, (4,), "relu")
+        params = net.init(jax.random.PRNGKey(seed), jnp.zeros((obs,)))
+        params = jax.tree.map(lambda x: x * scale, params)
+        meta = {
+            "env": env.name,
+            "algo": "ppo",
+            "seed": seed,
+            "name": f"rand{seed}",
+            "kind": "deterministic",
+            "hidden": [4],
+            "activation": "relu",
+            "obs_size": obs,
+            "action_size": act,
+            "normalize": False,
+        }
+        return Policy(meta, params)
+
+    agents = [policy(0, 30.0), policy(1, 10.0), policy(2, 3.0)]
+    # 4 episodes x 3 states, no survival condition: exactly 12 states
+    proto = relay.Protocol(
+        episodes=4,
+        horizon=30,
+        eta=1.0,
+        states_per_episode=3,
+        length=10,
+        lengths=(5, 10),
+        require_survival=False,
+    )
+    stack = stack_policies(agents[:1])
+    keys = jnp.stack([jax.random.PRNGKey(7)])
+    (states,) = relay.sample_states(env, stack, keys, proto)
+    snaps = states.snapshots
+    assert len(states) == 12, len(states)
+
+    calls: list = []
+    kernel = relay._relay_kernel
+
+    def spy(*args, **kwargs):
+        u = kernel(*args, **kwargs)
+        calls.append((kwargs.get("mesh") is not None, u.terminated.sharding, u.ret_at.sharding))
+        return u
+
+    relay._relay_kernel = spy
+    one = jax.devices()[:1]
+    cases = []
+    for n, chunk in ((12, None), (10, None), (10, 6)):
+        sub = jax.tree.map(lambda x, n=n: x[:n], snaps)
+        kw = dict(env=env, checkpoints=(5, 10), chunk=chunk)
+        sharded = relay.relay_evaluate(agents, sub, 10, **kw)
+        plain = relay.relay_evaluate(agents, sub, 10, devices=one, **kw)
+        assert sharded.terminated.shape == (3, n)
+        case = _compare(
+            [
+                sharded.terminated,
+                sharded.length,
+                sharded.ret,
+                sharded.ret_at,
+                sharded.ret_through_at,
+            ],
+            [plain.terminated, plain.length, plain.ret, plain.ret_at, plain.ret_through_at],
+        )
+        cases.append({"n": n, "chunk": chunk, **case})
+    relay._relay_kernel = kernel
+    sharded_calls = [c for c in calls if c[0]]
+    return {
+        "devices": len(jax.devices()),
+        "cases": cases,
+        "sharded_calls": len(sharded_calls),
+        "sharded_devices": [len(c[1].device_set) for c in sharded_calls],
+        "sharded_specs": [list(c[1].spec) for c in sharded_calls],
+        "sharded_at_specs": [list(c[2].spec) for c in sharded_calls],
+        "unsharded_devices": [len(c[1].device_set) for c in calls if not c[0]],
+    }
+
+
+def _run_train() -> dict:
+    jax = _setup_jax()
+    import numpy as np
+
+    from relayjax import train
+
+    # PPO's tiny preset updates every iteration: 8 envs x 4 steps x 2 iterations a chunk
+    spec = train.make_spec("inverted_pendulum", "ppo", seeds=4, preset="tiny", evals=0)
+    pop = train.build_population(spec)
+    state = pop.init(pop.keys)
+    leaf = jax.tree.leaves(state)[0]
+    first = jax.device_get(state)
+    single = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    state1 = jax.device_put(first, single)
+    for _ in range(2):
+        state, _ = pop.chunk(state)
+        state1, _ = pop.chunk(state1)
+    after_devices = len(jax.tree.leaves(state)[0].sharding.device_set)
+    out = _compare(jax.device_get(state), jax.device_get(state1))
+    params = {k: v for k, v in jax.tree_util.tree_leaves_with_path(jax.device_get(state))}
+    params1 = {k: v for k, v in jax.tree_util.tree_leaves_with_path(jax.device_get(state1))}
+    is_param = [k for k in params if "params" in jax.tree_util.keystr(k)]
+    out["params"] = _compare([params[k] for k in is_param], [params1[k] for k in is_param])
+    out["params"]["count"] = len(is_param)
+    changed = sum(
+        int(np.any(np.asarray(a) != np.asarray(b)))
+        for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(jax.device_get(state)), strict=True)
+        if np.issubdtype(np.asarray(a).dtype, np.floating)
+    )
+    # 3 seeds on 4 devices: the fallback (twice, to see that the note is printed once)
+    spec3 = train.make_spec("inverted_pendulum", "ppo", seeds=3, preset="tiny", evals=0)
+    pop3 = train.build_population(spec3)
+    train.build_population(spec3)
+    return {
+        "devices": len(jax.devices()),
+        "state_devices": len(leaf.sharding.device_set),
+        "state_spec": list(leaf.sharding.spec),
+        "after_chunk_devices": after_devices,
+        "param_changed": changed,
+        "fallback_devices": len(pop3.sharding.device_set),
+        **{k: v for k, v in out.items() if k != "bool_equal"},
+        "bools_equal": out["bool_equal"],
+    }
+
+
+if __name__ == "__main__":
+    result = {"relay": _run_relay, "train": _run_train}[sys.argv[1]]()
+    print("RESULT " + json.dumps(result), flush=True)
