@@ -65,6 +65,13 @@ of any size compiles once per (architecture, P, chunk, L), and dispatch the next
 reading the previous one back. A row's floats can depend on its position in the batch (seen on
 the CPU at float-rounding level: SIMD lanes vs remainder), so callers that need bit-identical
 reruns (relay_matrix's resume) keep the row layout canonical.
+
+On several devices (`jax.devices()`, every host's after `jax.distributed.initialize()`), each
+relay chunk's state axis and each generation call's episode axis are split over them
+(`relayjax.sharding`): the chunk is padded to a multiple of the device count and the kernel is
+one jitted `shard_map` in which every device runs the same program on its share of the rows,
+with no communication. On the CPU the results are bit-identical to one device's
+(tests/test_sharding.py); with one device the kernels run exactly as before.
 """
 
 from __future__ import annotations
@@ -499,42 +506,36 @@ def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
     return jax.random.split(k_reset, episodes), jax.random.split(k_times, episodes)
 
 
-@functools.partial(
-    jax.jit, static_argnames=("env", "arch", "episodes", "horizon", "candidates", "length")
-)
-def _generate_kernel(
+def _generate_rows(
     params: Any,
     normalizer: Any,
-    keys: jax.Array,
+    reset_keys: jax.Array,
+    time_keys: jax.Array,
     *,
     env: Env,
     arch: tuple,
-    episodes: int,
     horizon: int,
     candidates: int,
     length: int,
 ) -> dict[str, Any]:
-    """S strangers (params [S], keys [S]) each play `episodes` episodes of `horizon` steps from
-    d0, as one flat batch of S * M envs. Returns per stranger: returns / lengths / terminated
-    [S, M], candidate times [S, M, C] (drawn in random order from 1 .. horizon - length), their
-    snapshots [S, M, C, ...] and the per-step rewards [S, T, M]."""
+    """The generation program on S strangers x m episodes (keys [S, m]: all M episodes, or one
+    device's share of them), as one flat batch of S * m envs."""
     spec = env.snapshot_spec()
-    s, m, c = keys.shape[0], episodes, candidates
+    s, m, c = reset_keys.shape[0], reset_keys.shape[1], candidates
     n = s * m
-    reset_keys, time_keys = jax.vmap(lambda k: episode_keys(k, m))(keys)
     start = jax.vmap(env.reset)(_flat(reset_keys))
     n_times = horizon - length
 
     def draw(k):
         return jax.random.choice(k, n_times, (c,), replace=False).astype(jnp.int32) + 1
 
-    times = jax.vmap(draw)(_flat(time_keys))  # [S * M, C]
+    times = jax.vmap(draw)(_flat(time_keys))  # [S * m, C]
     buf0 = jax.tree.map(lambda x: jnp.zeros((n, c) + x.shape, x.dtype), spec)
     rows = jnp.arange(n)
 
     def tap(buf, i, state, nxt, term):
         # candidate times of one episode are distinct, so at most one slot is hit per row:
-        # a gather/scatter of S * M rows instead of a select over the whole [S * M, C] buffer
+        # a gather/scatter of S * m rows instead of a select over the whole [S * m, C] buffer
         hit = times == i
         slot = jnp.argmax(hit, 1)
         any_hit = jnp.any(hit, 1)
@@ -558,6 +559,57 @@ def _generate_kernel(
         "snaps": jax.tree.map(per, buf),
         "rewards": jnp.moveaxis(rewards.reshape((horizon, s, m)), 1, 0),
     }
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("env", "arch", "episodes", "horizon", "candidates", "length", "mesh"),
+)
+def _generate_kernel(
+    params: Any,
+    normalizer: Any,
+    keys: jax.Array,
+    *,
+    env: Env,
+    arch: tuple,
+    episodes: int,
+    horizon: int,
+    candidates: int,
+    length: int,
+    mesh: jax.sharding.Mesh | None = None,
+) -> dict[str, Any]:
+    """S strangers (params [S], keys [S]) each play `episodes` episodes of `horizon` steps from
+    d0, as one flat batch of S * M envs. Returns per stranger: returns / lengths / terminated
+    [S, M], candidate times [S, M, C] (drawn in random order from 1 .. horizon - length), their
+    snapshots [S, M, C, ...] and the per-step rewards [S, T, M].
+
+    With a `mesh` (relayjax.sharding.state_mesh) the episode axis is split over its devices
+    (padded with copies of episode 0 to a multiple of the device count, dropped afterwards);
+    every episode keeps its own keys, so the episodes are the same as on one device."""
+    reset_keys, time_keys = jax.vmap(lambda k: episode_keys(k, episodes))(keys)  # [S, M, 2]
+    run = functools.partial(
+        _generate_rows, env=env, arch=arch, horizon=horizon, candidates=candidates, length=length
+    )
+    if mesh is None:
+        return run(params, normalizer, reset_keys, time_keys)
+    padded = sharding.padded_size(episodes, sharding.num_devices(mesh))
+    if padded > episodes:
+        pad = jnp.concatenate([jnp.arange(episodes), jnp.zeros(padded - episodes, jnp.int32)])
+        reset_keys, time_keys = reset_keys[:, pad], time_keys[:, pad]
+    eps = jax.sharding.PartitionSpec(None, sharding.STATE_AXIS)  # [S, M, ...] along M
+    whole = jax.sharding.PartitionSpec()
+    out_specs = dict.fromkeys(("returns", "lengths", "terminated", "times", "snaps"), eps)
+    out_specs["rewards"] = jax.sharding.PartitionSpec(None, None, sharding.STATE_AXIS)  # [S, T, M]
+    split = jax.shard_map(  # check_vma=False: see _relay_kernel
+        run, mesh=mesh, in_specs=(whole, whole, eps, eps), out_specs=out_specs, check_vma=False
+    )
+    res = split(params, normalizer, reset_keys, time_keys)
+    if padded > episodes:
+        cut = lambda x: x[:, :episodes]  # noqa: E731
+        res = {k: jax.tree.map(cut, v) for k, v in res.items() if k != "rewards"} | {
+            "rewards": res["rewards"][:, :, :episodes]
+        }
+    return res
 
 
 # --------------------------------------------------------------------------------------------
@@ -704,7 +756,7 @@ def iter_relay_chunks(
         if j + 1 < len(starts):
             pending = launch(starts[j + 1])
         hi = min(lo + chunk, n)
-        u = jax.tree.map(lambda x, w=hi - lo: np.asarray(x)[..., :w], current)
+        u = jax.tree.map(lambda x, w=hi - lo: sharding.to_host(x)[..., :w], current)
         yield lo, hi, RelayResult(u.terminated, u.length, u.ret, u.ret_at, u.ret_through_at, cps)
 
 
@@ -777,13 +829,16 @@ def sample_states(
     keys: jax.Array,
     protocol: Protocol = Protocol(),
     max_batch: int = 8192,
+    devices: Sequence[Any] | None = None,
 ) -> list[StateSet]:
     """Steps 1-3 of the protocol for every stranger of a stack (keys [S], one per stranger).
 
     Strangers are run `max(1, max_batch // M)` at a time (padded to that many, so every call is
     one compiled shape). Returns one StateSet per stranger, without a reference replay yet; its
-    meta holds the protocol and the episode statistics.
+    meta holds the protocol and the episode statistics. On several `devices` (default: all of
+    them) each stranger's episodes are split over the devices.
     """
+    mesh = sharding.state_mesh(devices)
     _check_fits(env, stack.meta, ", ".join(stack.names))
     s_total = len(stack)
     keys = jnp.asarray(keys)
@@ -796,18 +851,21 @@ def sample_states(
         idx = np.arange(lo, min(lo + per_call, s_total))
         pad = np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
         take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
+        inputs = (take(stack.params), take(stack.normalizer), keys[pad])
+        if mesh is not None:  # replicated on every device (from wherever they were)
+            whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+            inputs = jax.device_put(inputs, whole)
         res = _generate_kernel(
-            take(stack.params),
-            take(stack.normalizer),
-            keys[pad],
+            *inputs,
             env=env,
             arch=arch,
             episodes=protocol.episodes,
             horizon=protocol.horizon,
             candidates=protocol.candidates,
             length=protocol.length,
+            mesh=mesh,
         )
-        res = jax.tree.map(np.asarray, res)
+        res = jax.tree.map(sharding.to_host, res)
         for j in range(len(idx)):
             one = jax.tree.map(lambda x, j=j: x[j], res)
             out.append(_select_states(one, protocol, stack.names[idx[j]]))

@@ -25,9 +25,12 @@ Run the same command on every host, after
 
 `jax.devices()` then lists the devices of *all* hosts, and the meshes built here span them: the
 seed axis is split over all D devices of all hosts (N must be a multiple of the total D), and so
-is each relay chunk's state axis. Host-side code (logging, checkpoints, the host loops that feed
-relay chunks) runs on every host alike; every host computes the same inputs from the same seeds
-and files, so no data is sent by hand. This path is documented, not yet measured on a cluster.
+is each relay chunk's state axis. Host-side code runs on every host alike: every host computes the
+same inputs from the same seeds and files, so no data is sent by hand, and relay results are
+read back through `to_host`, which gathers the other hosts' shards (`process_allgather`) when an
+array is not fully addressable. Not done yet: the training loop's read-backs (metrics, the
+evaluation, exported policies) still assume every shard is local, so multi-host *training*
+needs that gather too; and nothing of this has been run on a real cluster yet.
 """
 
 from __future__ import annotations
@@ -126,4 +129,15 @@ def state_mesh(devices: Sequence[Any] | None = None) -> Mesh | None:
 
 
 def num_devices(m: Mesh | None) -> int:
+    """Devices of a mesh from `state_mesh` (1 for None: the unsharded path)."""
     return 1 if m is None else int(m.size)
+
+
+def to_host(x: Any) -> np.ndarray:
+    """A (possibly sharded) array as one numpy array on this host; shards held by other hosts
+    (multi-host) are gathered first."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)

@@ -8,7 +8,7 @@ Generic over algorithms: everything algorithm-specific sits behind `relayjax.age
 (init / train_chunk / env_steps / export), and everything about where episodes restart behind
 `relayjax.sources` (`add_source_args` / `build_source`). `--seeds N` vmaps init and train_chunk
 over a leading seed axis, so N agents (own keys, params, buffers, envs) train in one program;
-on several devices the seed axis is sharded over them.
+on several devices the seed axis is sharded over them when they divide N (relayjax.sharding).
 
 A run directory holds
   run.json             what was asked for (env, algo, preset, resolved config, seeds, ...)

@@ -80,8 +80,13 @@ def train_child():
 def test_relay_sharded_equals_unsharded(relay_child):
     res, _ = relay_child
     assert res["devices"] == NDEV
+    # state generation, its 6 episodes split over the 4 devices (padded to 8)
+    gen = res["generation"]
+    assert gen["bool_equal"] and gen["int_equal"] and gen["max_float_diff"] == 0.0, gen
+    assert res["generation_devices"] == [NDEV, 1]  # sharded, then on one device
     for case in res["cases"]:
         assert case["n"] in (10, 12)
+        assert 0 < case["failures"] < 3 * case["n"], case  # some agents fail, not all
         assert case["bool_equal"] and case["int_equal"], case
         assert case["max_float_diff"] == 0.0, case
     # every relay kernel call of the sharded runs returned arrays split over the 4 devices along
@@ -114,11 +119,9 @@ def test_population_sharded_equals_unsharded(train_child):
 
 
 def _setup_jax():
+    import conftest  # noqa: F401  (the tests' compilation cache, from RELAYJAX_JAX_CACHE)
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", os.environ["RELAYJAX_JAX_CACHE"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     assert len(jax.devices()) == NDEV, jax.devices()
     return jax
 
@@ -152,6 +155,7 @@ def _compare(a, b) -> dict:
 def _run_relay() -> dict:
     jax = _setup_jax()
     import jax.numpy as jnp
+    import numpy as np
 
     from relayjax import networks, relay
     from relayjax.checkpoint import Policy, stack_policies
@@ -179,21 +183,36 @@ def _run_relay() -> dict:
         return Policy(meta, params)
 
     agents = [policy(0, 30.0), policy(1, 10.0), policy(2, 3.0)]
-    # 4 episodes x 3 states, no survival condition: exactly 12 states
+    # 6 episodes (not a multiple of 4: padded to 8 over the devices) x 2 states, no survival
+    # condition: exactly 12 states
     proto = relay.Protocol(
-        episodes=4,
+        episodes=6,
         horizon=30,
         eta=1.0,
-        states_per_episode=3,
+        states_per_episode=2,
         length=10,
         lengths=(5, 10),
         require_survival=False,
     )
     stack = stack_policies(agents[:1])
     keys = jnp.stack([jax.random.PRNGKey(7)])
+    one = jax.devices()[:1]
+    generate = relay._generate_kernel
+    gen_devices: list = []
+
+    def gen_spy(*args, **kwargs):
+        res = generate(*args, **kwargs)
+        gen_devices.append(len(res["returns"].sharding.device_set))
+        return res
+
+    relay._generate_kernel = gen_spy
     (states,) = relay.sample_states(env, stack, keys, proto)
+    (states1,) = relay.sample_states(env, stack, keys, proto, devices=one)
     snaps = states.snapshots
     assert len(states) == 12, len(states)
+    fields = ("snapshots", "episode", "time", "rewards_after", "episode_returns", "kept")
+    relay._generate_kernel = generate
+    generation = _compare(*([getattr(x, f) for f in fields] for x in (states, states1)))
 
     calls: list = []
     kernel = relay._relay_kernel
@@ -204,7 +223,6 @@ def _run_relay() -> dict:
         return u
 
     relay._relay_kernel = spy
-    one = jax.devices()[:1]
     cases = []
     for n, chunk in ((12, None), (10, None), (10, 6)):
         sub = jax.tree.map(lambda x, n=n: x[:n], snaps)
@@ -222,11 +240,14 @@ def _run_relay() -> dict:
             ],
             [plain.terminated, plain.length, plain.ret, plain.ret_at, plain.ret_through_at],
         )
-        cases.append({"n": n, "chunk": chunk, **case})
+        failures = int(np.sum(plain.terminated))
+        cases.append({"n": n, "chunk": chunk, "failures": failures, **case})
     relay._relay_kernel = kernel
     sharded_calls = [c for c in calls if c[0]]
     return {
         "devices": len(jax.devices()),
+        "generation": generation,
+        "generation_devices": gen_devices,
         "cases": cases,
         "sharded_calls": len(sharded_calls),
         "sharded_devices": [len(c[1].device_set) for c in sharded_calls],
