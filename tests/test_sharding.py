@@ -84,16 +84,17 @@ def test_relay_sharded_equals_unsharded(relay_child):
     gen = res["generation"]
     assert gen["bool_equal"] and gen["int_equal"] and gen["max_float_diff"] == 0.0, gen
     assert res["generation_devices"] == [NDEV, 1]  # sharded, then on one device
+    assert [(c["n"], c["chunk"]) for c in res["cases"]] == [(12, None), (10, 6)]
     for case in res["cases"]:
-        assert case["n"] in (10, 12)
         assert 0 < case["failures"] < 3 * case["n"], case  # some agents fail, not all
         assert case["bool_equal"] and case["int_equal"], case
         assert case["max_float_diff"] == 0.0, case
     # every relay kernel call of the sharded runs returned arrays split over the 4 devices along
     # the state axis; the unsharded runs stayed on one device
-    assert res["sharded_calls"] >= 3
+    assert res["sharded_calls"] == 3  # one chunk, then two
     assert all(d == NDEV for d in res["sharded_devices"])
     assert all(s == [None, "state"] for s in res["sharded_specs"])
+    assert all(s == [None, None, "state"] for s in res["sharded_at_specs"])
     assert all(d == 1 for d in res["unsharded_devices"])
 
 
@@ -224,7 +225,9 @@ def _run_relay() -> dict:
 
     relay._relay_kernel = spy
     cases = []
-    for n, chunk in ((12, None), (10, None), (10, 6)):
+    # 12 states in one chunk (3 a device); 10 states in chunks of 6, each padded to 8 (2 a
+    # device), the second with 4 real rows
+    for n, chunk in ((12, None), (10, 6)):
         sub = jax.tree.map(lambda x, n=n: x[:n], snaps)
         kw = dict(env=env, checkpoints=(5, 10), chunk=chunk)
         sharded = relay.relay_evaluate(agents, sub, 10, **kw)
