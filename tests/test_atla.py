@@ -10,8 +10,12 @@ from relayjax import rollout
 from relayjax.agents import atla, attacks, get_agent, ppo
 from relayjax.agents.base import replace_config
 
-ATTACK_EPS = 1.0  # one running std: enough to topple a pendulum controller
-ATTACK_STEPS = 40_960
+# Two running stds. Measured on the 2-core CPU against seed 0 of `trained`: an adversary's
+# deterministic perturbation at eps 2 topples the pole (return 1000 -> 3) after 20k steps of
+# training, at eps 1 only after ~60k (its sampled perturbations do earlier: uniform noise of
+# radius 1 alone drops the return to ~160, but the deterministic mean needs longer to move).
+ATTACK_EPS = 2.0
+ATTACK_STEPS = 30_720
 
 
 def test_perturbation_stays_in_the_ball(hopper):
