@@ -80,7 +80,8 @@ def test_env_registry_and_sizes():
 
 
 def test_snapshot_numpy_round_trip(hopper):
-    snap = jax.vmap(lambda k: snapshot(hopper.reset(k), 3))(
+    # jitted: an eager vmap of the MJX reset runs op by op (tens of seconds on the CPU)
+    snap = jax.jit(jax.vmap(lambda k: snapshot(hopper.reset(k), 3)))(
         jax.random.split(jax.random.PRNGKey(0), 4)
     )
     arrays = snap.to_numpy()
@@ -93,7 +94,7 @@ def test_snapshot_numpy_round_trip(hopper):
 
 
 def test_step_clips_actions_and_flags_termination(hopper):
-    s = hopper.reset(jax.random.PRNGKey(0))
+    s = jax.jit(hopper.reset)(jax.random.PRNGKey(0))
     step = jax.jit(hopper.step)
     a, ta = step(s, jnp.full((3,), 5.0))
     b, tb = step(s, jnp.ones((3,)))
