@@ -33,6 +33,15 @@ ARCH_KEYS = ("env", "kind", "hidden", "activation", "obs_size", "action_size", "
 REQUIRED_META = ARCH_KEYS + ("algo", "seed")
 
 
+def method_name(algo: str, source_method: str | None) -> str:
+    """What the paper's tables call an agent (its policy's meta "method"): its algorithm, or the
+    reset source's name for SAC trained with one ("sta", "naive"), "td3+sta" etc. for the
+    combinations the paper did not try."""
+    if source_method is None:
+        return algo
+    return source_method if algo == "sac" else f"{algo}+{source_method}"
+
+
 @dataclasses.dataclass
 class Policy:
     meta: dict[str, Any]

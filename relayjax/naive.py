@@ -27,7 +27,7 @@ import dataclasses
 import hashlib
 import os
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -99,6 +99,8 @@ def _check_states(env: Env, layout: dict[str, Any], states: Any, name: str) -> N
 @dataclasses.dataclass(frozen=True)
 class NaiveSource:
     """Restarts from a fixed pool of pretrained agents' states (see the module docstring)."""
+
+    method: ClassVar[str | None] = "naive"
 
     pool: Snapshot = dataclasses.field(compare=False, repr=False)  # numpy leaves [N]
     digest: str  # sha256 of the pool's contents and the numbers below: the source's identity

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, NamedTuple, Protocol
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,10 @@ PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]  # (obs [B, O], key) -> a
 
 
 class ResetSource(Protocol):
+    # what the paper's tables call an agent trained with this source ("sta", "naive"), or None
+    # for ordinary d0 resets; exported policies record it as their `method`
+    method: ClassVar[str | None]
+
     def init(self, key: jax.Array) -> Any: ...
 
     def plan(
@@ -51,6 +55,8 @@ class ResetSource(Protocol):
 @dataclasses.dataclass(frozen=True)
 class D0Source:
     """Every ended env restarts from d0 and plays a full episode."""
+
+    method: ClassVar[str | None] = None
 
     def init(self, key: jax.Array) -> Any:
         return ()

@@ -72,7 +72,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -180,6 +180,8 @@ class STASource:
 
     Build it with `STASource.for_env(env, ...)`, which reads the snapshot layout from the env.
     """
+
+    method: ClassVar[str | None] = "sta"
 
     layout: Layout  # snapshot_layout(env)
     capacity: int = 100_000  # C: pool rows

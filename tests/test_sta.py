@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from relayjax import checkpoint
 from relayjax.envs import Snapshot
 from relayjax.resets import EnvState, Transition
 from relayjax.sta import STASource, masked_quantile
@@ -563,6 +564,10 @@ def test_train_cli_with_sta_fills_the_pool_restarts_from_it_and_resumes(tmp_path
     assert a[320]["source_sta_pool_size"] > 10
     assert sum(r["pool_segments"] for r in a.values()) > 0
     assert a[320]["source_sta_pool_start_frac"] > 0.5
+    # exported as the paper's "STA" agent, which relay_matrix groups apart from plain SAC
+    (policy,) = (tmp_path / "whole" / "policies").glob("*.policy")
+    meta = checkpoint.load_policy(policy).meta
+    assert (meta["method"], meta["name"], meta["algo"]) == ("sta", "sta_s0", "sac")
     # the resumed run continues with the pool it had: the same pool, thresholds and returns
     for step in a:
         for k in a[step]:

@@ -73,6 +73,7 @@ def test_exported_policy_loads_and_acts(cli_run):
     pol = _policy(cli_run, 1)
     m = pol.meta
     assert (m["env"], m["algo"], m["seed"], m["kind"]) == (ENV, "sac", 1, "tanh_gaussian")
+    assert (m["method"], m["name"], m["source"]) == ("sac", "sac_s1", "D0Source")
     assert (m["critic_kind"], m["hidden"], m["normalize"]) == ("twin_q", [32, 32], True)
     assert m["train_steps"] == STEPS and 0.0 <= m["eval_failure_rate"] <= 1.0
     assert np.isfinite(m["eval_return"])
@@ -197,3 +198,12 @@ def test_list_config_and_typed_overrides(capsys):
         "total_steps": 100_000,
         "activation": "tanh",
     }
+
+
+def test_method_names_the_reset_source():
+    from relayjax import naive, rollout, sta
+
+    assert checkpoint.method_name("sac", rollout.D0Source.method) == "sac"
+    assert checkpoint.method_name("sac", sta.STASource.method) == "sta"
+    assert checkpoint.method_name("sac", naive.NaiveSource.method) == "naive"
+    assert checkpoint.method_name("td3", sta.STASource.method) == "td3+sta"

@@ -63,11 +63,8 @@ def agent_group(meta: Mapping[str, Any]) -> str:
     from its algo and reset source."""
     if meta.get("method"):
         return str(meta["method"])
-    algo = str(meta.get("algo", "?"))
     tag = _SOURCE_TAGS.get(str(meta.get("source", "")))
-    if tag is None:
-        return algo
-    return tag if algo == "sac" else f"{algo}+{tag}"
+    return checkpoint.method_name(str(meta.get("algo", "?")), tag)
 
 
 def value_label(meta: Mapping[str, Any]) -> str:
