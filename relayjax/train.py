@@ -332,7 +332,13 @@ def _programs(
         sharding=placement,
         init=jax.jit(jax.vmap(partial(agent.init, cfg, env, source)), out_shardings=placement),
         # donating the state lets XLA update replay buffers and env states in place
-        chunk=jax.jit(jax.vmap(partial(agent.train_chunk, cfg, env, source)), donate_argnums=0),
+        # out_shardings: the state leaves as it came in. Left to XLA, zero-size leaves (MJX has
+        # some) come out replicated, and the next call, seeing new input shardings, recompiles.
+        chunk=jax.jit(
+            jax.vmap(partial(agent.train_chunk, cfg, env, source)),
+            donate_argnums=0,
+            out_shardings=(placement, None),
+        ),
         env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),
         evaluate=jax.jit(jax.vmap(eval_one)),
     )
@@ -733,10 +739,7 @@ def _export(
 ) -> None:
     summary = []
     source_name = type(pop.source).__name__
-    # what the paper's tables call the agent: its algorithm, or the reset method trained with SAC
-    # ("sta", "naive"; "td3+sta" etc. for the combinations the paper did not try)
-    tag = {"STASource": "sta", "NaiveSource": "naive"}.get(source_name)
-    method = spec.algo if tag is None else (tag if spec.algo == "sac" else f"{spec.algo}+{tag}")
+    method = checkpoint.method_name(spec.algo, getattr(pop.source, "method", None))
     for i in range(spec.seeds):
         s = spec.seed + i
         parts = pop.agent.export(pop.cfg, pop.env, unstack(state, i))

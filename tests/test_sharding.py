@@ -102,7 +102,7 @@ def test_population_sharded_equals_unsharded(train_child):
     res, err = train_child
     assert res["devices"] == NDEV
     assert res["state_devices"] == NDEV and res["state_spec"] == ["seed"]
-    assert res["after_chunk_devices"] == NDEV
+    assert res["after_chunk_devices"] == NDEV and res["resharded_leaves"] == 0
     assert res["int_equal"]
     # Not bit-exact on the CPU: a device's share of the vmapped program (1 seed) is vectorised
     # differently from the 4-seed batch, so floats differ by rounding (seen: <= 3.3e-7 relative
@@ -274,9 +274,18 @@ def _run_train() -> dict:
     first = jax.device_get(state)
     single = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     state1 = jax.device_put(first, single)
+    # the reference: the same vmapped chunk, jitted without train.py's placement (pop.chunk
+    # would hand its output back sharded over the 4 devices)
+    from functools import partial
+
+    chunk1 = jax.jit(jax.vmap(partial(pop.agent.train_chunk, pop.cfg, pop.env, pop.source)))
+    before = [x.sharding for x in jax.tree.leaves(state)]
     for _ in range(2):
         state, _ = pop.chunk(state)
-        state1, _ = pop.chunk(state1)
+        state1, _ = chunk1(state1)
+    assert len(jax.tree.leaves(state1)[0].sharding.device_set) == 1
+    # a chunk hands the state back placed as it came, so the next chunk does not recompile
+    resharded = sum(a != x.sharding for a, x in zip(before, jax.tree.leaves(state), strict=True))
     after_devices = len(jax.tree.leaves(state)[0].sharding.device_set)
     out = _compare(jax.device_get(state), jax.device_get(state1))
     params = {k: v for k, v in jax.tree_util.tree_leaves_with_path(jax.device_get(state))}
@@ -298,6 +307,7 @@ def _run_train() -> dict:
         "state_devices": len(leaf.sharding.device_set),
         "state_spec": list(leaf.sharding.spec),
         "after_chunk_devices": after_devices,
+        "resharded_leaves": resharded,
         "param_changed": changed,
         "fallback_devices": len(pop3.sharding.device_set),
         **{k: v for k, v in out.items() if k != "bool_equal"},
