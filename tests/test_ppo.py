@@ -239,20 +239,16 @@ def test_resume_equals_uninterrupted(tmp_path, setup):
     s0 = init(_keys(2))
     straight, _ = step(step(s0)[0])
     s1, _ = step(s0)
-    # orbax refuses zero-size arrays (MJX states have some): leave them out, rebuild as zeros
-    empty = lambda x: x.size == 0  # noqa: E731
-    strip = lambda t: jax.tree.map(lambda x: None if empty(x) else x, t)  # noqa: E731
+    # through train.py's payload (orbax refuses MJX's zero-size leaves; they come back as zeros)
+    from relayjax import train
+
     ckpt = checkpoint.TrainCheckpointer(tmp_path / "ckpt")
-    ckpt.save(1, strip(s1), {"config": "ppo"})
+    ckpt.save(1, train.checkpoint_payload(s1, True), {"config": "ppo"})
     ckpt.close()
-    restored, info = checkpoint.TrainCheckpointer(tmp_path / "ckpt").restore(strip(s0))
+    template = train.checkpoint_payload(s0, True)
+    payload, info = checkpoint.TrainCheckpointer(tmp_path / "ckpt").restore(template)
     assert info == {"config": "ppo"}
-    restored = jax.tree.map(
-        lambda t, r: jnp.zeros(t.shape, t.dtype) if empty(t) else r,
-        s0,
-        restored,
-        is_leaf=lambda x: x is None,
-    )
+    restored = train.from_payload(s0, payload, None)
     resumed, _ = step(restored)
     leaves_a, tree_a = jax.tree.flatten(straight)
     leaves_b, tree_b = jax.tree.flatten(resumed)
