@@ -207,3 +207,27 @@ def test_method_names_the_reset_source():
     assert checkpoint.method_name("sac", sta.STASource.method) == "sta"
     assert checkpoint.method_name("sac", naive.NaiveSource.method) == "naive"
     assert checkpoint.method_name("td3", sta.STASource.method) == "td3+sta"
+
+
+@pytest.mark.slow
+def test_robust_ppo_strangers_through_the_cli_and_into_relay_matrix(tmp_path):
+    """SA-PPO and ATLA-PPO train, checkpoint and export on the same CLI as PPO, and relay_matrix
+    takes their policies as strangers of their own groups."""
+    from relayjax import relay_matrix
+
+    runs = []
+    for algo in ("sappo", "atla"):
+        out = tmp_path / algo
+        argv = ["--env", ENV, "--algo", algo, "--preset", "tiny", "--steps", "128", "--out"]
+        train.main([*argv, str(out), "--evals", "0", "--quiet", "--no-tensorboard"])
+        pol = checkpoint.load_policy(out / "policies" / f"{algo}_s0.policy")
+        assert (pol.meta["algo"], pol.meta["method"], pol.meta["critic_kind"]) == (
+            algo, algo, "value",
+        )  # fmt: skip
+        assert any((out / "checkpoints").iterdir())
+        obs = jax.random.normal(jax.random.PRNGKey(0), (3, pol.meta["obs_size"]))
+        act = checkpoint.act_fn(pol.meta)(pol.params, pol.normalizer, obs)
+        assert act.shape == (3, pol.meta["action_size"]) and bool(jnp.all(jnp.isfinite(act)))
+        runs.append(out)
+    env, agents = relay_matrix.load_agents(runs)
+    assert env.name == ENV and sorted(a.group for a in agents) == ["atla", "sappo"]
