@@ -364,7 +364,14 @@ def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
     if _finished(run_dir):
         return run_dir
     if (run_dir / "run.json").is_file() and train_fn is train.train:
-        return Path(train.resume(run_dir, progress=kw.get("progress", False), tensorboard=False))
+        return Path(
+            train.resume(
+                run_dir,
+                progress=kw.get("progress", False),
+                tensorboard=False,
+                callback=kw.get("callback"),
+            )
+        )
     return Path(train_fn(out=run_dir, **kw))
 
 

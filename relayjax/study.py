@@ -1,0 +1,1142 @@
+"""The paper's reproduction study in one resumable command per env (`python -m relayjax.study`).
+
+    python -m relayjax.study --env hopper --out study/hopper --preset tiny --seeds 1  # CPU
+    python -m relayjax.study --env hopper --out study/hopper                          # GPU
+
+Stages, in order; each is skipped when its output exists, so a killed or budget-stopped run
+continues where it stopped when the same command is run again:
+
+  train      populations of every algorithm (`--algos`, `--seeds` each) and of STA (SAC with
+             `--sta`), one `relayjax.train.train` call per method, into runs/<method>/. Equal
+             env-step budgets per family: SAC / TD3 / STA (and the naive method) get
+             `--steps-off-policy`, PPO / SA-PPO / ATLA-PPO `--steps-on-policy`. Defaults: the
+             preset's own run lengths (`relayjax.agents` presets: off-policy = SAC's
+             `total_steps`, on-policy = PPO's; Hopper: default 1M / 20M, cpu 50k / 1M, tiny
+             800 / 2000). STA uses the paper's constants, or ablations.SMALL_STA_ARGS with the
+             tiny / cpu presets (a short run would otherwise never restart from its pool).
+  matrix     `relayjax.relay_matrix.relay_matrix` into matrix/: every population is a stranger
+             and a test agent, STA is test-only (paper sec. 3.3). Relay protocol: the paper's
+             (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (ablations'
+             tiny protocol with T=100, L=20; `--paper-protocol` / `--tiny-protocol` force
+             either). The tiny protocol also keeps every state and every stranger
+             (`keep_all_states`, `keep_bad_strangers`): agents of a few hundred steps fall over
+             on their own states, and the point there is a pipeline that runs, not the paper's
+             numbers.
+  naive      SAC trained with `--init-states` = the state files that `matrix` wrote for N_a SAC
+             strangers (`--naive-agents`, default all of them), into runs/naive/; then a second
+             relay_matrix call into the same matrix/ (every cached pair is reused) adds it as a
+             test-only agent.
+  tables     Table 1 (matrix/matrix_failure.md, written by relay_matrix); table4.{md,csv}: SAC
+             vs naive vs STA, ordinary return and failure rate (the exported policies' meta
+             eval_return / eval_failure_rate, mean +- std over seeds) and the relay failure rate
+             per stranger algorithm; Q detection of the SAC test agents (paper Table 2,
+             `relayjax.analysis.q_detection.detect_from_matrix`) into q_detection/; t-SNE of the
+             best two strangers of each algorithm (Figure 1, `relayjax.analysis.tsne`) into
+             tsne/, coloured by agent and by the cached relay outcome of the best SAC and STA
+             agents. Q detection and t-SNE are optional: a missing dependency or too few states
+             is reported in study.md, not raised.
+  report     study.md: every table, the device, date, commands, wall time per stage (summed
+             over calls), and the paper's two claims with this run's numbers beside them.
+             study.json keeps the stage times and the calls.
+
+Budget (`--budget-s S`): before each stage (each training run, each relay_matrix call) the
+study stops if the time used plus a conservative estimate of the stage's minimum (compile and a
+first checkpoint) would pass S; inside a training run it stops just after an orbax checkpoint
+(train.py's `callback`, checkpoints every few minutes), inside relay_matrix after a pair (its
+cache). It then exits with code 3 ("budget reached; rerun the same command to continue").
+
+Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everything a later call
+needs and that is small goes into ONE tar.gz: run.json, summary.json, metrics, learning curves and
+exported policies of every run; the latest orbax checkpoint of an unfinished run only (finished
+runs need none); matrix/ (state files, cached pairs, tables); the tables, figures, study.md and
+study.json. With `--bundle` the training checkpoints leave out the replay buffers (they could
+not travel anyway), so an off-policy run resumed on a fresh machine refills its buffer before
+updating again. A bundle over 16 MiB is written, with a warning. `--from-bundle FILE.tar.gz`
+unpacks FILE into --out first (files already there are kept; a missing FILE only gets a note, so
+the first call and every later one can be the same command).
+
+Running the study on a GPU that allows only 10-minute commands on a machine wiped between
+calls: run, in a loop, the same command
+
+    python -m relayjax.study --env hopper --out study/hopper --budget-s 540 \\
+        --from-bundle bundle/hopper.tar.gz --bundle $OUT/hopper.tar.gz
+
+and, between calls, put the returned $OUT/hopper.tar.gz at bundle/hopper.tar.gz in the working
+tree that the next call gets (untracked, not git-ignored). Exit code 3: call again; 0: done
+(study/hopper/study.md is also inside the bundle). Keep --budget-s a minute under the limit:
+packing the bundle and JAX's exit take some seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shlex
+import sys
+import tarfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relayjax.analysis import ablations
+from relayjax.relay import Protocol
+from relayjax.train import _jsonable
+
+PRESETS = ("default", "cpu", "tiny")
+OFF_POLICY = ("sac", "td3")
+ON_POLICY = ("ppo", "sappo", "atla")
+ALGOS = OFF_POLICY + ON_POLICY
+# first seed of each method: seeds differ across methods, so no STA agent is a SAC agent's twin
+SEED_BASE = {"sac": 0, "td3": 100, "ppo": 200, "sappo": 300, "atla": 400, "sta": 500, "naive": 600}
+LABELS = {"sac": "SAC", "naive": "Naive", "sta": "STA"}
+EXIT_BUDGET = 3
+BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
+BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
+STUDY_FILE = "study.json"
+# Conservative minimum seconds a stage needs to be worth starting (compile plus some progress);
+# training and relay evaluation stop inside when time is up, so this is not their full length.
+# State generation cannot stop inside: relay_matrix gets STATES_S more per stranger without one.
+STAGE_ESTIMATE_S = {"train": 120.0, "matrix": 120.0, "analysis": 60.0}
+STATES_S = 5.0
+RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
+
+
+class BudgetReached(Exception):
+    """Raised inside a stage (a training callback, a relay pair hook) when time is up."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    name: str  # the policies' `method`: sac, td3, ppo, sappo, atla, sta, naive
+    algo: str
+    family: str  # off / on (which step budget)
+    test_only: bool = False
+
+
+def methods_of(algos: Sequence[str]) -> list[Method]:
+    """The populations (strangers and test agents) and STA (test-only); naive comes later."""
+    out = [Method(a, a, "off" if a in OFF_POLICY else "on") for a in algos]
+    return out + [Method("sta", "sac", "off", True)]
+
+
+def default_steps(env: str, preset: str) -> tuple[int, int]:
+    """(off-policy, on-policy) env steps per agent: the preset's SAC and PPO run lengths."""
+    from relayjax.agents import get_agent
+
+    off = int(get_agent("sac").default_config(env, preset).total_steps)
+    on = int(get_agent("ppo").default_config(env, preset).total_steps)
+    return off, on
+
+
+# ablations.TINY_PROTOCOL, shortened for agents of a few hundred training steps: they fall
+# over within 60 to 90 steps on Hopper, so with L = 100 no stranger would have a single
+# controllable state. Every state and every stranger is kept (see the module docstring).
+TINY_PROTOCOL = dataclasses.replace(
+    ablations.TINY_PROTOCOL,
+    horizon=100,
+    length=20,
+    lengths=(5, 10, 20),
+    thresholds=(10.0, 20.0, 30.0),
+    keep_all_states=True,
+)
+
+
+def study_protocol(preset: str, force: str | None = None) -> tuple[Protocol, bool]:
+    """The relay protocol and keep_bad_strangers: TINY_PROTOCOL for the tiny preset (every
+    stranger kept), the paper's otherwise; `force` = 'tiny' / 'paper' picks one."""
+    kind = force or ("tiny" if preset == "tiny" else "paper")
+    if kind == "paper":
+        return Protocol(), False
+    return TINY_PROTOCOL, True
+
+
+# --------------------------------------------------------------------------------------------
+# Budget
+
+
+class Clock:
+    """Wall time of this call against --budget-s (None: no budget)."""
+
+    def __init__(self, budget_s: float | None, checkpoint_s: float):
+        self.t0 = time.monotonic()
+        self.budget_s = budget_s
+        self.checkpoint_s = checkpoint_s
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    def left(self) -> float:
+        if self.budget_s is None:
+            return math.inf
+        return self.budget_s - RESERVE_S - self.elapsed()
+
+    def check(self, stage: str, estimate_s: float) -> None:
+        if self.budget_s is None:
+            return
+        # an estimate above most of a call's budget would stop every call before the stage
+        estimate_s = min(estimate_s, 0.8 * self.budget_s)
+        if self.elapsed() + estimate_s > self.budget_s:
+            raise BudgetReached(
+                f"{stage} needs about {estimate_s:.0f} s; {self.elapsed():.0f} of "
+                f"{self.budget_s:.0f} s used"
+            )
+
+    def train_callback(self, run_dir: Path) -> Callable[[dict[str, Any]], None] | None:
+        """train.py's per-chunk callback: stop right after a checkpoint once the budget is close
+        (at most one chunk lost), or at once when it is over."""
+        if self.budget_s is None:
+            return None
+
+        def cb(info: dict[str, Any]) -> None:
+            left = self.left()
+            # train.py saves chunk c after calling back for it: checkpoint c - 1 on disk means
+            # that stopping now loses only chunk c
+            saved = (run_dir / "checkpoints" / str(int(info["chunk"]) - 1)).is_dir()
+            if left <= 0 or (saved and left < 1.5 * self.checkpoint_s + 10.0):
+                raise BudgetReached(f"training {run_dir.name} stopped at chunk {info['chunk']}")
+
+        return cb
+
+    def pair_callback(self) -> Callable[[str, str], None] | None:
+        if self.budget_s is None:
+            return None
+
+        def cb(stranger: str, test: str) -> None:
+            if self.left() <= 0:
+                raise BudgetReached(f"relay matrix stopped after pair ({stranger}, {test})")
+
+        return cb
+
+
+# --------------------------------------------------------------------------------------------
+# Bundles
+
+
+def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    steps = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit()]
+    return max(steps, key=lambda p: int(p.name)) if steps else None
+
+
+def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
+    """Files of `out` that a later call needs: everything but TensorBoard logs, temporary files,
+    the checkpoints of finished runs and all but the latest checkpoint of unfinished ones."""
+    skip = {p.resolve() for p in exclude}
+    files: list[Path] = []
+    for root, dirs, names in os.walk(out):
+        r = Path(root)
+        if r.name == "checkpoints" and (r.parent / "run.json").is_file():
+            latest = None if ablations._finished(r.parent) else _latest_checkpoint(r)
+            dirs[:] = [latest.name] if latest is not None else []
+            continue
+        dirs[:] = sorted(d for d in dirs if d != "tb")
+        for n in sorted(names):
+            p = r / n
+            if n.endswith(".tmp") or p.resolve() in skip or not p.is_file():
+                continue
+            files.append(p)
+    return files
+
+
+def write_bundle(out: Path, path: Path, log: Callable[[str], None]) -> int:
+    """Pack `bundle_members(out)` into the tar.gz `path` (atomically); returns its size."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with tarfile.open(tmp, "w:gz", compresslevel=6) as tar:
+        for f in bundle_members(out, exclude=(path, tmp)):
+            tar.add(f, arcname=str(f.relative_to(out)), recursive=False)
+    os.replace(tmp, path)
+    size = path.stat().st_size
+    log(f"bundle {path}: {size / 2**20:.1f} MiB")
+    if size > BUNDLE_LIMIT:
+        log(
+            f"warning: the bundle is {size / 2**20:.1f} MiB, over {BUNDLE_LIMIT >> 20} MiB (what a "
+            "GPU sandbox returns per file); fewer --seeds, or a budget that lets runs finish "
+            "within one call (their checkpoints are then left out), make it smaller"
+        )
+    return size
+
+
+def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
+    """Unpack the bundle into `out`, keeping files already there; returns the files written."""
+    if not path.is_file():
+        log(f"note: no bundle at {path} yet; starting from what {out} holds")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    root = out.resolve()
+    n = 0
+    with tarfile.open(path, "r:gz") as tar:
+        for m in tar.getmembers():
+            target = (out / m.name).resolve()
+            if root not in target.parents or not m.isfile():
+                raise ValueError(f"{path}: member {m.name!r} is not a file inside the bundle root")
+            if target.exists():
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            src = tar.extractfile(m)
+            assert src is not None
+            tmp = target.with_name(target.name + ".tmp")
+            tmp.write_bytes(src.read())
+            os.utime(tmp, (m.mtime, m.mtime))
+            os.replace(tmp, target)
+            n += 1
+    log(f"unpacked {n} file(s) from {path} into {out}")
+    return n
+
+
+# --------------------------------------------------------------------------------------------
+# Tables and claims
+
+
+def _stats(xs: Sequence[float]) -> tuple[float, float, int]:
+    v = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
+    if not v:
+        return math.nan, math.nan, 0
+    return float(np.mean(v)), float(np.std(v)), len(v)
+
+
+def _pm(m: float, s: float, scale: float = 1.0, digits: int = 1) -> str:
+    if not math.isfinite(m):
+        return "-"
+    return f"{scale * m:.{digits}f} ± {scale * s:.{digits}f}"
+
+
+def ordinary_stats(run_dir: Path) -> dict[str, tuple[float, float, int]]:
+    """Ordinary (d0) evaluation of a run's exported policies: mean, std, n over seeds."""
+    from relayjax import checkpoint
+
+    metas = [checkpoint.load_policy(p).meta for p in checkpoint.find_policies([run_dir])]
+    return {
+        "return": _stats([m.get("eval_return", math.nan) for m in metas]),
+        "failure": _stats([m.get("eval_failure_rate", math.nan) for m in metas]),
+    }
+
+
+@dataclasses.dataclass
+class Table4:
+    """SAC vs naive vs STA: ordinary return / failure rate, relay failure per stranger group."""
+
+    cols: list[str]  # methods present, of sac / naive / sta
+    ordinary: dict[str, dict[str, tuple[float, float, int]]]
+    relay: ablations.AblationTable
+
+    def relay_cell(self, row: str, col: str) -> tuple[float, float, int]:
+        if row not in self.relay.rows or LABELS[col] not in self.relay.cols:
+            return math.nan, math.nan, 0
+        i, j = self.relay.rows.index(row), self.relay.cols.index(LABELS[col])
+        return float(self.relay.mean[i, j]), float(self.relay.std[i, j]), int(self.relay.n[i, j])
+
+    def markdown(self, env: str) -> str:
+        head = ["", *(LABELS[c] for c in self.cols)]
+        lines = [
+            f"**{env}: ordinary evaluation (d0) and relay failure rate (%) of SAC, the naive "
+            "method and STA** (mean ± std over seeds / over (stranger, test agent) pairs)",
+            "",
+            "| " + " | ".join(head) + " |",
+            "|" + "---|" * len(head),
+        ]
+        ret = [_pm(*self.ordinary[c]["return"][:2]) for c in self.cols]
+        fail = [_pm(*self.ordinary[c]["failure"][:2], scale=100) for c in self.cols]
+        lines.append("| ordinary return | " + " | ".join(ret) + " |")
+        lines.append("| ordinary failure (%) | " + " | ".join(fail) + " |")
+        for r in self.relay.rows:
+            cells = [_pm(*self.relay_cell(r, c)[:2], scale=100) for c in self.cols]
+            lines.append(f"| relay, stranger {r} (%) | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n"
+
+    def csv_rows(self) -> list[dict[str, Any]]:
+        rows = []
+        for key, name, scale in (
+            ("return", "ordinary_return", 1),
+            ("failure", "ordinary_fail", 100),
+        ):
+            row: dict[str, Any] = {"row": name}
+            for c in self.cols:
+                m, s, n = self.ordinary[c][key]
+                row.update({c: scale * m, f"{c}_std": scale * s, f"{c}_n": n})
+            rows.append(row)
+        for r in self.relay.rows:
+            row = {"row": f"relay_{r}"}
+            for c in self.cols:
+                m, s, n = self.relay_cell(r, c)
+                row.update({c: 100 * m, f"{c}_std": 100 * s, f"{c}_n": n})
+            rows.append(row)
+        return rows
+
+
+def table4(pairs: list[dict[str, Any]], runs: dict[str, Path], row_order: Sequence[str]) -> Table4:
+    cols = [c for c in ("sac", "naive", "sta") if c in runs]
+    is_group = lambda g: lambda p: p["test_group"] == g  # noqa: E731
+    relay = ablations.table_from_pairs(
+        "table4",
+        "relay failure rate (%)",
+        pairs,
+        [(LABELS[c], is_group(c), "failure_rate") for c in cols],
+        row_order=row_order,
+    )
+    return Table4(cols, {c: ordinary_stats(runs[c]) for c in cols}, relay)
+
+
+def _ratio(a: float, b: float) -> float:
+    """a / b; inf for a > 0 = b, nan for 0 / 0 or missing numbers."""
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return math.nan
+    return a / b if b > 0 else (math.inf if a > 0 else math.nan)
+
+
+def claim_numbers(
+    pairs: list[dict[str, Any]], t4: Table4 | None, populations: Sequence[str]
+) -> dict[str, Any]:
+    """The paper's two claims in this run's numbers (fractions; nan where there is no data).
+
+    claim 1: per stranger group, its reference failure (own states) vs the mean relay failure of
+      the populations' test agents on its states (different agents only).
+    claim 2: SAC / STA relay failure (mean over stranger groups of the table-4 cells) and the
+      ordinary returns of both."""
+    truthy = ablations._truthy
+    f = ablations._float
+    rows = []
+    for g in dict.fromkeys(p["stranger_group"] for p in pairs):
+        mine = [p for p in pairs if p["stranger_group"] == g]
+        ref = _stats([f(p["failure_rate"]) for p in mine if truthy(p["self"])])
+        relay = _stats(
+            [
+                f(p["failure_rate"])
+                for p in mine
+                if not truthy(p["self"]) and p["test_group"] in populations
+            ]
+        )
+        rows.append({"stranger": g, "reference": ref, "relay": relay})
+    ref_all = _stats([r["reference"][0] for r in rows])
+    relay_all = _stats([r["relay"][0] for r in rows])
+    out: dict[str, Any] = {
+        "claim1": {
+            "rows": rows,
+            "reference": ref_all[0],
+            "relay": relay_all[0],
+            "ratio": _ratio(relay_all[0], ref_all[0]),
+            "holds": bool(rows)
+            and all(r["relay"][0] > r["reference"][0] for r in rows if r["relay"][2]),
+        }
+    }
+    c2: dict[str, Any] = {"holds": False}
+    if t4 is not None and "sac" in t4.cols and "sta" in t4.cols:
+        sac = _stats([t4.relay_cell(r, "sac")[0] for r in t4.relay.rows])
+        sta = _stats([t4.relay_cell(r, "sta")[0] for r in t4.relay.rows])
+        ret_sac, ret_sta = t4.ordinary["sac"]["return"], t4.ordinary["sta"]["return"]
+        ratio = _ratio(sac[0], sta[0])
+        # "without lowering ordinary return": STA's mean not below SAC's by more than SAC's std
+        keeps = math.isfinite(ret_sta[0]) and ret_sta[0] >= ret_sac[0] - (ret_sac[1] or 0.0)
+        c2 = {
+            "sac_relay": sac[0],
+            "sta_relay": sta[0],
+            "ratio": ratio,
+            "sac_return": ret_sac,
+            "sta_return": ret_sta,
+            "keeps_return": bool(keeps),
+            "holds": bool(math.isfinite(ratio) and ratio > 1.0 and keeps),
+        }
+    out["claim2"] = c2
+    return out
+
+
+def claims_markdown(c: dict[str, Any]) -> str:
+    c1, c2 = c["claim1"], c["claim2"]
+    pct = lambda x: "-" if not math.isfinite(x) else f"{100 * x:.1f}%"  # noqa: E731
+    ratio = lambda x: "∞" if x == math.inf else "-" if math.isnan(x) else f"{x:.2f}x"  # noqa: E731
+    lines = [
+        "## The paper's claims, with this run's numbers",
+        "",
+        "**Claim 1** (paper sec. 2, Table 1): agents fail far more often from strangers' states "
+        "than the strangers do from their own (the Reference column: a few %).",
+        "",
+        "| stranger | reference failure | relay failure (population test agents) | ratio |",
+        "|---|---|---|---|",
+    ]
+    for r in c1["rows"]:
+        rf, rl = r["reference"], r["relay"]
+        q = _ratio(rl[0], rf[0])
+        lines.append(f"| {r['stranger']} | {pct(rf[0])} | {pct(rl[0])} | {ratio(q)} |")
+    lines += [
+        "",
+        f"Here: relay {pct(c1['relay'])} vs reference {pct(c1['reference'])} (mean over stranger "
+        f"groups, {ratio(c1['ratio'])}); relay > reference in every row: "
+        f"**{'yes' if c1['holds'] else 'no'}**.",
+        "",
+        "**Claim 2** (paper sec. 3.3, Table 4): STA cuts SAC's relay failure rate, about 3x in "
+        "most settings, without lowering the ordinary return.",
+        "",
+    ]
+    if "ratio" not in c2:
+        lines.append("Here: not measured (no SAC or no STA test agents with relay results).")
+    else:
+        rs, rt = c2["sac_return"], c2["sta_return"]
+        lines += [
+            f"Here: relay failure SAC {pct(c2['sac_relay'])} vs STA {pct(c2['sta_relay'])} (mean "
+            f"over stranger groups): STA cuts it **{ratio(c2['ratio'])}** (paper ~3x); ordinary "
+            f"return SAC {_pm(rs[0], rs[1])} vs STA {_pm(rt[0], rt[1])} (STA not below SAC by "
+            f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}). Claim holds here "
+            f"(cut > 1x and return kept): **{'yes' if c2['holds'] else 'no'}**.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def claims_text(c: dict[str, Any]) -> str:
+    """One line per claim, for the terminal."""
+    c1, c2 = c["claim1"], c["claim2"]
+    s = (
+        f"claim 1: relay failure {100 * c1['relay']:.1f}% vs reference "
+        f"{100 * c1['reference']:.1f}% ({c1['ratio']:.2f}x) -> {'holds' if c1['holds'] else 'no'}"
+    )
+    if "ratio" in c2:
+        s += (
+            f"\nclaim 2: SAC {100 * c2['sac_relay']:.1f}% vs STA {100 * c2['sta_relay']:.1f}% "
+            f"relay failure ({c2['ratio']:.2f}x, paper ~3x); ordinary return SAC "
+            f"{c2['sac_return'][0]:.1f} vs STA {c2['sta_return'][0]:.1f} -> "
+            f"{'holds' if c2['holds'] else 'no'}"
+        )
+    else:
+        s += "\nclaim 2: not measured"
+    return s
+
+
+# --------------------------------------------------------------------------------------------
+# The study
+
+
+@dataclasses.dataclass
+class StudyResult:
+    exit_code: int  # 0 done, 3 budget reached
+    out: Path
+    report: Path | None
+    claims: dict[str, Any] | None
+    stages: dict[str, dict[str, Any]]
+
+
+class Study:
+    def __init__(
+        self,
+        env: str,
+        out: str | os.PathLike,
+        *,
+        preset: str = "default",
+        seeds: int = 5,
+        algos: Sequence[str] = ALGOS,
+        steps_off_policy: int | None = None,
+        steps_on_policy: int | None = None,
+        protocol: str | None = None,
+        naive_agents: int | None = None,
+        budget_s: float | None = None,
+        bundle: str | os.PathLike | None = None,
+        max_batch: int = 8192,
+        agents_per_call: int | None = None,
+        tsne: bool = True,
+        progress: bool = True,
+        command: str | None = None,
+        log: Callable[[str], None] | None = None,
+    ):
+        from relayjax.envs import ENV_NAMES
+
+        if env not in ENV_NAMES:
+            raise ValueError(f"unknown env {env!r}; choose one of {', '.join(ENV_NAMES)}")
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        bad = [a for a in algos if a not in ALGOS]
+        if bad or not algos:
+            raise ValueError(f"unknown algorithm(s) {bad or algos}; choose from {', '.join(ALGOS)}")
+        if seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {seeds}")
+        if budget_s is not None and budget_s < 0:
+            raise ValueError(f"--budget-s must be >= 0, got {budget_s}")
+        if naive_agents is not None and naive_agents < 1:
+            raise ValueError(f"--naive-agents must be >= 1, got {naive_agents}")
+        if protocol not in (None, "tiny", "paper"):
+            raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
+        self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
+        algos = list(dict.fromkeys(algos))
+        if "sac" not in algos:  # STA and the naive method are measured against SAC
+            self.log("adding sac to --algos: STA and the naive method are compared with SAC")
+            algos.insert(0, "sac")
+        self.env, self.out, self.preset, self.seeds = env, Path(out), preset, int(seeds)
+        self.algos = tuple(algos)
+        off, on = default_steps(env, preset)
+        self.steps = {
+            "off": int(steps_off_policy or off),
+            "on": int(steps_on_policy or on),
+        }
+        if min(self.steps.values()) < 1:
+            raise ValueError(f"step budgets must be >= 1, got {self.steps}")
+        self.protocol, self.keep_bad = study_protocol(preset, protocol)
+        self.naive_agents = naive_agents
+        self.budget_s = budget_s
+        self.bundle = Path(bundle) if bundle else None
+        self.max_batch, self.tsne, self.progress = max_batch, tsne, progress
+        # tiny: one test agent per relay call, so that adding the naive agent to the matrix
+        # reuses the compiled relay program (shapes stay [1, chunk]) instead of compiling again
+        self.agents_per_call = agents_per_call or (1 if preset == "tiny" else None)
+        self.command = command or "relayjax.study.Study(...).run()"
+        # checkpoints often enough that a budget stop loses little; no replay if the machine is
+        # wiped between calls (buffers could not travel in a bundle)
+        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 240.0))
+        self.checkpoint_minutes = ckpt_min
+        self.checkpoint_replay = "never" if self.bundle else "auto"
+        self.clock = Clock(budget_s, 60.0 * ckpt_min)
+        self.mdir = self.out / "matrix"
+        self.state: dict[str, Any] = {"stages": {}, "calls": []}
+
+    # ---------------------------------------------------------------- bookkeeping
+
+    def _load_state(self) -> None:
+        p = self.out / STUDY_FILE
+        if p.is_file():
+            self.state = json.loads(p.read_text())
+            self.state.setdefault("stages", {})
+            self.state.setdefault("calls", [])
+
+    def _save_state(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        p = self.out / STUDY_FILE
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_text(json.dumps(_jsonable(self.state), indent=1))
+        os.replace(tmp, p)
+
+    def _stage(self, name: str, estimate_s: float, done: bool, fn: Callable[[], Any]) -> Any:
+        rec = self.state["stages"].setdefault(name, {"wall_s": 0.0, "done": False})
+        if done:
+            rec["done"] = True
+            self.log(f"{name}: done already, skipped")
+            return None
+        self.clock.check(name, estimate_s)
+        self.log(f"{name}: running")
+        t = time.monotonic()
+        try:
+            result = fn()
+        finally:
+            rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t
+            self._save_state()
+        rec["done"] = True
+        self._save_state()
+        return result
+
+    def run_dir(self, method: str) -> Path:
+        return self.out / "runs" / method
+
+    # ---------------------------------------------------------------- stages
+
+    def _train(self, m: Method, source_args: dict[str, Any]) -> Path:
+        from relayjax import train
+
+        d = self.run_dir(m.name)
+        steps = self.steps[m.family]
+        if (d / train.RUN_FILE).is_file():
+            had = train.load_spec(d).steps
+            if had != steps:
+                self.log(f"note: {d} was started with {had} steps; it keeps them")
+        return ablations._train_once(
+            train.train,
+            d,
+            env_name=self.env,
+            algo=m.algo,
+            seeds=self.seeds,
+            steps=steps,
+            preset=self.preset,
+            source_args=source_args,
+            seed=SEED_BASE[m.name],
+            eval_steps=200 if self.preset == "tiny" else None,
+            checkpoint_minutes=self.checkpoint_minutes,
+            checkpoint_replay=self.checkpoint_replay,
+            progress=self.progress,
+            tensorboard=False,
+            callback=self.clock.train_callback(d),
+        )
+
+    def _sta_args(self) -> dict[str, Any]:
+        small = self.preset in ("tiny", "cpu")
+        return {"sta": True, **(ablations.SMALL_STA_ARGS if small else {})}
+
+    def _policy_files(self, methods: Sequence[str]) -> list[Path]:
+        from relayjax import checkpoint
+
+        return checkpoint.find_policies([self.run_dir(m) for m in methods])
+
+    def _matrix_current(self, strangers: Sequence[str], tests: Sequence[str]) -> bool:
+        """matrix/ already holds exactly these agents, at these paths (a bundle unpacked into
+        another --out needs a cheap relay_matrix call from the caches to rewrite the paths)."""
+        from relayjax.analysis.q_detection import read_csv
+
+        files = ("pairs.csv", "strangers.csv", "summary.json")
+        if not all((self.mdir / f).is_file() for f in files):
+            return False
+        proto = json.loads((self.mdir / "summary.json").read_text()).get("protocol")
+        if proto != json.loads(json.dumps(self.protocol.to_dict())):
+            return False
+        try:
+            want_s = {str(p.resolve()) for p in self._policy_files(strangers)}
+            want_t = {str(p.resolve()) for p in self._policy_files(tests)}
+        except FileNotFoundError:  # a run not exported yet
+            return False
+        have_s = {str(Path(r["file"]).resolve()) for r in read_csv(self.mdir / "strangers.csv")}
+        pairs = read_csv(self.mdir / "pairs.csv")
+        have_t = {str(Path(r["test_file"]).resolve()) for r in pairs}
+        if have_s != want_s or not (want_t <= have_t) or not (have_t <= want_s | want_t):
+            return False
+        return all(Path(p).is_file() for p in have_s | have_t)
+
+    def _matrix_estimate(self, strangers: Sequence[str]) -> float:
+        n = len(self._policy_files(strangers))
+        have = len(list((self.mdir / "states").glob("*.npz")))
+        return STAGE_ESTIMATE_S["matrix"] + STATES_S * max(0, n - have)
+
+    def _relay(self, strangers: Sequence[str], tests: Sequence[str]) -> None:
+        from relayjax import relay_matrix
+
+        relay_matrix.relay_matrix(
+            [str(self.run_dir(m)) for m in strangers],
+            self.mdir,
+            self.protocol,
+            test_only=[str(self.run_dir(m)) for m in tests],
+            keep_bad_strangers=self.keep_bad,
+            max_batch=self.max_batch,
+            agents_per_call=self.agents_per_call,
+            progress=self.progress,
+            on_pair_done=self.clock.pair_callback(),
+            log=self.log,
+        )
+
+    def naive_state_files(self) -> list[Path]:
+        """The state files matrix/ holds for the SAC strangers (not flagged ones first), N_a of
+        them: the naive method's pretrained agents."""
+        from relayjax import relay, relay_matrix
+
+        env, agents = relay_matrix.load_agents([self.run_dir("sac")])
+        files = [relay_matrix.states_path(self.mdir, a, env, self.protocol) for a in agents]
+        files = sorted(f for f in files if f.is_file())
+        if not files:
+            raise FileNotFoundError(f"no SAC state files in {self.mdir / 'states'}; run matrix")
+        good = [f for f in files if not relay.load_states(f).flagged]
+        ranked = good + [f for f in files if f not in good]
+        n = min(self.naive_agents or len(ranked), len(ranked))
+        if self.naive_agents and self.naive_agents > len(ranked):
+            self.log(f"note: --naive-agents {self.naive_agents}, but {len(ranked)} SAC strangers")
+        return ranked[:n]
+
+    def _fingerprint(self) -> str:
+        names = sorted(p.name for p in (self.mdir / "pairs").glob("*.npz"))
+        names += sorted(p.name for p in (self.mdir / "states").glob("*.npz"))
+        return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
+
+    def _analysis_done(self, name: str, output: Path) -> bool:
+        rec = self.state["stages"].get(name, {})
+        return output.exists() and rec.get("fingerprint") == self._fingerprint()
+
+    def _q_detection(self) -> None:
+        from relayjax.analysis import q_detection as qd
+
+        rec = self.state["stages"].setdefault("q_detection", {})
+        rec["fingerprint"] = self._fingerprint()
+        try:
+            # SAC test agents, as the paper's Table 2: each is a stranger too, so its own states
+            # are in matrix/ already and nothing is generated
+            res = qd.detect_from_matrix(self.mdir, test_groups=["sac"], max_batch=self.max_batch)
+            res.write(self.out / "q_detection")
+            rec["error"] = None
+        except (ImportError, ValueError, FileNotFoundError) as e:
+            rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            self.log(f"q_detection skipped: {rec['error']}")
+
+    def _tsne(self) -> None:
+        rec = self.state["stages"].setdefault("tsne", {})
+        rec["fingerprint"] = self._fingerprint()
+        try:
+            paths = tsne_from_matrix(self.mdir, self.out / "tsne", self.protocol, self.runs())
+            rec["error"] = None
+            rec["figures"] = [str(p.relative_to(self.out)) for p in paths]
+        except (ImportError, ValueError, FileNotFoundError) as e:
+            rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            self.log(f"tsne skipped: {rec['error']}")
+
+    def runs(self) -> dict[str, Path]:
+        """Finished runs by method."""
+        names = [*self.algos, "sta", "naive"]
+        return {m: self.run_dir(m) for m in names if ablations._finished(self.run_dir(m))}
+
+    # ---------------------------------------------------------------- the pipeline
+
+    def run(self) -> StudyResult:
+        import jax
+
+        t_call = time.time()
+        self._load_state()
+        call = {
+            "command": self.command,
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(t_call)),
+            "device": jax.devices()[0].device_kind,
+            "backend": jax.default_backend(),
+        }
+        self.state["calls"].append(call)
+        self.state["settings"] = {
+            "env": self.env,
+            "preset": self.preset,
+            "seeds": self.seeds,
+            "algos": list(self.algos),
+            "steps": self.steps,
+            "protocol": self.protocol.to_dict(),
+            "keep_bad_strangers": self.keep_bad,
+        }
+        code = 0
+        try:
+            self._pipeline()
+        except BudgetReached as e:
+            self.log(f"{e}")
+            self.log(BUDGET_MESSAGE)
+            code = EXIT_BUDGET
+        except BaseException:
+            # a crash (or a kill by KeyboardInterrupt) still hands on what this call finished
+            call.update(wall_s=time.time() - t_call, exit_code="error")
+            self._save_state()
+            if self.bundle is not None:
+                write_bundle(self.out, self.bundle, self.log)
+            raise
+        call["wall_s"] = time.time() - t_call
+        call["exit_code"] = code
+        self._save_state()
+        report, claims = None, None
+        try:
+            report, claims = self.report(final=code == 0)
+        except Exception as e:  # the report of a partial study must not hide the stop itself
+            if code == 0:
+                raise
+            self.log(f"note: no study.md yet ({type(e).__name__}: {e})")
+        if self.bundle is not None:
+            write_bundle(self.out, self.bundle, self.log)
+        return StudyResult(code, self.out, report, claims, self.state["stages"])
+
+    def _pipeline(self) -> None:
+        est = STAGE_ESTIMATE_S
+        pops = [m for m in methods_of(self.algos) if not m.test_only]
+        sta = methods_of(self.algos)[-1]
+        for m in [*pops, sta]:
+            src = self._sta_args() if m.name == "sta" else {}
+            done = ablations._finished(self.run_dir(m.name))
+            self._stage(f"train:{m.name}", est["train"], done, lambda m=m, s=src: self._train(m, s))
+
+        strangers = [m.name for m in pops]
+        done = self._matrix_current(strangers, ["sta"])
+        # once the naive method is trained (from this stage's state files), matrix:naive
+        # below covers everything this call would do
+        done = done or ablations._finished(self.run_dir("naive"))
+        estimate = self._matrix_estimate(strangers)
+        self._stage("matrix", estimate, done, lambda: self._relay(strangers, ["sta"]))
+
+        naive = Method("naive", "sac", "off", True)
+        done = ablations._finished(self.run_dir("naive"))
+
+        def train_naive() -> Path:
+            files = self.naive_state_files()
+            self.log(f"naive method: N_a = {len(files)} SAC strangers' state files")
+            return self._train(naive, {"init_states": [str(f) for f in files]})
+
+        self._stage("train:naive", est["train"], done, train_naive)
+        done = self._matrix_current(strangers, ["sta", "naive"])
+        both = ["sta", "naive"]
+        self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))
+
+        for name, fn in (("q_detection", self._q_detection), ("tsne", self._tsne)):
+            if name == "tsne" and not self.tsne:
+                continue
+            done = self._analysis_done(name, self.out / name)
+            self._stage(name, est["analysis"], done, fn)
+
+    # ---------------------------------------------------------------- report
+
+    def report(self, final: bool = True) -> tuple[Path, dict[str, Any] | None]:
+        """Write table4.{md,csv} and study.md from what exists; returns study.md and the claims."""
+        from relayjax.analysis.q_detection import read_csv, write_csv
+
+        t = time.monotonic()
+        lines = [f"# Relay-race reproduction study: {self.env}", ""]
+        calls = self.state["calls"]
+        last = calls[-1] if calls else {}
+        s = self.state.get("settings", {})
+        lines += [
+            "- status: **"
+            + ("complete" if final else "partial (budget reached; rerun the command)")
+            + "**",
+            f"- device: {last.get('device', '?')} ({last.get('backend', '?')}); "
+            f"date: {last.get('started', '?')}",
+            f"- command: `{self.command}`",
+            f"- preset `{self.preset}`, {self.seeds} seed(s) per algorithm, algorithms "
+            f"{', '.join(self.algos)} + STA + naive",
+            f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {self.steps['off']:,}, "
+            f"on-policy (PPO, SA-PPO, ATLA-PPO) {self.steps['on']:,}",
+            f"- relay protocol: {json.dumps(s.get('protocol', self.protocol.to_dict()))}; "
+            f"keep_bad_strangers={self.keep_bad}",
+            "",
+            "## Stages (wall time summed over calls)",
+            "",
+            "| stage | done | wall s |",
+            "|---|---|---|",
+        ]
+        for name, rec in self.state["stages"].items():
+            lines.append(
+                f"| {name} | {'yes' if rec.get('done') else 'no'} | "
+                f"{float(rec.get('wall_s', 0.0)):.1f} |"
+            )
+        lines += [
+            "",
+            f"Calls: {len(calls)}; "
+            + ", ".join(
+                f"{c.get('wall_s', 0):.0f} s (exit {c.get('exit_code', '?')})" for c in calls
+            ),
+            "",
+        ]
+
+        claims = None
+        if (self.mdir / "pairs.csv").is_file():
+            pairs = read_csv(self.mdir / "pairs.csv")
+            lines += ["## Table 1: relay failure rate", ""]
+            lines.append((self.mdir / "matrix_failure.md").read_text())
+            lines += ["", (self.mdir / "matrix_return.md").read_text(), ""]
+            fail_rows = [r["stranger"] for r in read_csv(self.mdir / "matrix_failure.csv")]
+            t4 = table4(pairs, self.runs(), fail_rows)
+            (self.out / "table4.md").write_text(t4.markdown(self.env))
+            write_csv(self.out / "table4.csv", t4.csv_rows())
+            lines += ["## Table 4: SAC vs the naive method vs STA", "", t4.markdown(self.env)]
+            if "naive" in t4.cols:
+                lines.append(
+                    f"The naive method restarts from the state files of "
+                    f"{len(self._naive_files_used())} SAC strangers of this study (the paper: 16 "
+                    "pretrained SAC agents); it has seen the SAC strangers' states, so its SAC row "
+                    "is in-distribution for it."
+                )
+                lines.append("")
+            claims = claim_numbers(pairs, t4, self.algos)
+            lines.append(claims_markdown(claims))
+        else:
+            lines += ["No relay matrix yet.", ""]
+
+        for name, title, md in (
+            ("q_detection", "Q detection (paper Table 2), SAC test agents", "detection.md"),
+            ("tsne", "t-SNE of the strangers' states (paper Figure 1)", None),
+        ):
+            lines += [f"## {title}", ""]
+            rec = self.state["stages"].get(name, {})
+            if rec.get("error"):
+                lines += [f"Not produced: {rec['error']}", ""]
+            elif md and (self.out / name / md).is_file():
+                lines += [(self.out / name / md).read_text(), ""]
+            elif not md and rec.get("figures"):
+                lines += [f"![{Path(f).stem}]({f})" for f in rec["figures"] if f.endswith(".png")]
+                lines.append("")
+            else:
+                lines += ["Not run yet.", ""]
+        path = self.out / "study.md"
+        self.out.mkdir(parents=True, exist_ok=True)
+        path.write_text("\n".join(lines))
+        rec = self.state["stages"].setdefault("report", {"wall_s": 0.0})
+        rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t
+        rec["done"] = final
+        self._save_state()
+        return path, claims
+
+    def _naive_files_used(self) -> list[str]:
+        d = self.run_dir("naive")
+        if not (d / "run.json").is_file():
+            return []
+        return list(json.loads((d / "run.json").read_text())["source_args"].get("init_states", []))
+
+
+def tsne_from_matrix(
+    mdir: Path, out: Path, protocol: Protocol, runs: dict[str, Path], per_group: int = 2
+) -> list[Path]:
+    """Figure 1 from a relay_matrix directory, with no rollout: the states of the best
+    `per_group` strangers of each algorithm (by their episodes' mean return), coloured by agent
+    and by the cached relay outcome of the best SAC and the best STA agent (by ordinary return;
+    NaN = a state the agent was not tested on: its stranger failed it, or its own states)."""
+    from relayjax import checkpoint, relay, relay_matrix
+    from relayjax.analysis import tsne
+
+    tests = {
+        m: max(checkpoint.find_policies([runs[m]]), key=_eval_return)
+        for m in ("sac", "sta")
+        if m in runs
+    }
+    stranger_files = [r for m, r in runs.items() if m not in ("sta", "naive")]
+    env, agents = relay_matrix.load_agents(stranger_files, test_only=list(tests.values()))
+    by_file = {a.path.resolve(): a for a in agents}
+    chosen: list[tuple[Any, Any]] = []
+    for g in sorted({a.group for a in agents if a.stranger}):
+        sets = []
+        for a in (a for a in agents if a.stranger and a.group == g):
+            p = relay_matrix.states_path(mdir, a, env, protocol)
+            if p.is_file():
+                sets.append((a, relay.load_states(p)))
+        sets.sort(key=lambda x: -float(x[1].meta.get("mean_episode_return") or -math.inf))
+        chosen += [x for x in sets[:per_group] if len(x[1])]
+    if not chosen:
+        raise ValueError(f"no stranger states in {mdir / 'states'}")
+    smap = tsne.state_map([s for _, s in chosen], [a.label for a, _ in chosen])
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [tsne.plot_by_agent(smap, out / "tsne_agents.png")]
+    for m, f in tests.items():
+        t = by_file[f.resolve()]
+        failed = np.full(smap.xy.shape[0], np.nan)
+        for g, (a, _) in enumerate(chosen):
+            p = relay_matrix.pair_path(mdir, a, t, env, protocol)
+            if a is t or not p.is_file():
+                continue
+            idx, res = relay_matrix._load_pair(p)
+            outcome = dict(zip(idx.tolist(), res.failed().astype(float).tolist(), strict=True))
+            mask = smap.group == g
+            failed[mask] = [outcome.get(int(r), np.nan) for r in smap.row[mask]]
+        name = f"{LABELS[m]} {t.label}"
+        paths.append(
+            tsne.plot_outcome(smap, failed, out / f"tsne_relay_{m}.png", name, protocol.length)
+        )
+    return paths
+
+
+def _eval_return(policy_file: Path) -> float:
+    from relayjax import checkpoint
+
+    v = checkpoint.load_policy(policy_file).meta.get("eval_return")
+    return float(v) if v is not None and math.isfinite(float(v)) else -math.inf
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.study",
+        description="The paper's reproduction study for one env, resumable: train every "
+        "algorithm, STA and the naive method, relay-evaluate them, write the tables and study.md. "
+        "Rerun the same command to continue a stopped study.",
+        epilog="exit codes: 0 done, 2 bad input, 3 budget reached (rerun to continue). "
+        "See the module docstring (python -c 'import relayjax.study; help(relayjax.study)') for "
+        "running it in 10-minute GPU calls with --budget-s and --bundle.",
+    )
+    p.add_argument("--env", default="hopper", help="environment (default hopper)")
+    p.add_argument("--out", required=True, help="study directory (runs/, matrix/, study.md, ...)")
+    p.add_argument(
+        "--preset",
+        default="default",
+        choices=PRESETS,
+        help="training preset: default (GPU-sized), cpu (a 2-core CPU), tiny (tests)",
+    )
+    p.add_argument("--seeds", type=int, default=5, help="agents per algorithm (default 5)")
+    p.add_argument(
+        "--algos",
+        default=",".join(ALGOS),
+        help=f"comma-separated populations (default {','.join(ALGOS)}); STA and the naive "
+        "method are always added, SAC too",
+    )
+    p.add_argument(
+        "--steps-off-policy",
+        type=float,
+        default=None,
+        help="env steps per SAC / TD3 / STA / naive agent (default: the preset's SAC run length)",
+    )
+    p.add_argument(
+        "--steps-on-policy",
+        type=float,
+        default=None,
+        help="env steps per PPO / SA-PPO / ATLA-PPO agent (default: the preset's PPO run length)",
+    )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
+    g.add_argument(
+        "--tiny-protocol", action="store_true", help="a tiny one (M=8, T=100, K=2, L=20)"
+    )
+    p.add_argument(
+        "--naive-agents", type=int, default=None, help="N_a: SAC strangers' state files (all)"
+    )
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        help="stop cleanly (exit 3) before this many seconds of wall time",
+    )
+    p.add_argument(
+        "--bundle", default=None, metavar="FILE.tar.gz", help="pack the study at the end"
+    )
+    p.add_argument(
+        "--from-bundle", default=None, metavar="FILE.tar.gz", help="unpack into --out first"
+    )
+    p.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
+    p.add_argument(
+        "--agents-per-call",
+        type=int,
+        default=None,
+        help="test agents per relay call (default: all of an architecture; 1 with --preset tiny)",
+    )
+    p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--compile-cache",
+        default=os.environ.get("RELAYJAX_JAX_CACHE", str(Path.home() / ".cache/relayjax/jax")),
+        help="JAX persistent compilation cache directory, 'none' to disable",
+    )
+    return p
+
+
+def _steps(x: float | None, flag: str) -> int | None:
+    if x is None:
+        return None
+    if x != int(x) or x < 1:
+        raise ValueError(f"{flag} must be a positive whole number, got {x}")
+    return int(x)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    import jax
+
+    if args.compile_cache.lower() != "none" and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    command = "python -m relayjax.study " + shlex.join(argv)
+    try:
+        study = Study(
+            args.env,
+            args.out,
+            preset=args.preset,
+            seeds=args.seeds,
+            algos=[a.strip() for a in args.algos.split(",") if a.strip()],
+            steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
+            steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
+            protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
+            naive_agents=args.naive_agents,
+            budget_s=args.budget_s,
+            bundle=args.bundle,
+            max_batch=args.max_batch,
+            agents_per_call=args.agents_per_call,
+            tsne=not args.no_tsne,
+            progress=not args.quiet,
+            command=command,
+        )
+        if args.from_bundle:
+            unpack_bundle(Path(args.from_bundle), Path(args.out), study.log)
+        res = study.run()
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    if res.claims is not None:
+        print(claims_text(res.claims))
+    if res.report is not None:
+        print(f"wrote {res.report}")
+    if res.exit_code == EXIT_BUDGET:
+        print(BUDGET_MESSAGE)
+    return res.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

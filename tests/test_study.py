@@ -1,0 +1,149 @@
+"""The reproduction study end to end on the tiny preset: every stage's output, study.md with both
+claims, a second call that recomputes nothing, a budget stop, and a bundle that round-trips."""
+
+import re
+import tarfile
+import time
+
+import pytest
+
+from relayjax import relay, study, train
+
+ARGS = ["--env", "hopper", "--preset", "tiny", "--seeds", "1", "--algos", "sac,ppo", "--quiet"]
+
+
+def _forbid_work(monkeypatch):
+    """Any training or relay rollout from here on fails the test."""
+
+    def boom(*a, **k):
+        raise AssertionError("the study recomputed something that was cached")
+
+    for mod, name in (
+        (train, "train"),
+        (train, "resume"),
+        (relay, "sample_states"),
+        (relay, "reference_replay"),
+        (relay, "iter_relay_chunks"),
+        (relay, "relay_evaluate"),
+    ):
+        monkeypatch.setattr(mod, name, boom)
+
+
+@pytest.fixture(scope="module")
+def done(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    out, bundle = root / "hopper", root / "bundle" / "hopper.tar.gz"
+    assert study.main([*ARGS, "--out", str(out), "--bundle", str(bundle)]) == 0
+    return out, bundle
+
+
+def test_budget_zero_stops_before_training(tmp_path, capsys):
+    out = tmp_path / "s"
+    bundle = tmp_path / "b.tar.gz"
+    assert study.main([*ARGS, "--out", str(out), "--budget-s", "0", "--bundle", str(bundle)]) == 3
+    assert study.BUDGET_MESSAGE in capsys.readouterr().out
+    assert not (out / "runs").exists()
+    assert "partial" in (out / "study.md").read_text()
+    with tarfile.open(bundle) as tar:
+        assert {"study.json", "study.md"} <= set(tar.getnames())
+
+
+def test_bad_input_is_one_line(capsys):
+    assert study.main([*ARGS, "--out", "x", "--algos", "sac,dqn"]) == 2
+    assert "unknown algorithm(s) ['dqn']" in capsys.readouterr().err
+
+
+def test_training_stops_just_after_a_checkpoint_when_the_budget_is_close(tmp_path):
+    clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0)
+    cb = clock.train_callback(tmp_path)
+    (tmp_path / "checkpoints" / "4").mkdir(parents=True)
+    cb({"chunk": 5})  # plenty of time left: go on
+    clock.t0 -= 1000.0 - study.RESERVE_S - 80.0  # 80 s left: less than 1.5 checkpoints
+    cb({"chunk": 7})  # chunk 6 not checkpointed: stopping now would lose it
+    with pytest.raises(study.BudgetReached):
+        cb({"chunk": 5})  # chunk 4 is on disk: stop, losing one chunk
+    clock.t0 -= 100.0
+    with pytest.raises(study.BudgetReached):
+        cb({"chunk": 7})  # over the budget: stop anyway
+    assert study.Clock(None, 60.0).train_callback(tmp_path) is None
+
+
+def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
+    tree = tmp_path / "tree"
+
+    def touch(rel):
+        (tree / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tree / rel).write_text("x")
+
+    for rel in ("runs/a/run.json", "runs/a/summary.json", "runs/a/policies/a_s0.policy"):
+        touch(rel)
+    for rel in ("runs/a/checkpoints/5/state", "runs/a/tb/seed_0/events", "runs/b/run.json"):
+        touch(rel)
+    for rel in ("runs/b/checkpoints/2/state", "runs/b/checkpoints/4/state", "matrix/x.npz.tmp"):
+        touch(rel)
+    touch("matrix/pairs/p.npz")
+    got = {str(p.relative_to(tree)) for p in study.bundle_members(tree)}
+    assert got == {
+        "runs/a/run.json",
+        "runs/a/summary.json",
+        "runs/a/policies/a_s0.policy",
+        "runs/b/run.json",
+        "runs/b/checkpoints/4/state",
+        "matrix/pairs/p.npz",
+    }
+    bundle = tmp_path / "b.tar.gz"
+    study.write_bundle(tree, bundle, print)
+    fresh = tmp_path / "fresh"
+    (fresh / "runs/b").mkdir(parents=True)
+    (fresh / "runs/b/run.json").write_text("newer")  # files already there are kept
+    assert study.unpack_bundle(bundle, fresh, print) == len(got) - 1
+    assert (fresh / "runs/b/run.json").read_text() == "newer"
+    assert (fresh / "runs/b/checkpoints/4/state").read_text() == "x"
+
+
+@pytest.mark.slow
+def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
+    out, bundle = done
+    # a) populations, STA and the naive method, each with an exported policy
+    for m in ("sac", "ppo", "sta", "naive"):
+        assert len(list((out / "runs" / m / "policies").glob("*.policy"))) == 1, m
+    naive = train.load_spec(out / "runs" / "naive").source_args["init_states"]
+    assert naive and all("matrix/states" in f for f in naive)
+    # b) / c) one matrix with every test group; the naive pairs were added to the same caches
+    pairs = (out / "matrix" / "pairs.csv").read_text()
+    for g in ("sac", "ppo", "sta", "naive"):
+        assert f",{g}," in pairs, g
+    assert "Reference" in (out / "matrix" / "matrix_failure.md").read_text()
+    # d) tables and figures
+    t4 = (out / "table4.md").read_text()
+    assert "ordinary return" in t4 and "| SAC | Naive | STA |" in t4
+    assert "relay, stranger sac" in t4 and "relay, stranger ppo" in t4
+    assert (out / "q_detection" / "detection.md").stat().st_size > 0
+    assert (out / "tsne" / "tsne_agents.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "tsne" / "tsne_relay_sta.png").is_file()
+    # e) study.md: the claims with numbers, the device, the stage times
+    md = (out / "study.md").read_text()
+    assert re.search(r"\*\*Claim 1\*\*.*\n(.*\n)*Here: relay \d+\.\d% vs reference \d+\.\d%", md)
+    assert re.search(r"\*\*Claim 2\*\*.*\n(.*\n)*Here: relay failure SAC \d+\.\d% vs STA", md)
+    assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
+    assert "python -m relayjax.study --env hopper" in md
+
+    # a second call is a no-op: nothing is trained or rolled out again
+    _forbid_work(monkeypatch)
+    capsys.readouterr()
+    t = time.monotonic()
+    assert study.main([*ARGS, "--out", str(out)]) == 0
+    assert time.monotonic() - t < 60
+    assert "claim 1: relay failure" in capsys.readouterr().out
+
+    # g) the bundle: small, no checkpoints of finished runs, and enough to finish elsewhere
+    assert 0 < bundle.stat().st_size < study.BUNDLE_LIMIT
+    with tarfile.open(bundle) as tar:
+        names = tar.getnames()
+    assert not [n for n in names if "/checkpoints/" in n]
+    assert "matrix/pairs.csv" in names and "runs/sta/policies/sta_s500.policy" in names
+    fresh = tmp_path / "fresh"
+    assert study.main([*ARGS, "--out", str(fresh), "--from-bundle", str(bundle)]) == 0
+    assert (fresh / "table4.md").read_text() == t4
+    # the matrix was re-collected from the caches with the new paths (Q detection reads them)
+    assert str(fresh) in (fresh / "matrix" / "pairs.csv").read_text()
