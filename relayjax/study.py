@@ -446,10 +446,17 @@ def claim_numbers(
     return out
 
 
+def _pct(x: float) -> str:
+    return "-" if not math.isfinite(x) else f"{100 * x:.1f}%"
+
+
+def _x(x: float) -> str:
+    return "∞" if x == math.inf else "-" if math.isnan(x) else f"{x:.2f}x"
+
+
 def claims_markdown(c: dict[str, Any]) -> str:
     c1, c2 = c["claim1"], c["claim2"]
-    pct = lambda x: "-" if not math.isfinite(x) else f"{100 * x:.1f}%"  # noqa: E731
-    ratio = lambda x: "∞" if x == math.inf else "-" if math.isnan(x) else f"{x:.2f}x"  # noqa: E731
+    pct, ratio = _pct, _x
     lines = [
         "## The paper's claims, with this run's numbers",
         "",
@@ -491,18 +498,18 @@ def claims_text(c: dict[str, Any]) -> str:
     """One line per claim, for the terminal."""
     c1, c2 = c["claim1"], c["claim2"]
     s = (
-        f"claim 1: relay failure {100 * c1['relay']:.1f}% vs reference "
-        f"{100 * c1['reference']:.1f}% ({c1['ratio']:.2f}x) -> {'holds' if c1['holds'] else 'no'}"
+        f"claim 1: relay failure {_pct(c1['relay'])} vs reference {_pct(c1['reference'])} "
+        f"({_x(c1['ratio'])}) -> {'holds' if c1['holds'] else 'does not hold here'}"
     )
     if "ratio" in c2:
         s += (
-            f"\nclaim 2: SAC {100 * c2['sac_relay']:.1f}% vs STA {100 * c2['sta_relay']:.1f}% "
-            f"relay failure ({c2['ratio']:.2f}x, paper ~3x); ordinary return SAC "
+            f"\nclaim 2: relay failure SAC {_pct(c2['sac_relay'])} vs STA {_pct(c2['sta_relay'])} "
+            f"({_x(c2['ratio'])} cut, paper ~3x); ordinary return SAC "
             f"{c2['sac_return'][0]:.1f} vs STA {c2['sta_return'][0]:.1f} -> "
-            f"{'holds' if c2['holds'] else 'no'}"
+            f"{'holds' if c2['holds'] else 'does not hold here'}"
         )
     else:
-        s += "\nclaim 2: not measured"
+        s += "\nclaim 2: not measured (no SAC or STA relay results)"
     return s
 
 
