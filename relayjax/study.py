@@ -891,6 +891,8 @@ class Study:
             "|---|---|---|",
         ]
         for name, rec in self.state["stages"].items():
+            if name == "report":  # written while this table is: its time is in study.json
+                continue
             lines.append(
                 f"| {name} | {'yes' if rec.get('done') else 'no'} | "
                 f"{float(rec.get('wall_s', 0.0)):.1f} |"
