@@ -87,7 +87,7 @@ import numpy as np
 
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
-from relayjax.train import _jsonable
+from relayjax.train import is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
 OFF_POLICY = ("sac", "td3")
@@ -232,7 +232,7 @@ def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
     for root, dirs, names in os.walk(out):
         r = Path(root)
         if r.name == "checkpoints" and (r.parent / "run.json").is_file():
-            latest = None if ablations._finished(r.parent) else _latest_checkpoint(r)
+            latest = None if is_finished(r.parent) else _latest_checkpoint(r)
             dirs[:] = [latest.name] if latest is not None else []
             continue
         dirs[:] = sorted(d for d in dirs if d != "tb")
@@ -610,7 +610,7 @@ class Study:
         self.out.mkdir(parents=True, exist_ok=True)
         p = self.out / STUDY_FILE
         tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text(json.dumps(_jsonable(self.state), indent=1))
+        tmp.write_text(json.dumps(jsonable(self.state), indent=1))
         os.replace(tmp, p)
 
     def _stage(self, name: str, estimate_s: float, done: bool, fn: Callable[[], Any]) -> Any:
@@ -771,7 +771,7 @@ class Study:
     def runs(self) -> dict[str, Path]:
         """Finished runs by method."""
         names = [*self.algos, "sta", "naive"]
-        return {m: self.run_dir(m) for m in names if ablations._finished(self.run_dir(m))}
+        return {m: self.run_dir(m) for m in names if is_finished(self.run_dir(m))}
 
     # ---------------------------------------------------------------- the pipeline
 
@@ -830,19 +830,19 @@ class Study:
         sta = methods_of(self.algos)[-1]
         for m in [*pops, sta]:
             src = self._sta_args() if m.name == "sta" else {}
-            done = ablations._finished(self.run_dir(m.name))
+            done = is_finished(self.run_dir(m.name))
             self._stage(f"train:{m.name}", est["train"], done, lambda m=m, s=src: self._train(m, s))
 
         strangers = [m.name for m in pops]
         done = self._matrix_current(strangers, ["sta"])
         # once the naive method is trained (from this stage's state files), matrix:naive
         # below covers everything this call would do
-        done = done or ablations._finished(self.run_dir("naive"))
+        done = done or is_finished(self.run_dir("naive"))
         estimate = self._matrix_estimate(strangers)
         self._stage("matrix", estimate, done, lambda: self._relay(strangers, ["sta"]))
 
         naive = Method("naive", "sac", "off", True)
-        done = ablations._finished(self.run_dir("naive"))
+        done = is_finished(self.run_dir("naive"))
 
         def train_naive() -> Path:
             files = self.naive_state_files()

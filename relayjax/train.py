@@ -97,11 +97,19 @@ def source_namespace(source_args: dict[str, Any] | argparse.Namespace | None) ->
     return argparse.Namespace(**ns)
 
 
-def _jsonable(x: Any) -> Any:
+def is_finished(run_dir: str | os.PathLike) -> bool:
+    """Whether `run_dir` holds a finished run: its summary and exported policies are written."""
+    d = Path(run_dir)
+    return (d / "summary.json").is_file() and any((d / "policies").glob("*.policy"))
+
+
+def jsonable(x: Any) -> Any:
+    """`x` with dict keys as strings, tuples as lists, numpy scalars as Python numbers and
+    non-finite floats as None (json has no NaN)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.generic):
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
@@ -227,9 +235,9 @@ def make_spec(
         seeds=int(seeds),
         seed=int(seed),
         steps=steps,
-        config=_jsonable(dataclasses.asdict(cfg)),
-        overrides=_jsonable(dict(overrides or {})),
-        source_args=_jsonable(vars(ns)),
+        config=jsonable(dataclasses.asdict(cfg)),
+        overrides=jsonable(dict(overrides or {})),
+        source_args=jsonable(vars(ns)),
         evals=evals,
         eval_episodes=eval_episodes,
         eval_steps=eval_steps,
@@ -425,7 +433,7 @@ class _Logger:
 
     def write(self, rows: list[dict[str, Any]]) -> None:
         for r in rows:
-            self._file.write(json.dumps(_jsonable(r)) + "\n")
+            self._file.write(json.dumps(jsonable(r)) + "\n")
             tb = self._tb.get(r["seed"])
             if tb is not None:
                 for k, v in r.items():
@@ -763,7 +771,7 @@ def _export(
             meta[k] = v[i]
         meta["eval_episodes"] = spec.eval_episodes if last_eval else 0
         pol = checkpoint.Policy(
-            meta=_jsonable(meta),
+            meta=jsonable(meta),
             params=jax.device_get(parts.params),
             normalizer=jax.device_get(parts.normalizer),
             critic=jax.device_get(parts.critic),
@@ -777,7 +785,7 @@ def _export(
                 **{k: v[i] for k, v in last_eval.items()},
             }
         )
-    (run_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
+    (run_dir / "summary.json").write_text(json.dumps(jsonable(summary), indent=1))
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import relay_helpers as H
 
-from relayjax import checkpoint, networks, relay, relay_matrix
+from relayjax import checkpoint, networks, relay, relay_matrix, train
 from relayjax.analysis import ablations, plots, tsne
 from relayjax.analysis import q_detection as qd
 from relayjax.relay import Protocol
@@ -397,4 +397,4 @@ def test_plots_helpers(tmp_path):
         plots.check_png(tmp_path / "empty.png")
     h = plots.histograms({"p": {"a": np.arange(5.0), "b": np.zeros(0)}}, tmp_path / "h.png")
     assert plots.check_png(h)
-    assert json.dumps(qd._jsonable({"x": float("nan")})) == '{"x": null}'
+    assert json.dumps(train.jsonable({"x": float("nan"), 1: (2,)})) == '{"x": null, "1": [2]}'

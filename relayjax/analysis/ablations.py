@@ -353,15 +353,11 @@ class AblationResult:
     paths: dict[str, Path]
 
 
-def _finished(run_dir: Path) -> bool:
-    return (run_dir / "summary.json").is_file() and any((run_dir / "policies").glob("*.policy"))
-
-
 def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
     """Train into run_dir unless it already holds a finished run; resume a started one."""
     from relayjax import train
 
-    if _finished(run_dir):
+    if train.is_finished(run_dir):
         return run_dir
     if (run_dir / "run.json").is_file() and train_fn is train.train:
         return Path(

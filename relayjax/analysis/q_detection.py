@@ -51,6 +51,7 @@ from relayjax import checkpoint, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
+from relayjax.train import jsonable
 
 # which reset source a policy was trained with -> the suffix of its group name
 _SOURCE_TAGS = {"STASource": "sta", "NaiveSource": "naive"}
@@ -226,7 +227,7 @@ class DetectionResult:
             "strangers": sorted({p.stranger for p in self.pairs}),
             "rows": tab.rows,
         }
-        paths["summary"].write_text(json.dumps(_jsonable(summary), indent=1, sort_keys=True))
+        paths["summary"].write_text(json.dumps(jsonable(summary), indent=1, sort_keys=True))
         if histogram:
             paths["hist"] = plot_value_histograms(self, out / "q_hist.png")
         return paths
@@ -721,18 +722,6 @@ def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Pat
 def read_csv(path: str | os.PathLike) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 # --------------------------------------------------------------------------------------------
