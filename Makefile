@@ -27,7 +27,9 @@ format:
 
 # Test files run in parallel worker processes (pytest-xdist), one file per worker so that a module's
 # trained fixtures are built once: MJX's compiles are single-threaded, so 2 workers nearly halve
-# the suite's time on a 2-core CPU. TEST_WORKERS=0 runs it in one process.
+# the suite's time on a 2-core CPU. Files go out slowest first (tests/conftest.py orders them;
+# --no-loadscope-reorder keeps that order instead of xdist's most-tests-first). TEST_WORKERS=0
+# runs it in one process.
 TEST_WORKERS ?= auto
 test: install lint
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder

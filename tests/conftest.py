@@ -29,3 +29,27 @@ def pendulum():
     from relayjax.envs import make_env
 
     return make_env("inverted_pendulum")
+
+
+# The slowest files first (cold-cache seconds on the 2-core CPU, measured 2026-12-12), so that
+# pytest-xdist's --dist loadfile does not leave one worker alone with a long file at the end.
+# Files not listed follow in their usual order.
+_SLOW_FIRST = (
+    "test_study.py",  # ~270 s
+    "test_sta.py",  # ~200 s
+    "test_notebooks.py",  # ~175 s
+    "test_ppo.py",  # ~140 s
+    "test_envs.py",  # ~130 s
+    "test_atla.py",  # ~130 s
+    "test_train_cli.py",  # ~115 s
+    "test_resets.py",  # ~110 s
+    "test_sharding.py",  # ~100 s
+    "test_sappo.py",  # ~85 s
+    "test_sac.py",  # ~75 s
+    "test_td3.py",  # ~65 s
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
