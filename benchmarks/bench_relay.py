@@ -146,6 +146,10 @@ def bench_matrix(
             "eval_env_steps": int(res.timings["env_steps"]),
             "cold_wall_s": cold,
             "cold_states_s": res.timings["states_s"],
+            # of which: the strangers' episodes, and their reference replay (which compiles
+            # the relay program the evaluation then reuses)
+            "cold_generate_s": res.timings.get("generate_s", 0.0),
+            "cold_replay_s": res.timings.get("replay_s", 0.0),
             "cold_eval_s": res.timings["eval_s"],
             "cold_eval_steps_per_s": res.timings["env_steps"] / res.timings["eval_s"],
         }
@@ -232,7 +236,8 @@ def main(argv=None) -> int:
         print(
             f"matrix {n}x{n}, {m['states_per_stranger']} states/stranger, "
             f"{m['eval_env_steps'] / 1e6:.1f}M eval env steps: cold wall {m['cold_wall_s']:.1f} s "
-            f"(states {m['cold_states_s']:.1f} s, eval {m['cold_eval_s']:.1f} s, "
+            f"(states {m['cold_states_s']:.1f} s: generate {m['cold_generate_s']:.1f} s, "
+            f"replay {m['cold_replay_s']:.1f} s; eval {m['cold_eval_s']:.1f} s, "
             f"{m['cold_eval_steps_per_s'] / 1e6:.3f} M steps/s){warm}",
             flush=True,
         )

@@ -203,10 +203,12 @@ def _ensure_states(
     chunk_of: dict[tuple, int],
     max_batch: int,
     log: Callable[[str], None],
+    timings: dict[str, float],
 ) -> dict[str, StateSet]:
     """State files of every stranger: loaded from the cache, or generated (grouped by
     architecture, padded to the matrix's stack size so the reference replay reuses the relay
-    kernel's compiled shape) and saved."""
+    kernel's compiled shape) and saved. Adds the seconds spent in the episodes' generation and
+    in the reference replay (compile included, both end on the host) to `timings`."""
     sets: dict[str, StateSet] = {}
     by_arch: dict[tuple, list[Agent]] = {}
     for a in strangers:
@@ -225,12 +227,16 @@ def _ensure_states(
             log(f"generating controllable states for {len(part)} stranger(s)")
             keys = jax.numpy.stack([relay.stranger_key(protocol, a.sha256) for a in part])
             stack = checkpoint.stack_policies([a.policy for a in part])
+            t = time.perf_counter()
             sampled = relay.sample_states(env, stack, keys, protocol, max_batch)
+            timings["generate_s"] = timings.get("generate_s", 0.0) + time.perf_counter() - t
             # the replay stack is padded to the matrix's stack size (padding strangers get no
             # states): the same compiled program as the test runs of this architecture
             padded = checkpoint.stack_policies(_pad_list([a.policy for a in part], size))
             sets_in = sampled + [_empty_set(sampled[0])] * (size - len(part))
+            t = time.perf_counter()
             replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])
+            timings["replay_s"] = timings.get("replay_s", 0.0) + time.perf_counter() - t
             for a, s, p in zip(part, replayed[: len(part)], paths, strict=True):
                 if p.is_file():
                     sets[a.sha256] = relay.load_states(p)
@@ -523,7 +529,10 @@ def relay_matrix(
         most = max(1, max_batch // stack_size[k])
         chunk_of[k] = -(-total // -(-total // most))
 
-    sets = _ensure_states(env, strangers, protocol, out, stack_size, chunk_of, max_batch, log)
+    state_timings: dict[str, float] = {}
+    sets = _ensure_states(
+        env, strangers, protocol, out, stack_size, chunk_of, max_batch, log, state_timings
+    )
     t_states = time.perf_counter() - t0
     included = [a for a in strangers if keep_bad_strangers or not sets[a.sha256].flagged]
     for a in strangers:
@@ -610,6 +619,7 @@ def relay_matrix(
     result = _collect(env, agents, strangers, included, sets, protocol, out)
     result.timings.update(
         states_s=t_states,
+        **state_timings,
         eval_s=t_eval,
         total_s=time.perf_counter() - t0,
         agent_state_runs=done_runs,
