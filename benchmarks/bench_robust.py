@@ -13,6 +13,7 @@ evaluated with its deterministic policy on `--eval-episodes` episodes from d0:
   sgld      the SGLD maximiser of KL(pi(x) || pi(x')) in the ball, every step ("MAD" attack)
   learned   an adversary trained alone against the frozen agent for `--attack-steps` steps (the
             "optimal attack" of Zhang et al. 2021), same eps
+All four play the same d0 starts of each seed (a paired comparison) in one compiled program.
 
 eps defaults to the env's ATLA / SA-PPO eps (Hopper 0.075). Reported: mean and std over seeds of
 each return, and training wall time (compile included).
@@ -81,28 +82,31 @@ def train_attacker(env, cfg, learner: ppo.Learner, norm, eps: float, steps: int,
 
 
 def evaluate_all(env, cfg, learner, norm, acfg, adv_params, eps, episodes, eval_steps, key):
-    """{attack: [seeds]} returns under each attack, vmapped over seeds."""
+    """{attack: [seeds]} returns under each attack, vmapped over seeds: every attack plays the
+    same d0 starts of a seed, all four in one compiled program (`attacks.evaluate_attacks`)."""
     nets = ppo.make_nets(cfg, env.action_size)
     adv_nets = ppo.make_nets(acfg, env.obs_size)
 
-    def one(kind, policy, nz, adv, k):
+    def one(policy, nz, adv, k):
         def dist_fn(x):
             return ppo.policy_dist(cfg, nets, policy, x)
 
         def adversary(x):
             return x + atla.perturbation(acfg, adv_nets, adv, x, eps, None)[0]
 
-        attack = attacks.make_attack(kind, eps, dist_fn=dist_fn, adversary=adversary)
-        return attacks.evaluate_attacked(env, dist_fn, nz, attack, k, episodes, eval_steps)
+        kinds = {
+            kind: attacks.make_attack(kind, eps, dist_fn=dist_fn, adversary=adversary)
+            for kind in attacks.ATTACKS
+        }
+        return attacks.evaluate_attacks(env, dist_fn, nz, kinds, k, episodes, eval_steps)
 
-    out = {}
     n = jax.tree.leaves(learner)[0].shape[0]
     keys = jax.random.split(key, n)
-    for kind in ("none", "random", "sgld", "learned"):
-        f = jax.jit(jax.vmap(lambda p, z, a, k, kind=kind: one(kind, p, z, a, k)))
-        r = jax.device_get(f(learner.params["policy"], norm, adv_params, keys))
-        out["clean" if kind == "none" else kind] = np.asarray(r["return"]).tolist()
-    return out
+    res = jax.device_get(jax.jit(jax.vmap(one))(learner.params["policy"], norm, adv_params, keys))
+    return {
+        "clean" if kind == "none" else kind: np.asarray(r["return"]).tolist()
+        for kind, r in res.items()
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
