@@ -32,7 +32,6 @@ so a killed run continues where it stopped, losing at most the pairs of the chun
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import math
@@ -50,6 +49,7 @@ from relayjax import checkpoint, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
+from relayjax.tables import Table, write_csv
 
 # `method` (written by relayjax.train) is the algorithm, or "sta" / "naive" for SAC trained with
 # those reset sources: the columns of the paper's tables 1 and 4
@@ -291,58 +291,6 @@ def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else str(x)
 
 
-@dataclasses.dataclass
-class Table:
-    """An aggregated matrix: rows stranger groups, columns 'Reference' + test groups."""
-
-    title: str
-    metric: str
-    rows: list[str]
-    cols: list[str]
-    mean: np.ndarray  # [R, C]
-    std: np.ndarray
-    n: np.ndarray  # pairs (strangers for Reference) behind each cell
-    scale: float = 1.0  # 100 for rates shown in %
-
-    def cell(self, i: int, j: int, digits: int = 1) -> str:
-        if self.n[i, j] == 0 or not math.isfinite(self.mean[i, j]):
-            return "-"
-        m, s = self.scale * self.mean[i, j], self.scale * self.std[i, j]
-        return f"{m:.{digits}f} ± {s:.{digits}f}"
-
-    def markdown(self) -> str:
-        head = ["Stranger \\ Test", *self.cols]
-        lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |"]
-        lines.append("|" + "---|" * len(head))
-        for i, r in enumerate(self.rows):
-            cells = [self.cell(i, j) for j in range(len(self.cols))]
-            lines.append("| " + " | ".join([r, *cells]) + " |")
-        return "\n".join(lines) + "\n"
-
-    def latex(self) -> str:
-        esc = lambda s: s.replace("_", r"\_").replace("%", r"\%")  # noqa: E731
-        cols = "l" + "c" * len(self.cols)
-        lines = [f"% {self.title}", rf"\begin{{tabular}}{{{cols}}}", r"\toprule"]
-        lines.append(" & ".join(["Stranger", *map(esc, self.cols)]) + r" \\")
-        lines.append(r"\midrule")
-        for i, r in enumerate(self.rows):
-            cells = [self.cell(i, j).replace("±", r"$\pm$") for j in range(len(self.cols))]
-            lines.append(" & ".join([esc(r), *cells]) + r" \\")
-        lines += [r"\bottomrule", r"\end{tabular}"]
-        return "\n".join(lines) + "\n"
-
-    def csv_rows(self) -> list[dict[str, Any]]:
-        rows = []
-        for i, r in enumerate(self.rows):
-            row: dict[str, Any] = {"stranger": r}
-            for j, c in enumerate(self.cols):
-                row[c] = self.scale * self.mean[i, j]
-                row[f"{c}_std"] = self.scale * self.std[i, j]
-                row[f"{c}_n"] = int(self.n[i, j])
-            rows.append(row)
-        return rows
-
-
 def aggregate(
     pairs: list[dict[str, Any]],
     strangers: list[dict[str, Any]],
@@ -394,12 +342,12 @@ class MatrixResult:
     def write(self, out: str | os.PathLike, heatmap: bool = True) -> None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        _write_csv(out / "pairs.csv", self.pairs)
-        _write_csv(out / "strangers.csv", self.strangers)
+        write_csv(out / "pairs.csv", self.pairs)
+        write_csv(out / "strangers.csv", self.strangers)
         for name, t in (("failure", self.failure), ("return", self.returns)):
             (out / f"matrix_{name}.md").write_text(t.markdown())
             (out / f"matrix_{name}.tex").write_text(t.latex())
-            _write_csv(out / f"matrix_{name}.csv", t.csv_rows())
+            write_csv(out / f"matrix_{name}.csv", t.csv_rows())
         (out / "matrix_variants.md").write_text("\n".join(t.markdown() for t in self.variants))
         long = []
         for t in self.variants:
@@ -415,7 +363,7 @@ class MatrixResult:
                             "n": r[f"{c}_n"],
                         }
                     )
-        _write_csv(out / "matrix_variants.csv", long)
+        write_csv(out / "matrix_variants.csv", long)
         summary = {
             "env": self.env,
             "protocol": self.protocol.to_dict(),
@@ -427,25 +375,6 @@ class MatrixResult:
         (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
         if heatmap:
             plot_heatmap(self.failure, out / "heatmap_failure.png")
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    fields: list[str] = []
-    for r in rows:
-        fields += [k for k in r if k not in fields]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _fmt(v) for k, v in r.items()})
-    os.replace(tmp, path)
-
-
-def _fmt(v: Any) -> Any:
-    if isinstance(v, float | np.floating):
-        return "nan" if not math.isfinite(v) else f"{float(v):.6g}"
-    return v
 
 
 def plot_heatmap(table: Table, path: str | os.PathLike) -> None:

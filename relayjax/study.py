@@ -675,7 +675,7 @@ class Study:
     def _matrix_current(self, strangers: Sequence[str], tests: Sequence[str]) -> bool:
         """matrix/ already holds exactly these agents, at these paths (a bundle unpacked into
         another --out needs a cheap relay_matrix call from the caches to rewrite the paths)."""
-        from relayjax.analysis.q_detection import read_csv
+        from relayjax.tables import read_csv
 
         files = ("pairs.csv", "strangers.csv", "summary.json")
         if not all((self.mdir / f).is_file() for f in files):
@@ -864,7 +864,7 @@ class Study:
 
     def report(self, final: bool = True) -> tuple[Path, dict[str, Any] | None]:
         """Write table4.{md,csv} and study.md from what exists; returns study.md and the claims."""
-        from relayjax.analysis.q_detection import read_csv, write_csv
+        from relayjax.tables import read_csv, write_csv
 
         t = time.monotonic()
         lines = [f"# Relay-race reproduction study: {self.env}", ""]

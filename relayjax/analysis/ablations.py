@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from relayjax.relay import Protocol
+from relayjax.tables import Table, read_csv, write_csv
 
 # STA constants scaled down for the 'tiny' / 'cpu' presets: with the paper's (a 1000-row minimum
 # pool, 4000-step epochs) a run of a few thousand steps would never restart from the pool.
@@ -168,56 +169,15 @@ def variants_of(name: str, values: Sequence[Any] | None, steps: int) -> list[Var
 
 
 @dataclasses.dataclass
-class AblationTable:
-    """Failure rate (%) per stranger group (rows) and column (SAC baseline and variants)."""
+class AblationTable(Table):
+    """Failure rate (%) per stranger group (rows) and column (SAC baseline and variants); `name`
+    names its files (table_NAME.md / .tex / .csv, bars_NAME.png)."""
 
-    name: str
-    title: str
-    rows: list[str]
-    cols: list[str]
-    mean: np.ndarray  # [R, C], fractions
-    std: np.ndarray
-    n: np.ndarray  # pairs behind each cell
-
-    def cell(self, i: int, j: int) -> str:
-        if self.n[i, j] == 0 or not math.isfinite(self.mean[i, j]):
-            return "-"
-        return f"{100 * self.mean[i, j]:.1f} ± {100 * self.std[i, j]:.1f}"
-
-    def markdown(self) -> str:
-        head = ["Stranger \\ Test", *self.cols]
-        lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for i, r in enumerate(self.rows):
-            lines.append(
-                "| " + " | ".join([r, *(self.cell(i, j) for j in range(len(self.cols)))]) + " |"
-            )
-        return "\n".join(lines) + "\n"
-
-    def latex(self) -> str:
-        esc = lambda s: s.replace("_", r"\_").replace("%", r"\%")  # noqa: E731
-        lines = [f"% {self.title}", r"\begin{tabular}{l" + "c" * len(self.cols) + "}", r"\toprule"]
-        lines.append(" & ".join(["Stranger", *map(esc, self.cols)]) + r" \\")
-        lines.append(r"\midrule")
-        for i, r in enumerate(self.rows):
-            cells = [self.cell(i, j).replace("±", r"$\pm$") for j in range(len(self.cols))]
-            lines.append(" & ".join([esc(r), *cells]) + r" \\")
-        lines += [r"\bottomrule", r"\end{tabular}"]
-        return "\n".join(lines) + "\n"
-
-    def csv_rows(self) -> list[dict[str, Any]]:
-        out = []
-        for i, r in enumerate(self.rows):
-            row: dict[str, Any] = {"stranger": r}
-            for j, c in enumerate(self.cols):
-                row[c] = 100 * self.mean[i, j]
-                row[f"{c}_std"] = 100 * self.std[i, j]
-                row[f"{c}_n"] = int(self.n[i, j])
-            out.append(row)
-        return out
+    name: str = ""
+    scale: float = 100.0
 
     def write(self, out: str | os.PathLike, bars: bool = True) -> dict[str, Path]:
         from relayjax.analysis import plots
-        from relayjax.analysis.q_detection import write_csv
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -269,13 +229,14 @@ def table_from_pairs(
                 mean[i, j], std[i, j], n[i, j] = np.mean(vals), np.std(vals), len(vals)
     keep = [i for i in range(len(groups)) if n[i].sum() > 0]
     return AblationTable(
-        name,
-        title,
-        [groups[i] for i in keep],
-        [c[0] for c in columns],
-        mean[keep],
-        std[keep],
-        n[keep],
+        title=title,
+        metric="relay failure rate",
+        rows=[groups[i] for i in keep],
+        cols=[c[0] for c in columns],
+        mean=mean[keep],
+        std=std[keep],
+        n=n[keep],
+        name=name,
     )
 
 
@@ -299,7 +260,6 @@ def failure_definition_tables(
     groups; columns, for each test group, failure within each L' (largest first, as the paper)
     and failure = L-step return < each threshold after the simulator's own definition. Written
     to `out` (default matrix_dir/ablations) as table_L.* and table_thr.*."""
-    from relayjax.analysis.q_detection import read_csv
 
     d = Path(matrix_dir)
     if not (d / "pairs.csv").is_file() or not (d / "summary.json").is_file():

@@ -32,7 +32,6 @@ the better summary).
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import functools
 import json
@@ -51,6 +50,7 @@ from relayjax import checkpoint, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
+from relayjax.tables import read_csv, write_csv
 from relayjax.train import jsonable
 
 # which reset source a policy was trained with -> the suffix of its group name
@@ -695,33 +695,6 @@ def plot_value_histograms(data: DetectionResult, path: str | os.PathLike) -> Pat
 
 # --------------------------------------------------------------------------------------------
 # CSV
-
-
-def _fmt(v: Any) -> Any:
-    if isinstance(v, float | np.floating):
-        return "nan" if not math.isfinite(v) else f"{float(v):.6g}"
-    return v
-
-
-def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Path:
-    """Rows of dicts to CSV (union of keys, first-appearance order), written atomically."""
-    path = Path(path)
-    fields: list[str] = []
-    for r in rows:
-        fields += [k for k in r if k not in fields]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _fmt(v) for k, v in r.items()})
-    os.replace(tmp, path)
-    return path
-
-
-def read_csv(path: str | os.PathLike) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 # --------------------------------------------------------------------------------------------

@@ -382,7 +382,7 @@ def tsne_figures(
 
     length: L of the relay runs (default: the state sets' protocol length).
     """
-    from relayjax.analysis.q_detection import write_csv
+    from relayjax.tables import write_csv
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
