@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from relayjax import networks, resets
 from relayjax.agents import ppo, sappo
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts
+from relayjax.agents.base import ExportParts, ModuleAgent
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
 from relayjax.rollout import ResetSource, RolloutState, ValueFn, episode_stats
@@ -186,31 +186,53 @@ def perturbation(
     return eps * a, u, logp
 
 
-def _agent_phase(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState):
+class _Played(NamedTuple):
+    """One rollout of the agent under the adversary's perturbation (both phases collect it)."""
+
+    nets: ppo.Nets
+    acfg: ppo.PPOConfig
+    adv_nets: ppo.Nets
+    carry: Any  # the rollout carry to keep
+    trans: Any  # [T, N] transitions (clean observations)
+    agent_u: jax.Array  # [T, N, A] the agent's pre-tanh action at x + delta
+    agent_logp: jax.Array  # [T, N]
+    delta: jax.Array  # [T, N, O] the perturbation, |delta| <= atla_eps
+    adv_u: jax.Array  # [T, N, O] the adversary's pre-tanh action
+    adv_logp: jax.Array  # [T, N]
+
+
+def _play(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState, key: jax.Array):
+    """Collect cfg.rollout_length steps: the adversary perturbs the normalised observation, the
+    agent acts on the perturbed one; both sample (training), each with its own key."""
     nets = ppo.make_nets(cfg, env.action_size)
     acfg = adversary_config(cfg)
     adv_nets = ppo.make_nets(acfg, env.obs_size)
-    key, k_col, k_upd = jax.random.split(st.key, 3)
     norm, agent, adv = st.normalizer, st.agent.params, st.adversary.params
 
     def act(obs, k):
         k_adv, k_act = jax.random.split(k)
         x = networks.normalize(norm, obs)
-        delta, _, _ = perturbation(acfg, adv_nets, adv["policy"], x, cfg.atla_eps, k_adv)
+        delta, adv_u, adv_logp = perturbation(acfg, adv_nets, adv["policy"], x, cfg.atla_eps, k_adv)
         a, u, logp = ppo.sample_action(cfg, nets, agent["policy"], x + delta, k_act)
-        return a, (u, logp, delta)
+        return a, (u, logp, delta, adv_u, adv_logp)
 
     vfn = ppo.make_value_fn(nets, agent["value"], norm)
-    carry, trans, (u, logp, delta) = ppo.collect(
-        env, source, act, vfn, st.rollout, k_col, cfg.rollout_length
-    )
+    carry, trans, outs = ppo.collect(env, source, act, vfn, st.rollout, key, cfg.rollout_length)
+    return _Played(nets, acfg, adv_nets, carry, trans, *outs)
+
+
+def _agent_phase(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState):
+    key, k_col, k_upd = jax.random.split(st.key, 3)
+    p = _play(cfg, env, source, st, k_col)
+    nets, trans, agent = p.nets, p.trans, st.agent.params
+    norm = st.normalizer
     if cfg.normalize:
         norm = networks.normalizer_update(norm, trans.obs)
     x = networks.normalize(norm, trans.obs)
     x_next = networks.normalize(norm, trans.next_obs)
     reward_stats, reward = ppo.scale_rewards(cfg, st.reward_stats, trans)
     batch = ppo.prepare_batch(
-        cfg, nets, agent["value"], x + delta, x, x_next, u, logp, reward, trans
+        cfg, nets, agent["value"], x + p.delta, x, x_next, p.agent_u, p.agent_logp, reward, trans
     )
     extra = None
     if cfg.sa_kappa > 0:
@@ -228,7 +250,7 @@ def _agent_phase(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState):
         agent=learner,
         normalizer=norm,
         reward_stats=reward_stats,
-        rollout=carry,
+        rollout=p.carry,
         key=key,
         env_steps=st.env_steps + cfg.steps_per_iter,
     )
@@ -236,32 +258,20 @@ def _agent_phase(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState):
 
 
 def _adversary_phase(cfg: ATLAConfig, env: Env, source: ResetSource, st: ATLAState):
-    nets = ppo.make_nets(cfg, env.action_size)
-    acfg = adversary_config(cfg)
-    adv_nets = ppo.make_nets(acfg, env.obs_size)
     key, k_col, k_upd = jax.random.split(st.key, 3)
-    norm, agent, adv = st.normalizer, st.agent.params, st.adversary.params
-
-    def act(obs, k):
-        k_adv, k_act = jax.random.split(k)
-        x = networks.normalize(norm, obs)
-        delta, u, logp = perturbation(acfg, adv_nets, adv["policy"], x, cfg.atla_eps, k_adv)
-        a, _, _ = ppo.sample_action(cfg, nets, agent["policy"], x + delta, k_act)
-        return a, (u, logp)
-
-    vfn = ppo.make_value_fn(nets, agent["value"], norm)
-    carry, trans, (u, logp) = ppo.collect(
-        env, source, act, vfn, st.rollout, k_col, cfg.rollout_length
-    )
-    x = networks.normalize(norm, trans.obs)
-    x_next = networks.normalize(norm, trans.next_obs)
+    p = _play(cfg, env, source, st, k_col)
+    acfg, adv_nets, trans, adv = p.acfg, p.adv_nets, p.trans, st.adversary.params
+    x = networks.normalize(st.normalizer, trans.obs)
+    x_next = networks.normalize(st.normalizer, trans.next_obs)
     _, reward = ppo.scale_rewards(cfg, st.reward_stats, trans, update_stats=False)
-    batch = ppo.prepare_batch(acfg, adv_nets, adv["value"], x, x, x_next, u, logp, -reward, trans)
+    batch = ppo.prepare_batch(
+        acfg, adv_nets, adv["value"], x, x, x_next, p.adv_u, p.adv_logp, -reward, trans
+    )
     learner, metrics = ppo.update(
         acfg, adv_nets, st.adversary, batch, k_upd, ppo.lr_scale(cfg, st.env_steps)
     )
     new = st._replace(
-        adversary=learner, rollout=carry, key=key, env_steps=st.env_steps + cfg.steps_per_iter
+        adversary=learner, rollout=p.carry, key=key, env_steps=st.env_steps + cfg.steps_per_iter
     )
     stats = {"adv_" + k: v for k, v in episode_stats(trans).items()}
     return new, ppo.StepMetrics(stats, {"adv_" + k: v for k, v in metrics.items()})
@@ -321,31 +331,13 @@ def attack_config(cfg: ppo.PPOConfig, eps: float, **overrides: Any) -> ATLAConfi
     return validate(ATLAConfig(**shared, atla_eps=eps, agent_iters=0, adv_iters=1))
 
 
-@dataclasses.dataclass(frozen=True)
-class _ATLAAgent:
-    name: str = "atla"
-    config_cls: type = ATLAConfig
-
-    def default_config(self, env_name: str, preset: str = "default") -> ATLAConfig:
-        return default_config(env_name, preset)
-
-    def check(self, cfg: ATLAConfig) -> ATLAConfig:
-        return validate(cfg)
-
-    def init(self, cfg, env, source, key) -> ATLAState:
-        return init(cfg, env, source, key)
-
-    def train_chunk(self, cfg, env, source, state):
-        return train_chunk(cfg, env, source, state)
-
-    def env_steps(self, cfg, state) -> jax.Array:
-        return state.env_steps
-
-    def export(self, cfg, env, state) -> ExportParts:
-        return export(cfg, env, state)
-
-    def value_fn(self, cfg, state) -> ValueFn:
-        return value_fn(cfg, state)
-
-
-AGENT = _ATLAAgent()
+AGENT = ModuleAgent(
+    name="atla",
+    config_cls=ATLAConfig,
+    default_config=default_config,
+    check=validate,
+    init=init,
+    train_chunk=train_chunk,
+    export=export,
+    value_fn=value_fn,
+)

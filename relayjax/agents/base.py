@@ -24,6 +24,7 @@ to the collector and never inspects the source.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import jax
@@ -59,6 +60,24 @@ class Agent(Protocol):
     def export(self, cfg: Any, env: Env, state: Any) -> ExportParts: ...
 
     def value_fn(self, cfg: Any, state: Any) -> ValueFn: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class ModuleAgent:
+    """An `Agent` whose methods are an agent module's own functions (the PPO family): the
+    module keeps its pure functions and states its AGENT in one expression."""
+
+    name: str
+    config_cls: type
+    default_config: Callable[..., Any] = dataclasses.field(repr=False)
+    check: Callable[[Any], Any] = dataclasses.field(repr=False)
+    init: Callable[[Any, Env, ResetSource, jax.Array], Any] = dataclasses.field(repr=False)
+    train_chunk: Callable[..., tuple[Any, dict[str, jax.Array]]] = dataclasses.field(repr=False)
+    export: Callable[[Any, Env, Any], ExportParts] = dataclasses.field(repr=False)
+    value_fn: Callable[[Any, Any], ValueFn] = dataclasses.field(repr=False)
+    env_steps: Callable[[Any, Any], jax.Array] = dataclasses.field(
+        default=lambda cfg, state: state.env_steps, repr=False
+    )
 
 
 def check_preset(preset: str) -> str:

@@ -36,7 +36,7 @@ import optax
 
 from relayjax import networks, resets, rollout
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts, check_preset
+from relayjax.agents.base import ExportParts, ModuleAgent, check_preset
 from relayjax.envs import ENV_NAMES, Env
 from relayjax.networks import Normalizer
 from relayjax.resets import Transition
@@ -676,31 +676,14 @@ def export(cfg: PPOConfig, env: Env, state: PPOState) -> ExportParts:
     return export_parts(cfg, env, state.learner, state.normalizer, "ppo")
 
 
-@dataclasses.dataclass(frozen=True)
-class _PPOAgent:
-    name: str = "ppo"
-    config_cls: type = PPOConfig
-
-    def default_config(self, env_name: str, preset: str = "default") -> PPOConfig:
-        return default_config(env_name, preset)
-
-    def check(self, cfg: PPOConfig) -> PPOConfig:
-        return validate(cfg)
-
-    def init(self, cfg, env, source, key):
-        return init(cfg, env, source, key)
-
-    def train_chunk(self, cfg, env, source, state):
-        return train_chunk(cfg, env, source, state)
-
-    def env_steps(self, cfg, state):
-        return env_steps(cfg, state)
-
-    def export(self, cfg, env, state):
-        return export(cfg, env, state)
-
-    def value_fn(self, cfg, state):
-        return value_fn(cfg, state)
-
-
-AGENT = _PPOAgent()
+AGENT = ModuleAgent(
+    name="ppo",
+    config_cls=PPOConfig,
+    default_config=default_config,
+    check=validate,
+    init=init,
+    train_chunk=train_chunk,
+    export=export,
+    value_fn=value_fn,
+    env_steps=env_steps,
+)

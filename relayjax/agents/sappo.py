@@ -31,9 +31,9 @@ import jax.numpy as jnp
 
 from relayjax.agents import ppo
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts
+from relayjax.agents.base import ExportParts, ModuleAgent
 from relayjax.envs import Env
-from relayjax.rollout import ResetSource, ValueFn
+from relayjax.rollout import ResetSource
 
 # Per-env defaults from Zhang et al.'s best SGLD configs (Ant from their convex-relaxation one).
 SA_DEFAULTS: dict[str, dict[str, float]] = {
@@ -187,31 +187,13 @@ def export(cfg: SAPPOConfig, env: Env, state: ppo.PPOState) -> ExportParts:
     return ppo.export_parts(cfg, env, state.learner, state.normalizer, "sappo")
 
 
-@dataclasses.dataclass(frozen=True)
-class _SAPPOAgent:
-    name: str = "sappo"
-    config_cls: type = SAPPOConfig
-
-    def default_config(self, env_name: str, preset: str = "default") -> SAPPOConfig:
-        return default_config(env_name, preset)
-
-    def check(self, cfg: SAPPOConfig) -> SAPPOConfig:
-        return validate(cfg)
-
-    def init(self, cfg, env, source, key) -> ppo.PPOState:
-        return ppo.init(validate(cfg), env, source, key)
-
-    def train_chunk(self, cfg, env, source, state):
-        return train_chunk(cfg, env, source, state)
-
-    def env_steps(self, cfg, state) -> jax.Array:
-        return state.env_steps
-
-    def export(self, cfg, env, state) -> ExportParts:
-        return export(cfg, env, state)
-
-    def value_fn(self, cfg, state) -> ValueFn:
-        return ppo.value_fn(cfg, state)
-
-
-AGENT = _SAPPOAgent()
+AGENT = ModuleAgent(
+    name="sappo",
+    config_cls=SAPPOConfig,
+    default_config=default_config,
+    check=validate,
+    init=lambda cfg, env, source, key: ppo.init(validate(cfg), env, source, key),
+    train_chunk=train_chunk,
+    export=export,
+    value_fn=ppo.value_fn,
+)
