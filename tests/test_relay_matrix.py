@@ -78,6 +78,10 @@ def test_cli_writes_every_output(full_run):
     assert summary["flagged"] == ["td3_fall0"] == summary["excluded"]
     # 3 included strangers x 4 other agents (3 of the main set + the test-only one)
     assert summary["n_pairs"] == 12
+    # a fresh run generated the states: its time splits into generation and reference replay
+    t = summary["timings_s"]
+    assert t["generate_s"] > 0 and t["replay_s"] > 0
+    assert t["generate_s"] + t["replay_s"] <= t["states_s"] <= t["total_s"]
     assert "$\\pm$" in (out / "matrix_failure.tex").read_text()
 
 
@@ -152,6 +156,7 @@ def test_resume_after_a_kill_gives_the_same_matrix(agent_dirs, full_run, tmp_pat
     )
     # state files were reused, only the missing pairs ran, and nothing ran twice
     assert not any("generating" in m for m in logs)
+    assert "generate_s" not in res.timings and "replay_s" not in res.timings
     assert len(later) == 12 - 5 and not set(later) & set(done)
     for name in ("pairs.csv", "matrix_failure.csv", "matrix_return.csv", "matrix_variants.csv"):
         want = (full_run / name).read_text()
