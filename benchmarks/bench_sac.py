@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_info, print_table  # noqa: E402
+from common import device_info, print_table, time_population  # noqa: E402
 
 from relayjax import train as rtrain  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
@@ -220,22 +220,16 @@ def run_ours(
 
 
 def steady_sps(env_name, s, seeds, chunk_iters, repeats) -> dict[str, float]:
-    """Env steps/s per seed of `seeds` agents in one program, after compile."""
+    """Env steps/s per seed of `seeds` agents in one program, after compile and past
+    learning_starts."""
     pop = _population(env_name, s, 10**9, seeds, chunk_iters, 1)
-    state = jax.block_until_ready(pop.init(pop.keys))
-    t = time.perf_counter()
-    state, m = pop.chunk(state)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        state, m = pop.chunk(state)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
-    per_chunk = s["num_envs"] * chunk_iters
-    med = float(np.median(times))
-    return {"seeds": seeds, "sps_per_seed": per_chunk / med, "chunk_s": med, "compile_s": compile_s}
+    t = time_population(pop, repeats)
+    return {
+        "seeds": seeds,
+        "sps_per_seed": t["steps_per_s_per_seed"],
+        "chunk_s": t["chunk_s"],
+        "compile_s": t["compile_s"],
+    }
 
 
 def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:

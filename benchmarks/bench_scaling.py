@@ -41,7 +41,7 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
 
     sys.path.insert(0, str(HERE))
     from bench_relay import random_policies
-    from common import device_info
+    from common import device_info, time_population
 
     from relayjax import checkpoint, relay, sharding
     from relayjax import train as rtrain
@@ -59,31 +59,15 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
         )
         pop = rtrain.build_population(spec)
         assert sharding.is_sharded(pop.sharding) == (d > 1), pop.sharding
-        state = jax.block_until_ready(pop.init(pop.keys))
-        # time only chunks in which every vectorised step updates: past learning_starts
-        per_chunk = pop.cfg.num_envs * pop.cfg.chunk_iters
-        warmup = 1 + -(-int(pop.cfg.learning_starts) // per_chunk)
-        t = time.perf_counter()
-        for _ in range(warmup):
-            state, m = pop.chunk(state)
-            jax.block_until_ready(m)
-        first = time.perf_counter() - t
-        times = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            state, m = pop.chunk(state)
-            jax.block_until_ready(m)
-            times.append(time.perf_counter() - t)
-        steps = seeds * pop.cfg.num_envs * pop.cfg.chunk_iters
-        med = float(np.median(times))
+        t = time_population(pop, args.repeats)
         out["population"] = {
             "seeds": seeds,
             "num_envs": pop.cfg.num_envs,
             "chunk_iters": pop.cfg.chunk_iters,
-            "chunk_s": med,
-            "warmup_chunks": warmup,
-            "warmup_s": first,
-            "steps_per_s": steps / med,
+            "chunk_s": t["chunk_s"],
+            "warmup_chunks": t["warmup_chunks"],
+            "warmup_s": t["warmup_s"],
+            "steps_per_s": t["steps_per_s"],
         }
         print(f"[{d} dev] population {out['population']}", flush=True)
     if "relay" in args.parts:

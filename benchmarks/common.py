@@ -78,6 +78,40 @@ def time_fn(fn: Callable[[], Any], repeats: int = 3, warmup: int = 1) -> dict[st
     return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times)}
 
 
+def time_population(pop: Any, repeats: int) -> dict[str, float]:
+    """Steady-state timing of a `relayjax.train.build_population` program: warm-up chunks (the
+    first compiles) until the replay is past `learning_starts` where the agent has one, so that
+    every timed vectorised step updates; then the median of `repeats` chunks.
+
+    Returns chunk_s (median), steps_per_s over the whole population, steps_per_s_per_seed,
+    warmup_chunks, warmup_s (compile included) and compile_s (first chunk minus the median)."""
+    state = jax.block_until_ready(pop.init(pop.keys))
+    seeds = len(pop.keys)
+    per_chunk = pop.cfg.num_envs * pop.cfg.chunk_iters
+    warmup = 1 + -(-int(getattr(pop.cfg, "learning_starts", 0)) // per_chunk)
+    warm_times = []
+    for _ in range(warmup):
+        t = time.perf_counter()
+        state, m = pop.chunk(state)
+        jax.block_until_ready(m)
+        warm_times.append(time.perf_counter() - t)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state, m = pop.chunk(state)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    med = statistics.median(times)
+    return {
+        "chunk_s": med,
+        "steps_per_s": seeds * per_chunk / med,
+        "steps_per_s_per_seed": per_chunk / med,
+        "warmup_chunks": warmup,
+        "warmup_s": sum(warm_times),
+        "compile_s": warm_times[0] - med,
+    }
+
+
 def write_json(path: str | None, payload: dict[str, Any]) -> None:
     if not path:
         return
