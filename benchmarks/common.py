@@ -89,18 +89,13 @@ def time_population(pop: Any, repeats: int) -> dict[str, float]:
     seeds = len(pop.keys)
     per_chunk = pop.cfg.num_envs * pop.cfg.chunk_iters
     warmup = 1 + -(-int(getattr(pop.cfg, "learning_starts", 0)) // per_chunk)
-    warm_times = []
-    for _ in range(warmup):
-        t = time.perf_counter()
-        state, m = pop.chunk(state)
-        jax.block_until_ready(m)
-        warm_times.append(time.perf_counter() - t)
     times = []
-    for _ in range(repeats):
+    for _ in range(warmup + repeats):
         t = time.perf_counter()
         state, m = pop.chunk(state)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
+    warm_times, times = times[:warmup], times[warmup:]
     med = statistics.median(times)
     return {
         "chunk_s": med,
