@@ -22,6 +22,8 @@ each return, and training wall time (compile included).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import sys
 import time
 from pathlib import Path
@@ -67,15 +69,23 @@ def train_population(
     return state, wall, curve
 
 
+@functools.cache
+def _attacker_programs(acfg: atla.ATLAConfig, env) -> tuple[Any, Any]:
+    """The adversary's init and chunk, vmapped over seeds and jitted once per config: the three
+    algorithms share one attack config, so one compile serves all of them."""
+    src = rollout.D0Source()
+    init = jax.vmap(lambda k, a, z: atla.init(acfg, env, src, k, agent=a, normalizer=z))
+    step = jax.vmap(lambda s: atla.train_chunk(acfg, env, src, s))
+    return jax.jit(init), jax.jit(step, donate_argnums=0)
+
+
 def train_attacker(env, cfg, learner: ppo.Learner, norm, eps: float, steps: int, seed: int):
     """An adversary per seed, trained alone against the frozen agents (vmapped over seeds)."""
     acfg = atla.attack_config(cfg, eps, total_steps=steps)
-    src = rollout.D0Source()
+    init, step = _attacker_programs(acfg, env)
     n = jax.tree.leaves(learner)[0].shape[0]
     keys = jnp.stack([jax.random.PRNGKey(10_000 + seed + i) for i in range(n)])
-    init = jax.vmap(lambda k, a, z: atla.init(acfg, env, src, k, agent=a, normalizer=z))
-    ast = jax.jit(init)(keys, learner, norm)
-    step = jax.jit(jax.vmap(lambda s: atla.train_chunk(acfg, env, src, s)), donate_argnums=0)
+    ast = init(keys, learner, norm)
     while int(ast.env_steps[0]) < steps:
         ast, _ = step(ast)
     return acfg, ast
@@ -84,6 +94,21 @@ def train_attacker(env, cfg, learner: ppo.Learner, norm, eps: float, steps: int,
 def evaluate_all(env, cfg, learner, norm, acfg, adv_params, eps, episodes, eval_steps, key):
     """{attack: [seeds]} returns under each attack, vmapped over seeds: every attack plays the
     same d0 starts of a seed, all four in one compiled program (`attacks.evaluate_attacks`)."""
+    # the policy's distribution only needs PPO's fields: one program for every algorithm
+    pcfg = ppo.PPOConfig(
+        **{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ppo.PPOConfig)}
+    )
+    run = _evaluator(dataclasses.replace(pcfg, total_steps=0), acfg, env, eps, episodes, eval_steps)
+    n = jax.tree.leaves(learner)[0].shape[0]
+    res = jax.device_get(run(learner.params["policy"], norm, adv_params, jax.random.split(key, n)))
+    return {
+        "clean" if kind == "none" else kind: np.asarray(r["return"]).tolist()
+        for kind, r in res.items()
+    }
+
+
+@functools.cache
+def _evaluator(cfg: ppo.PPOConfig, acfg, env, eps: float, episodes: int, eval_steps: int):
     nets = ppo.make_nets(cfg, env.action_size)
     adv_nets = ppo.make_nets(acfg, env.obs_size)
 
@@ -100,13 +125,7 @@ def evaluate_all(env, cfg, learner, norm, acfg, adv_params, eps, episodes, eval_
         }
         return attacks.evaluate_attacks(env, dist_fn, nz, kinds, k, episodes, eval_steps)
 
-    n = jax.tree.leaves(learner)[0].shape[0]
-    keys = jax.random.split(key, n)
-    res = jax.device_get(jax.jit(jax.vmap(one))(learner.params["policy"], norm, adv_params, keys))
-    return {
-        "clean" if kind == "none" else kind: np.asarray(r["return"]).tolist()
-        for kind, r in res.items()
-    }
+    return jax.jit(jax.vmap(one))
 
 
 def main(argv: list[str] | None = None) -> None:
