@@ -117,7 +117,8 @@ def main(argv=None) -> None:
             print_table([row], list(row))
             write_json(args.out, {"info": info, "args": vars(args), "rows": rows})
         if args.restore:
-            snaps = resets.d0_bank(env, key, max(args.sizes))
+            n_snaps = max(args.sizes)
+            snaps = jax.jit(lambda k, env=env, n=n_snaps: resets.d0_bank(env, k, n))(key)
             fn = jax.jit(jax.vmap(env.restore))
             t = time_fn(lambda fn=fn, snaps=snaps: fn(snaps).obs, repeats=args.repeats)
             rows.append({"env": name, "restore_per_s": len(snaps) / t["median_s"]})
