@@ -19,6 +19,11 @@ observation recorded at that moment and the time index t.
   previous state's link positions. Recomputing them from qpos at a restore changes the first reward,
   and the Humanoid observation by up to ~10 in absolute value. We keep them instead.
 - The observation is stored as recorded, so a test agent sees exactly what the stranger saw.
+- `restore` writes a snapshot into a state of zeros (no physics): until the first step recomputes
+  them, derived fields (kinematics, contacts, brax's link velocities `xd`) read as zero. Read a
+  restored state's observation, not its pipeline state. Rebuilding it with brax's `pipeline_init`
+  instead is not exact: its forward pass re-normalises free-joint quaternions in qpos (an ulp for
+  some states), and Humanoid and Ant amplify that within tens of steps.
 
 Measured on the CPU (jax 0.10.2, mujoco-mjx 3.17.0, float32): after `restore` or `restore_into`
 every later qpos, observation, reward and done flag is bit-identical to the original trajectory on
@@ -153,7 +158,7 @@ class Env:
     @functools.cached_property
     def obs_size(self) -> int:
         # brax's observation_size runs a reset op by op (slow, minutes on a GPU); trace it instead
-        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+        return int(self._state_shapes.obs.shape[-1])
 
     @property
     def action_size(self) -> int:
@@ -185,22 +190,26 @@ class Env:
         )
         return nxt, terminated
 
+    @functools.cached_property
+    def _state_shapes(self) -> State:
+        """Shapes and dtypes of one brax state of this env (traced once, no physics)."""
+        return jax.eval_shape(self.reset, jax.random.PRNGKey(0))
+
     def restore(self, snap: Snapshot) -> State:
-        """A fresh brax state from a snapshot (vmappable). Runs one forward pass to build every
-        derived field; the later trajectory is the same as with `restore_into`."""
-        ps = self.brax_env.pipeline_init(snap.qpos, snap.qvel, ctrl=snap.ctrl)
-        ps = ps.replace(
-            qacc_warmstart=snap.qacc_warmstart, x=ps.x.replace(pos=snap.xpos, rot=snap.xquat)
-        )
-        template = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
-        metrics = {k: jnp.zeros(v.shape, v.dtype) for k, v in template.metrics.items()}
-        info = jax.tree.map(lambda v: jnp.zeros(v.shape, v.dtype), template.info)
-        zero = jnp.zeros((), jnp.float32)
-        return State(ps, snap.obs, zero, zero, metrics, info)
+        """A fresh brax state from a snapshot (vmappable), with no physics: `restore_into` a
+        state of zeros. Every field the next step reads is written; the rest (kinematics,
+        contacts, solver quantities) are zeros that `mjx.step` recomputes before it integrates,
+        and metrics / info / time start at zero. Rebuilding the state with brax's
+        `pipeline_init` instead would run a forward pass that moves qpos by up to 1 ulp on the
+        free-joint envs (measured 1.2e-7 on Humanoid), which Humanoid and Ant amplify into
+        visibly different trajectories within 25 steps; it would also compile a whole forward
+        pass into every program that restores."""
+        blank = jax.tree.map(lambda v: jnp.zeros(v.shape, v.dtype), self._state_shapes)
+        return restore_into(blank, snap)
 
     def snapshot_spec(self) -> Snapshot:
         """Shapes and dtypes of one snapshot (a pytree of ShapeDtypeStruct)."""
-        return jax.eval_shape(lambda k: snapshot(self.reset(k), 0), jax.random.PRNGKey(0))
+        return jax.eval_shape(lambda s: snapshot(s, 0), self._state_shapes)
 
 
 def _as_float_reward(state: State) -> State:

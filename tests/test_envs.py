@@ -1,9 +1,15 @@
 """Exactness of snapshot / restore on all four paper environments (CPU, float32).
 
-One jitted program per env: run two trajectories for K steps (the original and an unrelated one
-that serves as a "dirty" target for the fast restore), snapshot the original, then step three
-states with the same actions for N more steps: the original, a full `restore`, and a
-`restore_into` the dirty state. On the CPU all three must agree bit for bit.
+Per env, B trajectories of K steps of random actions, each beside an unrelated one that serves as
+a "dirty" target for the fast restore; snapshot the originals, restore them with `env.restore`
+and with `restore_into` the dirty states, then step the originals and both restored batches N more
+steps with the same actions through one compiled program, called three times. On the CPU all three
+must agree bit for bit. (Stacking the three into one batch instead would compare rows at different
+batch positions, which XLA may round differently: that tests the compiler, not the restore.)
+
+K = 15 full-range steps over B = 8 trajectories: enough that a restore re-running brax's
+`pipeline_init` forward pass (it re-normalises free-joint quaternions in qpos, which moves some by
+an ulp) makes Humanoid's and Ant's trajectories part; a single short trajectory often does not.
 """
 
 import jax
@@ -13,37 +19,41 @@ import pytest
 
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
-K, N = 6, 30
+B, K, N = 8, 15, 30
 
 
-def _fidelity_program(env):
+def _starts_program(env):
+    """keys [B] -> snapshots, the originals and the two restored batches of states."""
+
     def run(key):
-        k0, k1, ka, kb = jax.random.split(key, 4)
+        k0, k1, ka = jax.random.split(key, 3)
         starts = jax.vmap(env.reset)(jnp.stack([k0, k1]))
-        acts_a = 0.6 * jax.random.uniform(ka, (K, 2, env.action_size), minval=-1, maxval=1)
-
-        def body(s, a):
-            s, _ = jax.vmap(env.step)(s, a)
-            return s, None
-
-        s, _ = jax.lax.scan(body, starts, acts_a)
+        acts = jax.random.uniform(ka, (K, 2, env.action_size), minval=-1, maxval=1)
+        s, _ = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a)[0], None), starts, acts)
         orig = jax.tree.map(lambda x: x[0], s)
         dirty = jax.tree.map(lambda x: x[1], s)
         snap = snapshot(orig, K)
         full = env.restore(snap)
         fast = restore_into(dirty, snap)
-        # the full restore builds fresh metrics / info: give the original the same containers
-        orig_c = orig.replace(metrics=full.metrics, info=full.info)
-        fast_c = fast.replace(metrics=full.metrics, info=full.info)
-        three = jax.tree.map(lambda *x: jnp.stack(x), orig_c, full, fast_c)
-        acts_b = 0.6 * jax.random.uniform(kb, (N, env.action_size), minval=-1, maxval=1)
+        # the full restore builds fresh metrics / info: give the others the same containers
+        orig = orig.replace(metrics=full.metrics, info=full.info)
+        fast = fast.replace(metrics=full.metrics, info=full.info)
+        return snap, orig, full, fast
 
-        def body2(s, a):
-            s, term = jax.vmap(env.step)(s, jnp.broadcast_to(a, (3, env.action_size)))
+    return jax.jit(jax.vmap(run))
+
+
+def _trajectory_program(env):
+    """(states [B], key) -> qpos, obs, reward, terminated over N steps of shared actions."""
+
+    def run(states, key):
+        acts = jax.random.uniform(key, (N, B, env.action_size), minval=-1, maxval=1)
+
+        def body(s, a):
+            s, term = jax.vmap(env.step)(s, a)
             return s, (s.pipeline_state.qpos, s.obs, s.reward, term)
 
-        _, traj = jax.lax.scan(body2, three, acts_b)
-        return snap, orig.obs, full.obs, fast.obs, traj
+        return jax.lax.scan(body, states, acts)[1]
 
     return jax.jit(run)
 
@@ -51,19 +61,19 @@ def _fidelity_program(env):
 @pytest.mark.parametrize("name", PAPER_ENVS)
 def test_restore_is_bit_exact(name):
     env = make_env(name)
-    snap, rec_obs, full_obs, fast_obs, (qpos, obs, rew, term) = _fidelity_program(env)(
-        jax.random.PRNGKey(3)
-    )
+    snap, orig, full, fast = _starts_program(env)(jax.random.split(jax.random.PRNGKey(3), B))
     # the observation after a restore is the one recorded at that moment
-    np.testing.assert_array_equal(full_obs, rec_obs)
-    np.testing.assert_array_equal(fast_obs, rec_obs)
-    assert int(snap.t) == K
+    np.testing.assert_array_equal(full.obs, orig.obs)
+    np.testing.assert_array_equal(fast.obs, orig.obs)
+    assert np.all(np.asarray(snap.t) == K)
     # every later step: positions, observations, rewards, terminations identical (tolerance 0)
-    for arr in (qpos, obs, rew, term):
-        arr = np.asarray(arr)
-        np.testing.assert_array_equal(arr[:, 1], arr[:, 0])
-        np.testing.assert_array_equal(arr[:, 2], arr[:, 0])
-    assert np.all(np.isfinite(np.asarray(obs)))
+    roll = _trajectory_program(env)
+    key = jax.random.PRNGKey(4)
+    want = roll(orig, key)
+    for restored in (full, fast):
+        for got, ref in zip(roll(restored, key), want, strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    assert np.all(np.isfinite(np.asarray(want[1])))
 
 
 def test_unknown_env_lists_valid_names():

@@ -1,0 +1,106 @@
+"""Compile time of the two MJX programs of relay evaluation, split into trace, lowering and XLA
+compile: the generation program (strangers' episodes from d0, with their candidate snapshots) and
+the relay program (restored states, L steps per test agent). Compile, not stepping, is what keeps
+a cold 10 x 10 relay matrix above a minute (benchmarks/RESULTS.md).
+
+    python benchmarks/bench_compile.py --env humanoid --out results/compile.json
+    python benchmarks/bench_compile.py --quick                      # CPU smoke test (Hopper)
+
+Each program is compiled once, ahead of time, from abstract inputs (no stepping). Trace and
+lowering are Python (they hold the GIL); the XLA compile is native and, on a GPU, also covers
+autotuning. Figures depend on the card, the jax version and the shapes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_relay import random_policies  # noqa: E402
+from common import device_info, print_table, write_json  # noqa: E402
+
+from relayjax import checkpoint, relay  # noqa: E402
+from relayjax.envs import make_env  # noqa: E402
+
+
+def stages(jitted, *args, **static) -> dict[str, float]:
+    """Seconds to trace, lower and compile `jitted` at these (abstract) arguments."""
+    t0 = time.perf_counter()
+    traced = jitted.trace(*args, **static)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    lowered.compile()
+    t3 = time.perf_counter()
+    return {"trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2, "total_s": t3 - t0}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--env", default="humanoid")
+    p.add_argument("--agents", type=int, default=10, help="P: strangers / test agents stacked")
+    p.add_argument("--states", type=int, default=819, help="relay states per agent per call")
+    p.add_argument("--episodes", type=int, default=200, help="M: episodes per stranger")
+    p.add_argument("--out", default=None, help="write JSON results here")
+    p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.env, args.agents, args.states, args.episodes = "hopper", 2, 8, 4
+
+    info = device_info()
+    print(info, flush=True)
+    env = make_env(args.env)
+    proto = relay.Protocol()
+    stack = checkpoint.stack_policies(
+        random_policies(env, args.agents, (256, 256), jax.random.PRNGKey(0))
+    )
+    arch = relay.arch_of(stack.meta)
+    snaps = jax.tree.map(
+        lambda s: jax.ShapeDtypeStruct((args.agents, args.states) + s.shape, s.dtype),
+        env.snapshot_spec(),
+    )
+    keys = jax.ShapeDtypeStruct((args.agents, 2), jnp.uint32)
+    rows = [
+        {
+            "program": "generate",
+            "shape": f"{args.agents} x {args.episodes} episodes x {proto.horizon} steps",
+            **stages(
+                relay._generate_kernel,
+                stack.params,
+                stack.normalizer,
+                keys,
+                env=env,
+                arch=arch,
+                episodes=args.episodes,
+                horizon=proto.horizon,
+                candidates=proto.candidates,
+                length=proto.length,
+            ),
+        },
+        {
+            "program": "relay",
+            "shape": f"{args.agents} x {args.states} states x {proto.length} steps",
+            **stages(
+                relay._relay_kernel,
+                stack.params,
+                stack.normalizer,
+                snaps,
+                env=env,
+                arch=arch,
+                num_steps=proto.length,
+                checkpoints=proto.checkpoints,
+            ),
+        },
+    ]
+    print_table(rows, ["program", "shape", "trace_s", "lower_s", "compile_s", "total_s"])
+    write_json(args.out, {"info": info, "env": args.env, "args": vars(args), "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
