@@ -45,7 +45,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, relay
+from relayjax import checkpoint, compile_cache, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -726,11 +726,13 @@ def build_parser() -> argparse.ArgumentParser:
         "algorithm, or sta / naive for SAC with those resets; falls back to algo)",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    compile_cache.add_argument(r)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
     try:
         protocol = Protocol(
             episodes=args.episodes,

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint
+from relayjax import checkpoint, compile_cache
 from relayjax.checkpoint import ARCH_KEYS, Policy
 from relayjax.envs import Env, make_env
 
@@ -472,11 +472,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--after-fail", type=int, default=60, help="steps shown after the test agent fails (-1 all)"
     )
     p.add_argument("--pause", type=int, default=10, help="frames the switch is held for")
+    compile_cache.add_argument(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
     try:
         stranger = checkpoint.load_policy(args.stranger)
         test = checkpoint.load_policy(args.test)

@@ -85,6 +85,7 @@ from typing import Any
 
 import numpy as np
 
+from relayjax import compile_cache
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
 from relayjax.train import is_finished, jsonable
@@ -1088,11 +1089,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument(
-        "--compile-cache",
-        default=os.environ.get("RELAYJAX_JAX_CACHE", str(Path.home() / ".cache/relayjax/jax")),
-        help="JAX persistent compilation cache directory, 'none' to disable",
-    )
+    compile_cache.add_argument(p)
     return p
 
 
@@ -1107,11 +1104,7 @@ def _steps(x: float | None, flag: str) -> int | None:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    import jax
-
-    if args.compile_cache.lower() != "none" and not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    compile_cache.enable(args.compile_cache)
     command = "python -m relayjax.study " + shlex.join(argv)
     try:
         study = Study(

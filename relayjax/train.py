@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, replay, rollout, sharding
+from relayjax import checkpoint, compile_cache, replay, rollout, sharding
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, replace_config
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
@@ -890,13 +890,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
-    g.add_argument(
-        "--compile-cache",
-        default=os.environ.get("RELAYJAX_JAX_CACHE", str(Path.home() / ".cache/relayjax/jax")),
-        help="JAX persistent compilation cache directory, 'none' to disable (default "
-        "$RELAYJAX_JAX_CACHE or ~/.cache/relayjax/jax); MJX compiles slowly, so reruns start "
-        "much faster with it",
-    )
+    compile_cache.add_argument(g)
     add_source_args(p)
     return p
 
@@ -909,9 +903,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
     """The CLI; returns the run directory (None for --list-config)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.compile_cache.lower() != "none" and not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    compile_cache.enable(args.compile_cache)
     source_keys = _source_defaults().keys()
     source_args = {k: getattr(args, k) for k in source_keys}
     steps = None

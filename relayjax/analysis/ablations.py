@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from relayjax import compile_cache
 from relayjax.relay import Protocol
 from relayjax.tables import Table, read_csv, write_csv
 
@@ -544,11 +545,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baseline", action="store_true", help="no plain SAC column")
     p.add_argument("--matrix", default=None, help="'failure': the relay_matrix output directory")
     p.add_argument("--test-groups", nargs="+", default=["sac"], help="'failure': test groups")
+    compile_cache.add_argument(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
     try:
         if args.ablation == "failure":
             if not args.matrix:

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, relay
+from relayjax import checkpoint, compile_cache, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -730,11 +730,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="do not generate own states for test agents that were no stranger (own value = -)",
     )
+    compile_cache.add_argument(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
     out = Path(args.out) if args.out else Path(args.matrix_dir) / "q_detection"
     try:
         data = detect_from_matrix(

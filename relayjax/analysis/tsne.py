@@ -36,7 +36,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, relay
+from relayjax import checkpoint, compile_cache, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, StateSet
@@ -460,11 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--horizon", type=int, default=1000)
     g.add_argument("--length", type=int, default=500, help="L (also of the relay runs)")
     g.add_argument("--states-per-episode", type=int, default=25)
+    compile_cache.add_argument(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
     try:
         if args.states:
             sets = [relay.load_states(f) for f in args.states]

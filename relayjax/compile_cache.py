@@ -1,0 +1,46 @@
+"""JAX's persistent compilation cache for the command-line tools.
+
+MJX programs take tens of seconds to compile (a relay evaluation program: ~20 s on a 2-core CPU,
+~25 s on an H100), and a relay matrix, an analysis or a resumed training run compiles the same
+programs as the run before it. Every CLI takes `--compile-cache DIR` (default
+`$RELAYJAX_JAX_CACHE`, else `~/.cache/relayjax/jax`; `none` turns it off) and stores there every
+program that took at least a second to compile. A cache set up earlier in the process (by the
+caller, or by the test suite's conftest) is left as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import jax
+
+ENV_VAR = "RELAYJAX_JAX_CACHE"
+MIN_COMPILE_SECONDS = 1.0  # cheaper programs are not worth a disk read
+
+
+def default_dir() -> str:
+    return os.environ.get(ENV_VAR, str(Path.home() / ".cache/relayjax/jax"))
+
+
+def add_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """Add `--compile-cache DIR` to a CLI's parser (or one of its argument groups)."""
+    parser.add_argument(
+        "--compile-cache",
+        default=default_dir(),
+        metavar="DIR",
+        help=f"JAX persistent compilation cache directory, 'none' to disable (default "
+        f"${ENV_VAR} or ~/.cache/relayjax/jax); MJX compiles slowly, so reruns start much "
+        "faster with it",
+    )
+
+
+def enable(path: str | os.PathLike) -> bool:
+    """Turn the persistent cache on at `path` ('none': leave it off). Returns whether this call
+    turned it on (False when disabled or when a cache directory was already configured)."""
+    if str(path).lower() == "none" or jax.config.jax_compilation_cache_dir:
+        return False
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
+    return True
