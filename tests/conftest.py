@@ -36,10 +36,10 @@ def pendulum():
 # Files not listed follow in their usual order.
 _SLOW_FIRST = (
     "test_study.py",  # ~270 s
+    "test_envs.py",  # ~200 s (2026-12-16: 8 restores after 15 full-range steps per env)
     "test_sta.py",  # ~200 s
     "test_notebooks.py",  # ~175 s
     "test_ppo.py",  # ~140 s
-    "test_envs.py",  # ~130 s
     "test_atla.py",  # ~130 s
     "test_train_cli.py",  # ~115 s
     "test_resets.py",  # ~110 s

@@ -3,9 +3,10 @@
 Per env, B trajectories of K steps of random actions, each beside an unrelated one that serves as
 a "dirty" target for the fast restore; snapshot the originals, restore them with `env.restore`
 and with `restore_into` the dirty states, then step the originals and both restored batches N more
-steps with the same actions through one compiled program, called three times. On the CPU all three
-must agree bit for bit. (Stacking the three into one batch instead would compare rows at different
-batch positions, which XLA may round differently: that tests the compiler, not the restore.)
+steps with the same actions, one start batch after the other through the same loop body. On the
+CPU all three must agree bit for bit. (Stacking the three into one batch instead would compare
+rows at different batch positions, which XLA may round differently: that tests the compiler, not
+the restore.)
 
 K = 15 full-range steps over B = 8 trajectories: enough that a restore re-running brax's
 `pipeline_init` forward pass (it re-normalises free-joint quaternions in qpos, which moves some by
@@ -22,14 +23,16 @@ from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_int
 B, K, N = 8, 15, 30
 
 
-def _starts_program(env):
-    """keys [B] -> snapshots, the originals and the two restored batches of states."""
+def _fidelity_program(env):
+    """keys [B] -> the snapshots, the recorded and both restored observations, and the N-step
+    trajectories (qpos, obs, reward, terminated) [3, N, B, ...] of the originals, the full
+    restores and the fast restores, in that order."""
 
-    def run(key):
+    def starts(key):
         k0, k1, ka = jax.random.split(key, 3)
-        starts = jax.vmap(env.reset)(jnp.stack([k0, k1]))
+        s = jax.vmap(env.reset)(jnp.stack([k0, k1]))
         acts = jax.random.uniform(ka, (K, 2, env.action_size), minval=-1, maxval=1)
-        s, _ = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a)[0], None), starts, acts)
+        s, _ = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a)[0], None), s, acts)
         orig = jax.tree.map(lambda x: x[0], s)
         dirty = jax.tree.map(lambda x: x[1], s)
         snap = snapshot(orig, K)
@@ -40,20 +43,21 @@ def _starts_program(env):
         fast = fast.replace(metrics=full.metrics, info=full.info)
         return snap, orig, full, fast
 
-    return jax.jit(jax.vmap(run))
+    def run(keys):
+        snap, orig, full, fast = jax.vmap(starts)(keys)
+        acts = jax.random.uniform(jax.random.PRNGKey(4), (N, B, env.action_size), minval=-1)
 
+        def trajectory(states):
+            def body(s, a):
+                s, term = jax.vmap(env.step)(s, a)
+                return s, (s.pipeline_state.qpos, s.obs, s.reward, term)
 
-def _trajectory_program(env):
-    """(states [B], key) -> qpos, obs, reward, terminated over N steps of shared actions."""
+            return jax.lax.scan(body, states, acts)[1]
 
-    def run(states, key):
-        acts = jax.random.uniform(key, (N, B, env.action_size), minval=-1, maxval=1)
-
-        def body(s, a):
-            s, term = jax.vmap(env.step)(s, a)
-            return s, (s.pipeline_state.qpos, s.obs, s.reward, term)
-
-        return jax.lax.scan(body, states, acts)[1]
+        # lax.map, not a batch of 3: each start batch goes through the same loop body at the
+        # same batch positions, so any difference is the restore's, not XLA's rounding
+        three = jax.tree.map(lambda *x: jnp.stack(x), orig, full, fast)
+        return snap, orig.obs, full.obs, fast.obs, jax.lax.map(trajectory, three)
 
     return jax.jit(run)
 
@@ -61,19 +65,18 @@ def _trajectory_program(env):
 @pytest.mark.parametrize("name", PAPER_ENVS)
 def test_restore_is_bit_exact(name):
     env = make_env(name)
-    snap, orig, full, fast = _starts_program(env)(jax.random.split(jax.random.PRNGKey(3), B))
+    keys = jax.random.split(jax.random.PRNGKey(3), B)
+    snap, rec_obs, full_obs, fast_obs, trajs = _fidelity_program(env)(keys)
     # the observation after a restore is the one recorded at that moment
-    np.testing.assert_array_equal(full.obs, orig.obs)
-    np.testing.assert_array_equal(fast.obs, orig.obs)
+    np.testing.assert_array_equal(full_obs, rec_obs)
+    np.testing.assert_array_equal(fast_obs, rec_obs)
     assert np.all(np.asarray(snap.t) == K)
     # every later step: positions, observations, rewards, terminations identical (tolerance 0)
-    roll = _trajectory_program(env)
-    key = jax.random.PRNGKey(4)
-    want = roll(orig, key)
-    for restored in (full, fast):
-        for got, ref in zip(roll(restored, key), want, strict=True):
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
-    assert np.all(np.isfinite(np.asarray(want[1])))
+    for arr in trajs:
+        arr = np.asarray(arr)
+        np.testing.assert_array_equal(arr[1], arr[0])
+        np.testing.assert_array_equal(arr[2], arr[0])
+    assert np.all(np.isfinite(np.asarray(trajs[1])))
 
 
 def test_unknown_env_lists_valid_names():
