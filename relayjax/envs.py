@@ -27,7 +27,7 @@ observation recorded at that moment and the time index t.
 
 Measured on the CPU (jax 0.10.2, mujoco-mjx 3.17.0, float32): after `restore` or `restore_into`
 every later qpos, observation, reward and done flag is bit-identical to the original trajectory on
-all four environments (tests/test_envs.py pins this with zero tolerance over 25 steps). On a GPU,
+all four environments (tests/test_envs.py pins this with zero tolerance over 30 steps). On a GPU,
 XLA may fuse a batch of another size differently, so replays of restored states at another batch
 shape need not be bit-exact; relay evaluation therefore measures the stranger's own reference replay
 instead of assuming it.

@@ -9,11 +9,13 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from relayjax import compile_cache  # noqa: E402
+
+# the CLIs' cache, but in the checkout by default, and small entries too
 _CACHE = os.environ.get(
-    "RELAYJAX_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache")
+    compile_cache.ENV_VAR, str(Path(__file__).resolve().parent.parent / ".jax_cache")
 )
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+compile_cache.enable(_CACHE)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
