@@ -91,10 +91,7 @@ def main(argv=None) -> None:
                 stack.params,
                 stack.normalizer,
                 snaps,
-                env=env,
-                arch=arch,
-                num_steps=proto.length,
-                checkpoints=proto.checkpoints,
+                **relay._relay_statics(env, stack.meta, proto.length, proto.checkpoints, None),
             ),
         },
     ]

@@ -16,7 +16,9 @@
    dir (same process: compiled programs reused) to separate compile from run. Random agents fall
    at once, so no state of theirs is controllable by the paper's rule: the benchmark uses
    `require_survival=False` (states at t <= T - L regardless) and keeps all states and all
-   strangers. The physics cost per step does not depend on that. Goal: < 60 s.
+   strangers. The physics cost per step does not depend on that. Goal: < 60 s. The relay
+   program compiles during the generation (`relay_matrix(overlap_compile=True)`, its default);
+   `--no-overlap` measures the serial order, in a fresh process for a cold figure.
 4. --paper: the same at 40 x 40 agents (400M env steps). Goal: < 15 min.
 
 Throughput figures are only comparable on the same card: the script prints the device.
@@ -122,7 +124,14 @@ def bench_relay(env, policies: list[Policy], batch: int, steps: int, key: jax.Ar
 
 
 def bench_matrix(
-    env, n_agents: int, hidden, protocol: relay.Protocol, max_batch: int, warm: bool, key
+    env,
+    n_agents: int,
+    hidden,
+    protocol: relay.Protocol,
+    max_batch: int,
+    warm: bool,
+    key,
+    overlap: bool = True,
 ) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench_relay_"))
     try:
@@ -136,6 +145,7 @@ def bench_matrix(
             progress=True,
             write=False,
             log=lambda m: None,
+            overlap_compile=overlap,
         )
         t = time.perf_counter()
         res = relay_matrix.relay_matrix(files, tmp / "out_cold", **kw)
@@ -150,6 +160,9 @@ def bench_matrix(
             # the relay program the evaluation then reuses)
             "cold_generate_s": res.timings.get("generate_s", 0.0),
             "cold_replay_s": res.timings.get("replay_s", 0.0),
+            # waiting, after the generation, for the relay program compiled alongside it
+            "cold_compile_wait_s": res.timings.get("compile_wait_s", 0.0),
+            "overlap_compile": overlap,
             "cold_eval_s": res.timings["eval_s"],
             "cold_eval_steps_per_s": res.timings["env_steps"] / res.timings["eval_s"],
         }
@@ -170,26 +183,35 @@ def bench_matrix(
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="humanoid")
-    ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 8192])
+    ap.add_argument(
+        "--batches", type=int, nargs="*", default=None, help="default 1024 4096 8192; none: skip"
+    )
     ap.add_argument("--agents", type=int, default=8, help="P test agents in the throughput runs")
     ap.add_argument("--steps", type=int, default=500, help="L (and the raw scan length)")
     ap.add_argument("--matrix", type=int, default=10, help="agents in the matrix run (0: skip)")
     ap.add_argument("--paper", action="store_true", help="also the 40 x 40 matrix")
     ap.add_argument("--no-warm", action="store_true", help="skip the warm matrix reruns")
     ap.add_argument("--max-batch", type=int, default=8192)
+    ap.add_argument(
+        "--no-overlap",
+        action="store_true",
+        help="matrix runs compile the relay program on first use, not during the generation",
+    )
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny sizes, Hopper")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
 
     if args.quick:
         args.env = "hopper" if args.env == "humanoid" else args.env
-        args.batches, args.agents, args.steps, args.max_batch = [16, 32], 4, 20, 64
+        args.agents, args.steps, args.max_batch = 4, 20, 64
+        args.batches = [16, 32] if args.batches is None else args.batches
         args.matrix = min(args.matrix, 3)
         hidden = (32, 32)
         protocol = relay.Protocol(
             episodes=4, horizon=60, states_per_episode=2, length=20, lengths=(10, 20)
         )
     else:
+        args.batches = [1024, 4096, 8192] if args.batches is None else args.batches
         hidden = (256, 256)
         protocol = relay.Protocol()
     # random agents cannot generate controllable states; the throughput does not care
@@ -225,7 +247,14 @@ def main(argv=None) -> int:
     sizes = ([args.matrix] if args.matrix else []) + ([40] if args.paper else [])
     for n in sizes:
         m = bench_matrix(
-            env, n, hidden, protocol, args.max_batch, not args.no_warm, jax.random.PRNGKey(n)
+            env,
+            n,
+            hidden,
+            protocol,
+            args.max_batch,
+            not args.no_warm,
+            jax.random.PRNGKey(n),
+            overlap=not args.no_overlap,
         )
         matrices.append(m)
         warm = (
@@ -237,6 +266,7 @@ def main(argv=None) -> int:
             f"matrix {n}x{n}, {m['states_per_stranger']} states/stranger, "
             f"{m['eval_env_steps'] / 1e6:.1f}M eval env steps: cold wall {m['cold_wall_s']:.1f} s "
             f"(states {m['cold_states_s']:.1f} s: generate {m['cold_generate_s']:.1f} s, "
+            f"compile wait {m['cold_compile_wait_s']:.1f} s, "
             f"replay {m['cold_replay_s']:.1f} s; eval {m['cold_eval_s']:.1f} s, "
             f"{m['cold_eval_steps_per_s'] / 1e6:.3f} M steps/s){warm}",
             flush=True,

@@ -64,7 +64,9 @@ policy MLPs are vmapped over the P params), restored from snapshots, stepped L s
 of any size compiles once per (architecture, P, chunk, L), and dispatch the next chunk before
 reading the previous one back. A row's floats can depend on its position in the batch (seen on
 the CPU at float-rounding level: SIMD lanes vs remainder), so callers that need bit-identical
-reruns (relay_matrix's resume) keep the row layout canonical.
+reruns (relay_matrix's resume) keep the row layout canonical. A program's XLA compile can run on a
+background thread while other work runs (`precompile_relay`): relay_matrix compiles the relay
+program while the device plays the strangers' episodes.
 
 On several devices (`jax.devices()`, every host's after `jax.distributed.initialize()`), each
 relay chunk's state axis and each generation call's episode axis are split over them
@@ -82,7 +84,9 @@ import hashlib
 import json
 import math
 import os
+import threading
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -500,6 +504,55 @@ def _relay_kernel(
     return split(params, normalizer, snaps)
 
 
+def _relay_statics(
+    env: Env, meta: dict[str, Any], length: int, checkpoints: Sequence[int], mesh: Any
+) -> dict[str, Any]:
+    """The static arguments of `_relay_kernel` for a stack and an L: one place, so that a
+    program compiled ahead (`precompile_relay`) is the one the host loop then calls."""
+    cps = tuple(sorted(set(int(c) for c in checkpoints) | {int(length)}))
+    return dict(env=env, arch=arch_of(meta), num_steps=int(length), checkpoints=cps, mesh=mesh)
+
+
+def precompile_relay(
+    env: Env,
+    stack: PolicyStack,
+    rows: int,
+    length: int,
+    checkpoints: Sequence[int] = (),
+    devices: Sequence[Any] | None = None,
+) -> Future:
+    """Compile, on a background thread, the relay program that
+    `iter_relay_chunks(env, stack, ..., length, checkpoints, chunk=rows)` will run, so that its
+    XLA compile (tens of seconds for Humanoid) overlaps other work, such as the strangers'
+    episodes running on the device. The compiled program lands in jax's in-memory cache and the
+    first chunk then starts at once. Returns a Future: `.result()` waits and re-raises any error;
+    wait for it before the first chunk, or that call compiles the same program a second time.
+
+    On several devices nothing is compiled ahead (the Future is already done): the sharded
+    layout of the inputs is decided inside iter_relay_chunks.
+    """
+    fut: Future = Future()
+    mesh = sharding.state_mesh(devices)
+    if mesh is not None:
+        fut.set_result(None)
+        return fut
+    p = len(stack)
+    snaps = jax.tree.map(
+        lambda s: jax.ShapeDtypeStruct((p, int(rows)) + s.shape, s.dtype), env.snapshot_spec()
+    )
+    statics = _relay_statics(env, stack.meta, length, checkpoints, None)
+
+    def work() -> None:
+        try:
+            _relay_kernel.lower(stack.params, stack.normalizer, snaps, **statics).compile()
+            fut.set_result(None)
+        except BaseException as e:  # handed to the waiting caller
+            fut.set_exception(e)
+
+    threading.Thread(target=work, name="relay-precompile", daemon=True).start()
+    return fut
+
+
 def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
     """A stranger's key -> (d0 reset keys [M], candidate-time keys [M]) of its M episodes."""
     k_reset, k_times = jax.random.split(key)
@@ -693,8 +746,6 @@ def iter_relay_chunks(
     multiple of the device count (the extra rows are padding, dropped). On one device the
     kernel runs as it always did.
     """
-    cps = tuple(sorted(set(int(c) for c in checkpoints) | {int(length)}))
-    arch = arch_of(stack.meta)
     _check_fits(env, stack.meta, ", ".join(stack.names))
     p = len(stack)
     per_agent = not isinstance(states, Snapshot)
@@ -716,6 +767,8 @@ def iter_relay_chunks(
         return
     chunk = chunk or _default_chunk(p, n, max_batch)
     mesh = sharding.state_mesh(devices)
+    statics = _relay_statics(env, stack.meta, length, checkpoints, mesh)
+    cps = statics["checkpoints"]
     rows_per_call = sharding.padded_size(chunk, sharding.num_devices(mesh))
     params, normalizer = stack.params, stack.normalizer
     if mesh is not None:
@@ -736,16 +789,7 @@ def iter_relay_chunks(
             snaps = Snapshot(**{k: jnp.asarray(v) for k, v in batch.items()})
         else:  # straight from the host to each device's share of the rows
             snaps = Snapshot(**jax.device_put(batch, split))
-        return _relay_kernel(
-            params,
-            normalizer,
-            snaps,
-            env=env,
-            arch=arch,
-            num_steps=int(length),
-            checkpoints=cps,
-            mesh=mesh,
-        )
+        return _relay_kernel(params, normalizer, snaps, **statics)
 
     starts = list(range(0, n, chunk)) if starts is None else [int(x) for x in starts]
     if not starts:

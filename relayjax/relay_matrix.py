@@ -204,11 +204,14 @@ def _ensure_states(
     max_batch: int,
     log: Callable[[str], None],
     timings: dict[str, float],
+    overlap_compile: bool = True,
 ) -> dict[str, StateSet]:
     """State files of every stranger: loaded from the cache, or generated (grouped by
     architecture, padded to the matrix's stack size so the reference replay reuses the relay
-    kernel's compiled shape) and saved. Adds the seconds spent in the episodes' generation and
-    in the reference replay (compile included, both end on the host) to `timings`."""
+    kernel's compiled shape) and saved. With `overlap_compile` the relay program compiles on a
+    background thread during the generation. Adds to `timings` the seconds spent in the
+    episodes' generation, waiting for that compile after it, and in the reference replay
+    (compile included where not overlapped; each ends on the host)."""
     sets: dict[str, StateSet] = {}
     by_arch: dict[tuple, list[Agent]] = {}
     for a in strangers:
@@ -227,12 +230,25 @@ def _ensure_states(
             log(f"generating controllable states for {len(part)} stranger(s)")
             keys = jax.numpy.stack([relay.stranger_key(protocol, a.sha256) for a in part])
             stack = checkpoint.stack_policies([a.policy for a in part])
+            # the replay stack is padded to the matrix's stack size (padding strangers get no
+            # states): the same compiled program as the test runs of this architecture, whose
+            # compile runs on a background thread while the device plays the episodes
+            padded = checkpoint.stack_policies(_pad_list([a.policy for a in part], size))
+            compiling = (
+                relay.precompile_relay(
+                    env, padded, chunk_of[arch], protocol.length, protocol.checkpoints
+                )
+                if overlap_compile
+                else None
+            )
             t = time.perf_counter()
             sampled = relay.sample_states(env, stack, keys, protocol, max_batch)
             timings["generate_s"] = timings.get("generate_s", 0.0) + time.perf_counter() - t
-            # the replay stack is padded to the matrix's stack size (padding strangers get no
-            # states): the same compiled program as the test runs of this architecture
-            padded = checkpoint.stack_policies(_pad_list([a.policy for a in part], size))
+            if compiling is not None:
+                t = time.perf_counter()
+                compiling.result()
+                wait = time.perf_counter() - t
+                timings["compile_wait_s"] = timings.get("compile_wait_s", 0.0) + wait
             sets_in = sampled + [_empty_set(sampled[0])] * (size - len(part))
             t = time.perf_counter()
             replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])
@@ -422,6 +438,7 @@ def relay_matrix(
     on_pair_done: Callable[[str, str], None] | None = None,
     write: bool = True,
     log: Callable[[str], None] | None = None,
+    overlap_compile: bool = True,
 ) -> MatrixResult:
     """Compute (or continue) the relay matrix of the agents under `paths`, caching in `out`.
 
@@ -430,6 +447,8 @@ def relay_matrix(
       architecture run together (default: all of them).
     on_pair_done(stranger_label, test_label): called after each pair's result is on disk (a hook
       for progress reporting, or for tests that simulate a kill).
+    overlap_compile: compile the relay program on a background thread while the strangers'
+      episodes run (`relay.precompile_relay`; one device only); off, it compiles on first use.
     Returns a MatrixResult and, with `write`, writes every output file into `out`.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -460,7 +479,16 @@ def relay_matrix(
 
     state_timings: dict[str, float] = {}
     sets = _ensure_states(
-        env, strangers, protocol, out, stack_size, chunk_of, max_batch, log, state_timings
+        env,
+        strangers,
+        protocol,
+        out,
+        stack_size,
+        chunk_of,
+        max_batch,
+        log,
+        state_timings,
+        overlap_compile,
     )
     t_states = time.perf_counter() - t0
     included = [a for a in strangers if keep_bad_strangers or not sets[a.sha256].flagged]

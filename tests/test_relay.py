@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 import relay_helpers as H
 
-from relayjax import checkpoint, relay
+from relayjax import checkpoint, networks, relay
+from relayjax.checkpoint import Policy
+from relayjax.envs import snapshot
 from relayjax.relay import Protocol
 
 PROTO = Protocol(
@@ -212,3 +214,35 @@ def test_bad_inputs_are_named(hopper, agents, state_sets):
         Protocol(horizon=100, length=100)
     with pytest.raises(ValueError, match="Protocol.lengths"):
         Protocol(lengths=(50, 600))
+
+
+def test_precompiled_relay_program_is_the_one_that_runs(pendulum):
+    # the compile overlapped with generation is wasted (and the first chunk compiles again) if
+    # the ahead-of-time signature differs in any shape, dtype or static argument
+    net = networks.policy_network("deterministic", pendulum.action_size, (3,), "relu")
+    obs = relay.env_obs_size(pendulum)
+    meta = {
+        "env": pendulum.name, "algo": "sac", "seed": 0, "name": "p", "kind": "deterministic",
+        "hidden": [3], "activation": "relu", "obs_size": obs,
+        "action_size": pendulum.action_size, "normalize": False,
+    }  # fmt: skip
+    pols = [Policy(meta, net.init(jax.random.PRNGKey(i), jnp.zeros((obs,)))) for i in range(2)]
+    stack = checkpoint.stack_policies(pols)
+    # XLA compiles (or persistent-cache loads) of the relay program; shapes unique to this test
+    compiles = []
+
+    def listen(event, secs, fun_name="", **kw):
+        if event == "/jax/core/compile/backend_compile_duration" and "_relay_kernel" in fun_name:
+            compiles.append(secs)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        relay.precompile_relay(pendulum, stack, rows=3, length=7, checkpoints=(2,)).result()
+        assert len(compiles) == 1
+        keys = jax.random.split(jax.random.PRNGKey(3), 5)
+        states = jax.jit(jax.vmap(lambda k: snapshot(pendulum.reset(k), 0)))(keys)
+        out = list(relay.iter_relay_chunks(pendulum, stack, states, 7, (2,), chunk=3))
+        assert [(lo, hi) for lo, hi, _ in out] == [(0, 3), (3, 5)]
+        assert len(compiles) == 1  # the first chunk found the program compiled
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
