@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> None:
             row[k] = f"{np.mean(v):.0f} +- {np.std(v):.0f}"
         rows.append(row)
         print(f"  {row}")
+        # after each algorithm, so a run stopped at the call's time limit keeps what it finished
+        write_json(args.out, results)
     print()
     dev = results["device"]
     print(f"{args.env}, eps {eps} (normalised units), {args.seeds} seeds; {dev.get('device')}")
