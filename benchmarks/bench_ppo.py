@@ -3,6 +3,7 @@
     python benchmarks/bench_ppo.py --out results/ppo.json            # GPU: Humanoid and Ant
     python benchmarks/bench_ppo.py --envs humanoid --steps 30e6      # one env, shorter
     python benchmarks/bench_ppo.py --quick                           # CPU smoke test (minutes)
+    python benchmarks/bench_ppo.py --envs humanoid ant --impls --profile   # where the time goes
 
 For each env, both trainers run in this one process on the same card, one after the other, with
 brax's training-notebook settings (our `default` preset for that env: num_envs, unroll_length,
@@ -40,9 +41,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_info, print_table, write_json  # noqa: E402
+from common import device_info, print_table, time_fn, write_json  # noqa: E402
 
-from relayjax import checkpoint, rollout  # noqa: E402
+from relayjax import checkpoint, networks, rollout  # noqa: E402
 from relayjax.agents import ppo  # noqa: E402
 from relayjax.agents.base import replace_config  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
@@ -136,6 +137,64 @@ def run_ours(
     return {"sps": n / train_s, "compile_s": compile_s, "train_s": train_s, "curve": curve}
 
 
+def profile_ours(env_name: str, cfg: ppo.PPOConfig, seed: int, repeats: int) -> dict[str, Any]:
+    """Where a training chunk's time goes: the same env steps as one `train_chunk`, three ways.
+
+    physics  the MJX env step alone (zero actions, no resets, no policy), vmapped over num_envs
+    collect  the rollout as training runs it: policy sampling, env step, auto-reset, d0 bank
+    train    the whole chunk: collect plus normaliser, GAE and the minibatch epochs
+    The differences give the update's share (train - collect) and the rollout's overhead above
+    the bare physics (collect - physics). Median of `repeats` timed calls after one warm-up."""
+    env = make_env(env_name)
+    src = rollout.D0Source()
+    nets = ppo.make_nets(cfg, env.action_size)
+    key = jax.random.PRNGKey(seed)
+    state = jax.jit(lambda k: ppo.init(cfg, env, src, k))(key)
+    steps = cfg.chunk_iters * cfg.rollout_length
+
+    def collect_only(s: ppo.PPOState) -> tuple[ppo.PPOState, ppo.StepMetrics]:
+        k, k_col = jax.random.split(s.key)
+        params, norm = s.learner.params, s.normalizer
+
+        def act(obs, kk):
+            x = networks.normalize(norm, obs)
+            a, u, logp = ppo.sample_action(cfg, nets, params["policy"], x, kk)
+            return a, (u, logp)
+
+        vfn = ppo.make_value_fn(nets, params["value"], norm)
+        carry, trans, _ = ppo.collect(env, src, act, vfn, s.rollout, k_col, cfg.rollout_length)
+        return s._replace(rollout=carry, key=k), ppo.StepMetrics(rollout.episode_stats(trans), {})
+
+    def physics(core):
+        zeros = jnp.zeros((cfg.num_envs, env.action_size))
+
+        def body(c, _):
+            return jax.vmap(env.step)(c, zeros)[0], None
+
+        return jax.lax.scan(body, core, None, length=steps)[0]
+
+    progs = {
+        "physics": (jax.jit(physics), state.rollout.env.core),
+        "collect": (jax.jit(lambda s: ppo.chunk(cfg, env, src, s, collect_only)), state),
+        "train": (jax.jit(lambda s: ppo.train_chunk(cfg, env, src, s)), state),
+    }
+    out: dict[str, Any] = {"env_steps_per_call": steps * cfg.num_envs, "num_envs": cfg.num_envs}
+    for name, (fn, arg) in progs.items():
+        compiled = fn.lower(arg).compile()
+        t = time_fn(lambda c=compiled, a=arg: c(a), repeats=repeats)
+        out[name] = {**t, "steps_per_s": steps * cfg.num_envs / t["median_s"]}
+        print(f"  profile {env_name} {name:8s} {out[name]['steps_per_s']:12,.0f} env steps/s")
+    tt = out["train"]["median_s"]
+    out["share"] = {
+        "physics": out["physics"]["median_s"] / tt,
+        "rollout_overhead": (out["collect"]["median_s"] - out["physics"]["median_s"]) / tt,
+        "update": (tt - out["collect"]["median_s"]) / tt,
+    }
+    print(f"  profile {env_name} shares of a train chunk: " + ", ".join(
+        f"{k} {v:.0%}" for k, v in out["share"].items()))  # fmt: skip
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # brax
 
@@ -222,7 +281,13 @@ def env_episode_length() -> int:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--envs", nargs="+", default=None, help="default: humanoid ant")
-    p.add_argument("--impls", nargs="+", default=["ours", "brax"], choices=["ours", "brax"])
+    p.add_argument(
+        "--impls",
+        nargs="*",
+        default=["ours", "brax"],
+        choices=["ours", "brax"],
+        help="trainers to run (none: only --profile)",
+    )
     p.add_argument("--steps", type=float, default=None, help="env steps per run (default per env)")
     p.add_argument("--evals", type=int, default=20, help="evaluations over a run (plus one at 0)")
     p.add_argument("--eval-episodes", type=int, default=128)
@@ -230,6 +295,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config changes for BOTH trainers (e.g. num_envs=4096)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="also time our chunk's parts per env (physics / rollout / update) instead of "
+        "guessing what limits the speed",
+    )
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per --profile program")
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
@@ -278,6 +350,10 @@ def main(argv: list[str] | None = None) -> None:
                 ratio["wall_to_target_s"] = o["wall_to_target_s"] / b["wall_to_target_s"]
             rows.append(ratio)
             results.setdefault("ratios", []).append(ratio)
+        if args.profile:
+            results.setdefault("profile", {})[env_name] = profile_ours(
+                env_name, cfg, args.seed, 1 if args.quick else args.repeats
+            )
         results.setdefault("configs", {})[env_name] = {
             f: getattr(cfg, f) for f in cfg.__dataclass_fields__
         }
