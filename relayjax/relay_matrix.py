@@ -218,6 +218,7 @@ def _ensure_states(
         by_arch.setdefault(relay.arch_of(a.policy.meta), []).append(a)
     for arch, group in by_arch.items():
         size = stack_size[arch]
+        compile_ahead = overlap_compile  # once per architecture: later parts hit jax's cache
         # canonical parts of the architecture's strangers (not of the missing ones): a resumed
         # run regenerates a part exactly as a fresh run would (row position changes floats)
         for lo in range(0, len(group), size):
@@ -238,9 +239,10 @@ def _ensure_states(
                 relay.precompile_relay(
                     env, padded, chunk_of[arch], protocol.length, protocol.checkpoints
                 )
-                if overlap_compile
+                if compile_ahead
                 else None
             )
+            compile_ahead = False
             t = time.perf_counter()
             sampled = relay.sample_states(env, stack, keys, protocol, max_batch)
             timings["generate_s"] = timings.get("generate_s", 0.0) + time.perf_counter() - t
