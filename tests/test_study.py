@@ -9,7 +9,11 @@ import pytest
 
 from relayjax import relay, study, train
 
-ARGS = ["--env", "hopper", "--preset", "tiny", "--seeds", "1", "--algos", "sac,ppo", "--quiet"]
+# One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
+# second algorithm (PPO) goes through the same stages and only adds its compiles (about 4 of the
+# suite's minutes on the 2-core CPU); a seed more costs only steps. PPO strangers through the CLI
+# into relay_matrix are covered by tests/test_train_cli.py.
+ARGS = ["--env", "hopper", "--preset", "tiny", "--seeds", "2", "--algos", "sac", "--quiet"]
 
 
 def _forbid_work(monkeypatch):
@@ -105,19 +109,19 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
 def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     out, bundle = done
     # a) populations, STA and the naive method, each with an exported policy
-    for m in ("sac", "ppo", "sta", "naive"):
-        assert len(list((out / "runs" / m / "policies").glob("*.policy"))) == 1, m
+    for m in ("sac", "sta", "naive"):
+        assert len(list((out / "runs" / m / "policies").glob("*.policy"))) == 2, m
     naive = train.load_spec(out / "runs" / "naive").source_args["init_states"]
     assert naive and all("matrix/states" in f for f in naive)
     # b) / c) one matrix with every test group; the naive pairs were added to the same caches
     pairs = (out / "matrix" / "pairs.csv").read_text()
-    for g in ("sac", "ppo", "sta", "naive"):
+    for g in ("sac", "sta", "naive"):
         assert f",{g}," in pairs, g
     assert "Reference" in (out / "matrix" / "matrix_failure.md").read_text()
     # d) tables and figures
     t4 = (out / "table4.md").read_text()
     assert "ordinary return" in t4 and "| SAC | Naive | STA |" in t4
-    assert "relay, stranger sac" in t4 and "relay, stranger ppo" in t4
+    assert "relay, stranger sac" in t4
     assert (out / "q_detection" / "detection.md").stat().st_size > 0
     assert (out / "tsne" / "tsne_agents.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "tsne" / "tsne_relay_sta.png").is_file()
