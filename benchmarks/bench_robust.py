@@ -199,7 +199,6 @@ def main(argv: list[str] | None = None) -> None:
     dev = results["device"]
     print(f"{args.env}, eps {eps} (normalised units), {args.seeds} seeds; {dev.get('device')}")
     print_table(rows, ["algo", "agent_steps", "train_wall_s", "clean", "random", "sgld", "learned"])
-    write_json(args.out, results)
 
 
 if __name__ == "__main__":
