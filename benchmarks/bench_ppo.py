@@ -43,7 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_info, print_table, time_fn, write_json  # noqa: E402
 
-from relayjax import checkpoint, networks, rollout  # noqa: E402
+from relayjax import checkpoint, rollout  # noqa: E402
 from relayjax.agents import ppo  # noqa: E402
 from relayjax.agents.base import replace_config  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
@@ -154,15 +154,7 @@ def profile_ours(env_name: str, cfg: ppo.PPOConfig, seed: int, repeats: int) -> 
 
     def collect_only(s: ppo.PPOState) -> tuple[ppo.PPOState, ppo.StepMetrics]:
         k, k_col = jax.random.split(s.key)
-        params, norm = s.learner.params, s.normalizer
-
-        def act(obs, kk):
-            x = networks.normalize(norm, obs)
-            a, u, logp = ppo.sample_action(cfg, nets, params["policy"], x, kk)
-            return a, (u, logp)
-
-        vfn = ppo.make_value_fn(nets, params["value"], norm)
-        carry, trans, _ = ppo.collect(env, src, act, vfn, s.rollout, k_col, cfg.rollout_length)
+        carry, trans, _ = ppo.play(cfg, env, src, nets, s, k_col)
         return s._replace(rollout=carry, key=k), ppo.StepMetrics(rollout.episode_stats(trans), {})
 
     def physics(core):

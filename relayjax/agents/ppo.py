@@ -560,6 +560,23 @@ def value_fn(cfg: PPOConfig, state: PPOState) -> ValueFn:
     return make_value_fn(nets, state.learner.params["value"], state.normalizer)
 
 
+def play(
+    cfg: PPOConfig, env: Env, source: ResetSource, nets: Nets, state: PPOState, key: jax.Array
+) -> tuple[RolloutState, Transition, tuple[jax.Array, jax.Array]]:
+    """One rollout of cfg.rollout_length steps per env with the current stochastic policy.
+
+    Returns the next rollout carry, the transitions [T, N, ...] and the policy's pre-squash
+    samples and log-probabilities (u [T, N, A], logp [T, N]) for the PPO ratio."""
+    params, norm = state.learner.params, state.normalizer
+
+    def act(obs, k):
+        a, u, logp = sample_action(cfg, nets, params["policy"], networks.normalize(norm, obs), k)
+        return a, (u, logp)
+
+    vfn = make_value_fn(nets, params["value"], norm)
+    return collect(env, source, act, vfn, state.rollout, key, cfg.rollout_length)
+
+
 def iteration(
     cfg: PPOConfig,
     env: Env,
@@ -571,15 +588,7 @@ def iteration(
     nets = make_nets(cfg, env.action_size)
     key, k_col, k_upd = jax.random.split(state.key, 3)
     params, norm = state.learner.params, state.normalizer
-
-    def act(obs, k):
-        a, u, logp = sample_action(cfg, nets, params["policy"], networks.normalize(norm, obs), k)
-        return a, (u, logp)
-
-    vfn = make_value_fn(nets, params["value"], norm)
-    carry, trans, (u, logp) = collect(
-        env, source, act, vfn, state.rollout, k_col, cfg.rollout_length
-    )
+    carry, trans, (u, logp) = play(cfg, env, source, nets, state, k_col)
     if cfg.normalize:
         norm = networks.normalizer_update(norm, trans.obs)
     x = networks.normalize(norm, trans.obs)
