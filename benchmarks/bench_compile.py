@@ -1,6 +1,8 @@
-"""Compile time of the two MJX programs of relay evaluation, split into trace, lowering and XLA
-compile: the generation program (strangers' episodes from d0, with their candidate snapshots) and
-the relay program (restored states, L steps per test agent). Compile, not stepping, is what keeps
+"""Compile time of the MJX programs of relay evaluation, split into trace, lowering and XLA
+compile: the d0 program (the strangers' episode starts: brax resets, a forward pass each), the
+generation program (strangers' episodes from those starts, with their candidate snapshots) and
+the relay program (restored states, L steps per test agent). The first two compile side by side
+in `relay.sample_states`. Compile, not stepping, is what keeps
 a cold 10 x 10 relay matrix above a minute (benchmarks/RESULTS.md).
 
     python benchmarks/bench_compile.py --env humanoid --out results/compile.json
@@ -66,7 +68,15 @@ def main(argv=None) -> None:
         env.snapshot_spec(),
     )
     keys = jax.ShapeDtypeStruct((args.agents, 2), jnp.uint32)
+    episodes = (args.agents, args.episodes)
+    starts = relay._abstract(env.snapshot_spec(), episodes)
+    time_keys = jax.ShapeDtypeStruct(episodes + (2,), jnp.uint32)
     rows = [
+        {
+            "program": "d0",
+            "shape": f"{args.agents} x {args.episodes} resets",
+            **stages(relay._d0_kernel, keys, env=env, episodes=args.episodes),
+        },
         {
             "program": "generate",
             "shape": f"{args.agents} x {args.episodes} episodes x {proto.horizon} steps",
@@ -74,10 +84,10 @@ def main(argv=None) -> None:
                 relay._generate_kernel,
                 stack.params,
                 stack.normalizer,
-                keys,
+                starts,
+                time_keys,
                 env=env,
                 arch=arch,
-                episodes=args.episodes,
                 horizon=proto.horizon,
                 candidates=proto.candidates,
                 length=proto.length,

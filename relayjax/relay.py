@@ -66,7 +66,10 @@ reading the previous one back. A row's floats can depend on its position in the 
 the CPU at float-rounding level: SIMD lanes vs remainder), so callers that need bit-identical
 reruns (relay_matrix's resume) keep the row layout canonical. A program's XLA compile can run on a
 background thread while other work runs (`precompile_relay`): relay_matrix compiles the relay
-program while the device plays the strangers' episodes.
+program while the device plays the strangers' episodes. Generation itself is two programs: the
+episodes' d0 starts (brax resets, each a forward pass) as snapshots, and the episodes played from
+those restored starts; the second, larger one compiles on a thread while the first compiles and
+runs, and neither carries a second copy of the physics.
 
 On several devices (`jax.devices()`, every host's after `jax.distributed.initialize()`), each
 relay chunk's state axis and each generation call's episode axis are split over them
@@ -531,25 +534,40 @@ def precompile_relay(
     On several devices nothing is compiled ahead (the Future is already done): the sharded
     layout of the inputs is decided inside iter_relay_chunks.
     """
-    fut: Future = Future()
-    mesh = sharding.state_mesh(devices)
-    if mesh is not None:
-        fut.set_result(None)
-        return fut
-    p = len(stack)
-    snaps = jax.tree.map(
-        lambda s: jax.ShapeDtypeStruct((p, int(rows)) + s.shape, s.dtype), env.snapshot_spec()
-    )
+    if sharding.state_mesh(devices) is not None:
+        return _done()
+    snaps = _abstract(env.snapshot_spec(), (len(stack), int(rows)))
     statics = _relay_statics(env, stack.meta, length, checkpoints, None)
+    return _compile_in_background(
+        "relay-precompile", _relay_kernel, stack.params, stack.normalizer, snaps, **statics
+    )
+
+
+def _abstract(tree: Any, lead: tuple[int, ...], drop: int = 0) -> Any:
+    """The leaves' shapes and dtypes with their first `drop` axes replaced by `lead`."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(lead + x.shape[drop:], x.dtype), tree)
+
+
+def _done() -> Future:
+    fut: Future = Future()
+    fut.set_result(None)
+    return fut
+
+
+def _compile_in_background(name: str, jitted: Any, *args: Any, **statics: Any) -> Future:
+    """XLA-compile `jitted` at these (abstract or concrete) arguments on a daemon thread; the
+    program lands in jax's in-memory cache, so a later call with the same signature runs at once.
+    The compile releases the GIL, so it overlaps the caller's own compiles and device work."""
+    fut: Future = Future()
 
     def work() -> None:
         try:
-            _relay_kernel.lower(stack.params, stack.normalizer, snaps, **statics).compile()
+            jitted.lower(*args, **statics).compile()
             fut.set_result(None)
         except BaseException as e:  # handed to the waiting caller
             fut.set_exception(e)
 
-    threading.Thread(target=work, name="relay-precompile", daemon=True).start()
+    threading.Thread(target=work, name=name, daemon=True).start()
     return fut
 
 
@@ -559,10 +577,25 @@ def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
     return jax.random.split(k_reset, episodes), jax.random.split(k_times, episodes)
 
 
+@functools.partial(jax.jit, static_argnames=("env", "episodes"))
+def _d0_kernel(keys: jax.Array, *, env: Env, episodes: int) -> tuple[Snapshot, jax.Array]:
+    """S strangers' keys [S] -> the d0 starts of their M episodes as snapshots [S, M] (t = 0)
+    and the episodes' candidate-time keys [S, M].
+
+    A program of its own, not the first lines of the generation program: brax's reset runs a
+    full MJX forward pass, which would otherwise be compiled into the generation program beside
+    the step's own. Restoring a snapshot is exact (relayjax.envs), so the episodes are the same;
+    this smaller program compiles alongside the generation program (`sample_states`)."""
+    reset_keys, time_keys = jax.vmap(lambda k: episode_keys(k, episodes))(keys)  # [S, M, 2]
+    snaps = jax.vmap(lambda k: snapshot(env.reset(k), 0))(_flat(reset_keys))
+    per = lambda x: x.reshape(reset_keys.shape[:2] + x.shape[1:])  # noqa: E731
+    return jax.tree.map(per, snaps), time_keys
+
+
 def _generate_rows(
     params: Any,
     normalizer: Any,
-    reset_keys: jax.Array,
+    starts: Snapshot,
     time_keys: jax.Array,
     *,
     env: Env,
@@ -571,12 +604,12 @@ def _generate_rows(
     candidates: int,
     length: int,
 ) -> dict[str, Any]:
-    """The generation program on S strangers x m episodes (keys [S, m]: all M episodes, or one
-    device's share of them), as one flat batch of S * m envs."""
+    """The generation program on S strangers x m episodes (d0 snapshots and keys [S, m]: all M
+    episodes, or one device's share of them), as one flat batch of S * m envs."""
     spec = env.snapshot_spec()
-    s, m, c = reset_keys.shape[0], reset_keys.shape[1], candidates
+    s, m, c = time_keys.shape[0], time_keys.shape[1], candidates
     n = s * m
-    start = jax.vmap(env.reset)(_flat(reset_keys))
+    start = jax.vmap(env.restore)(_flat(starts))
     n_times = horizon - length
 
     def draw(k):
@@ -615,40 +648,40 @@ def _generate_rows(
 
 
 @functools.partial(
-    jax.jit,
-    static_argnames=("env", "arch", "episodes", "horizon", "candidates", "length", "mesh"),
+    jax.jit, static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh")
 )
 def _generate_kernel(
     params: Any,
     normalizer: Any,
-    keys: jax.Array,
+    starts: Snapshot,
+    time_keys: jax.Array,
     *,
     env: Env,
     arch: tuple,
-    episodes: int,
     horizon: int,
     candidates: int,
     length: int,
     mesh: jax.sharding.Mesh | None = None,
 ) -> dict[str, Any]:
-    """S strangers (params [S], keys [S]) each play `episodes` episodes of `horizon` steps from
-    d0, as one flat batch of S * M envs. Returns per stranger: returns / lengths / terminated
-    [S, M], candidate times [S, M, C] (drawn in random order from 1 .. horizon - length), their
-    snapshots [S, M, C, ...] and the per-step rewards [S, T, M].
+    """S strangers (params [S]) each play M episodes of `horizon` steps from their d0 starts
+    (`_d0_kernel`: snapshots and candidate-time keys [S, M]), as one flat batch of S * M envs.
+    Returns per stranger: returns / lengths / terminated [S, M], candidate times [S, M, C]
+    (drawn in random order from 1 .. horizon - length), their snapshots [S, M, C, ...] and the
+    per-step rewards [S, T, M].
 
     With a `mesh` (relayjax.sharding.state_mesh) the episode axis is split over its devices
     (padded with copies of episode 0 to a multiple of the device count, dropped afterwards);
-    every episode keeps its own keys, so the episodes are the same as on one device."""
-    reset_keys, time_keys = jax.vmap(lambda k: episode_keys(k, episodes))(keys)  # [S, M, 2]
+    every episode keeps its own start and keys, so the episodes are the same as on one device."""
     run = functools.partial(
         _generate_rows, env=env, arch=arch, horizon=horizon, candidates=candidates, length=length
     )
     if mesh is None:
-        return run(params, normalizer, reset_keys, time_keys)
+        return run(params, normalizer, starts, time_keys)
+    episodes = time_keys.shape[1]
     padded = sharding.padded_size(episodes, sharding.num_devices(mesh))
     if padded > episodes:
         pad = jnp.concatenate([jnp.arange(episodes), jnp.zeros(padded - episodes, jnp.int32)])
-        reset_keys, time_keys = reset_keys[:, pad], time_keys[:, pad]
+        starts, time_keys = jax.tree.map(lambda x: x[:, pad], (starts, time_keys))
     eps = jax.sharding.PartitionSpec(None, sharding.STATE_AXIS)  # [S, M, ...] along M
     whole = jax.sharding.PartitionSpec()
     out_specs = dict.fromkeys(("returns", "lengths", "terminated", "times", "snaps"), eps)
@@ -656,7 +689,7 @@ def _generate_kernel(
     split = jax.shard_map(  # check_vma=False: see _relay_kernel
         run, mesh=mesh, in_specs=(whole, whole, eps, eps), out_specs=out_specs, check_vma=False
     )
-    res = split(params, normalizer, reset_keys, time_keys)
+    res = split(params, normalizer, starts, time_keys)
     if padded > episodes:
         cut = lambda x: x[:, :episodes]  # noqa: E731
         res = {k: jax.tree.map(cut, v) for k, v in res.items() if k != "rewards"} | {
@@ -889,26 +922,38 @@ def sample_states(
     if keys.shape[0] != s_total:
         raise ValueError(f"{keys.shape[0]} keys for {s_total} strangers; need one per stranger")
     per_call = max(1, min(s_total, max_batch // protocol.episodes))
-    arch = arch_of(stack.meta)
+    m = protocol.episodes
+    statics = dict(
+        env=env,
+        arch=arch_of(stack.meta),
+        horizon=protocol.horizon,
+        candidates=protocol.candidates,
+        length=protocol.length,
+        mesh=mesh,
+    )
+    compiling = _done()
+    if mesh is None:  # compiled on a thread while this one compiles and runs _d0_kernel
+        abstract = (
+            _abstract(stack.params, (per_call,), 1),
+            _abstract(stack.normalizer, (per_call,), 1),
+            _abstract(env.snapshot_spec(), (per_call, m)),
+            _abstract(keys, (per_call, m), 1),  # the episodes' keys: one stranger key each
+        )
+        compiling = _compile_in_background(
+            "generate-precompile", _generate_kernel, *abstract, **statics
+        )
     out: list[StateSet] = []
     for lo in range(0, s_total, per_call):
         idx = np.arange(lo, min(lo + per_call, s_total))
         pad = np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
         take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
-        inputs = (take(stack.params), take(stack.normalizer), keys[pad])
+        starts, time_keys = _d0_kernel(keys[pad], env=env, episodes=m)
+        inputs = (take(stack.params), take(stack.normalizer), starts, time_keys)
         if mesh is not None:  # replicated on every device (from wherever they were)
             whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
             inputs = jax.device_put(inputs, whole)
-        res = _generate_kernel(
-            *inputs,
-            env=env,
-            arch=arch,
-            episodes=protocol.episodes,
-            horizon=protocol.horizon,
-            candidates=protocol.candidates,
-            length=protocol.length,
-            mesh=mesh,
-        )
+        compiling.result()  # before the first call, or it would compile the program again
+        res = _generate_kernel(*inputs, **statics)
         res = jax.tree.map(sharding.to_host, res)
         for j in range(len(idx)):
             one = jax.tree.map(lambda x, j=j: x[j], res)

@@ -206,6 +206,7 @@ def _run_relay() -> dict:
         gen_devices.append(len(res["returns"].sharding.device_set))
         return res
 
+    gen_spy.lower = generate.lower  # sample_states compiles the program ahead through it
     relay._generate_kernel = gen_spy
     (states,) = relay.sample_states(env, stack, keys, proto)
     (states1,) = relay.sample_states(env, stack, keys, proto, devices=one)
