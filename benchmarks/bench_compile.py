@@ -2,8 +2,8 @@
 compile: the d0 program (the strangers' episode starts: brax resets, a forward pass each), the
 generation program (strangers' episodes from those starts, with their candidate snapshots) and
 the relay program (restored states, L steps per test agent). The first two compile side by side
-in `relay.sample_states`. Compile, not stepping, is what keeps
-a cold 10 x 10 relay matrix above a minute (benchmarks/RESULTS.md).
+in `relay.sample_states`. Compile, not stepping, is what keeps a cold 10 x 10 relay matrix above
+a minute (benchmarks/RESULTS.md).
 
     python benchmarks/bench_compile.py --env humanoid --out results/compile.json
     python benchmarks/bench_compile.py --quick                      # CPU smoke test (Hopper)
@@ -63,14 +63,11 @@ def main(argv=None) -> None:
         random_policies(env, args.agents, (256, 256), jax.random.PRNGKey(0))
     )
     arch = relay.arch_of(stack.meta)
-    snaps = jax.tree.map(
-        lambda s: jax.ShapeDtypeStruct((args.agents, args.states) + s.shape, s.dtype),
-        env.snapshot_spec(),
-    )
+    snaps = relay._abstract(env.snapshot_spec(), (args.agents, args.states))
     keys = jax.ShapeDtypeStruct((args.agents, 2), jnp.uint32)
     episodes = (args.agents, args.episodes)
     starts = relay._abstract(env.snapshot_spec(), episodes)
-    time_keys = jax.ShapeDtypeStruct(episodes + (2,), jnp.uint32)
+    time_keys = relay._abstract(keys, episodes, 1)  # one key per episode, as _d0_kernel's
     rows = [
         {
             "program": "d0",
