@@ -21,17 +21,20 @@ from relayjax.checkpoint import Policy
 OBS, ACT, HID = 11, 3, 22
 
 
-def _meta(algo: str, seed: int, name: str, hidden=(HID,)) -> dict:
+def meta(
+    algo: str, seed: int, name: str, hidden=(HID,), env: str = "hopper", obs=OBS, act=ACT
+) -> dict:
+    """An exported deterministic policy's metadata (Hopper's sizes unless told otherwise)."""
     return {
-        "env": "hopper",
+        "env": env,
         "algo": algo,
         "seed": seed,
         "name": name,
         "kind": "deterministic",
         "hidden": list(hidden),
         "activation": "relu",
-        "obs_size": OBS,
-        "action_size": ACT,
+        "obs_size": obs,
+        "action_size": act,
         "normalize": False,
     }
 
@@ -56,20 +59,20 @@ def stand(algo: str = "sac", seed: int = 0, kp: float = 5.0, kd: float = 0.5) ->
     w1 = np.concatenate([np.eye(OBS), -np.eye(OBS)], 1)
     w2 = np.concatenate([gains, -gains], 0)
     params = _params(w1, np.zeros(HID), w2, np.zeros(ACT))
-    return Policy(_meta(algo, seed, f"{algo}_stand{seed}"), params)
+    return Policy(meta(algo, seed, f"{algo}_stand{seed}"), params)
 
 
 def fall(algo: str = "td3", seed: int = 0) -> Policy:
     params = _params(np.zeros((OBS, HID)), np.zeros(HID), np.zeros((HID, ACT)), -3 * np.ones(ACT))
-    return Policy(_meta(algo, seed, f"{algo}_fall{seed}"), params)
+    return Policy(meta(algo, seed, f"{algo}_fall{seed}"), params)
 
 
 def zero(algo: str = "td3", seed: int = 1) -> Policy:
     params = _params(np.zeros((OBS, HID)), np.zeros(HID), np.zeros((HID, ACT)), np.zeros(ACT))
-    return Policy(_meta(algo, seed, f"{algo}_zero{seed}"), params)
+    return Policy(meta(algo, seed, f"{algo}_zero{seed}"), params)
 
 
 def tiny_random(algo: str = "ppo", seed: int = 0) -> Policy:
     net = networks.policy_network("deterministic", ACT, (4,), "relu")
     params = net.init(jax.random.PRNGKey(seed), jnp.zeros((OBS,)))
-    return Policy(_meta(algo, seed, f"{algo}_rand{seed}", hidden=(4,)), params)
+    return Policy(meta(algo, seed, f"{algo}_rand{seed}", hidden=(4,)), params)

@@ -221,12 +221,8 @@ def test_precompiled_relay_program_is_the_one_that_runs(pendulum):
     # the ahead-of-time signature differs in any shape, dtype or static argument
     net = networks.policy_network("deterministic", pendulum.action_size, (3,), "relu")
     obs = relay.env_obs_size(pendulum)
-    meta = {
-        "env": pendulum.name, "algo": "sac", "seed": 0, "name": "p", "kind": "deterministic",
-        "hidden": [3], "activation": "relu", "obs_size": obs,
-        "action_size": pendulum.action_size, "normalize": False,
-    }  # fmt: skip
-    pols = [Policy(meta, net.init(jax.random.PRNGKey(i), jnp.zeros((obs,)))) for i in range(2)]
+    info = H.meta("sac", 0, "p", (3,), pendulum.name, obs, pendulum.action_size)
+    pols = [Policy(info, net.init(jax.random.PRNGKey(i), jnp.zeros((obs,)))) for i in range(2)]
     stack = checkpoint.stack_policies(pols)
     # XLA compiles (or persistent-cache loads) of the relay program; shapes unique to this test
     compiles = []
