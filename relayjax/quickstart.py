@@ -15,7 +15,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from relayjax import relay_matrix, train
+from relayjax import compile_cache, relay_matrix, train
 from relayjax.relay import Protocol
 
 
@@ -29,7 +29,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--episodes", type=int, default=8, help="M: stranger episodes")
     p.add_argument("--horizon", type=int, default=300, help="T: steps per stranger episode")
     p.add_argument("--length", type=int, default=100, help="L: steps after the take-over")
+    compile_cache.add_argument(p)
     args = p.parse_args(argv)
+    compile_cache.enable(args.compile_cache)
 
     out = Path(args.out)
     t0 = time.perf_counter()
