@@ -31,12 +31,7 @@ def pendulum_agent(name: str, sign: float) -> Policy:
             "Dense_1": {"kernel": f([[1.0], [-1.0]]), "bias": f(np.zeros(1))},
         }
     }
-    meta = {
-        "env": "inverted_pendulum", "algo": "sac", "seed": 0, "name": name,
-        "kind": "deterministic", "hidden": [2], "activation": "relu", "obs_size": 4,
-        "action_size": 1, "normalize": False,
-    }  # fmt: skip
-    return Policy(meta, params)
+    return Policy(H.meta("sac", 0, name, (2,), "inverted_pendulum", 4, 1), params)
 
 
 @pytest.fixture(scope="module")

@@ -157,6 +157,7 @@ def _run_relay() -> dict:
     jax = _setup_jax()
     import jax.numpy as jnp
     import numpy as np
+    import relay_helpers as H  # the child runs this file as a script: tests/ is on sys.path
 
     from relayjax import networks, relay
     from relayjax.checkpoint import Policy, stack_policies
@@ -169,19 +170,7 @@ def _run_relay() -> dict:
         net = networks.policy_network("deterministic", act, (4,), "relu")
         params = net.init(jax.random.PRNGKey(seed), jnp.zeros((obs,)))
         params = jax.tree.map(lambda x: x * scale, params)
-        meta = {
-            "env": env.name,
-            "algo": "ppo",
-            "seed": seed,
-            "name": f"rand{seed}",
-            "kind": "deterministic",
-            "hidden": [4],
-            "activation": "relu",
-            "obs_size": obs,
-            "action_size": act,
-            "normalize": False,
-        }
-        return Policy(meta, params)
+        return Policy(H.meta("ppo", seed, f"rand{seed}", (4,), env.name, obs, act), params)
 
     agents = [policy(0, 30.0), policy(1, 10.0), policy(2, 3.0)]
     # 6 episodes (not a multiple of 4: padded to 8 over the devices) x 2 states, no survival
