@@ -12,6 +12,7 @@ relay evaluation, analysis and notebooks never need the trainer that made the po
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -55,6 +56,19 @@ class Policy:
 
     def arch(self) -> tuple:
         return tuple(_hashable(self.meta.get(k)) for k in ARCH_KEYS)
+
+
+def params_sha256(policy: Policy) -> str:
+    """Hex sha256 of what a policy does: its architecture (`ARCH_KEYS`), params and normalizer.
+
+    Unlike the file's hash, it leaves out the rest of the meta (run_dir, name, returns, ...) and
+    the critic, so the same network exported twice, or from another directory, hashes alike."""
+    h = hashlib.sha256(json.dumps([policy.arch(), POLICY_FORMAT], default=str).encode())
+    for leaf in jax.tree.leaves((policy.params, policy.normalizer)):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _hashable(v: Any) -> Any:

@@ -27,10 +27,12 @@ observation recorded at that moment and the time index t.
 
 Measured on the CPU (jax 0.10.2, mujoco-mjx 3.17.0, float32): after `restore` or `restore_into`
 every later qpos, observation, reward and done flag is bit-identical to the original trajectory on
-all four environments (tests/test_envs.py pins this with zero tolerance over 30 steps). On a GPU,
-XLA may fuse a batch of another size differently, so replays of restored states at another batch
-shape need not be bit-exact; relay evaluation therefore measures the stranger's own reference replay
-instead of assuming it.
+all four environments (tests/test_envs.py pins this with zero tolerance over 30 steps). XLA may
+compile a batch of another size differently: on the CPU the physics stays bit-identical, but a
+reward can round differently by an ulp (Hopper's forward velocity, seen at 3 of 20 steps of one
+replayed state); on a GPU, fusions may differ more. So replays of restored states at another batch
+shape need not be bit-exact; relay evaluation therefore measures the stranger's own reference
+replay instead of assuming it.
 
 Non-finite physics (NaN or inf in qpos, qvel, the reward or the observation) is treated as a
 termination of that env: the reward and observation are zeroed so nothing non-finite reaches a

@@ -104,7 +104,8 @@ from relayjax.envs import Env, Snapshot, make_env, snapshot
 STATES_FORMAT = "relayjax.states/1"
 SNAP_PREFIX = "snap_"
 # bump when the meaning of cached state files or pair results changes
-CACHE_VERSION = 1
+# 2: strangers' PRNG keys come from their params (checkpoint.params_sha256), not the file's hash
+CACHE_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,7 +335,7 @@ class StateSet:
         `keep_all_states`), at most `max_states` of them (a random subset, seeded)."""
         idx = np.arange(len(self)) if protocol.keep_all_states else np.flatnonzero(self.passed)
         if protocol.max_states is not None and len(idx) > protocol.max_states:
-            rng = np.random.default_rng([protocol.seed, int(self.meta["policy_sha256"][:8], 16)])
+            rng = np.random.default_rng([protocol.seed, int(self.meta["params_sha256"][:8], 16)])
             idx = np.sort(rng.choice(idx, protocol.max_states, replace=False))
         return idx
 
@@ -894,10 +895,11 @@ def group_by_arch(policies: Sequence[Policy]) -> list[list[int]]:
 # Controllable states
 
 
-def stranger_key(protocol: Protocol, policy_sha256: str) -> jax.Array:
-    """The PRNG key of a stranger's episodes: the protocol's seed folded with its file hash, so
-    that strangers draw independent d0 starts and the same file always gets the same states."""
-    return jax.random.fold_in(jax.random.PRNGKey(protocol.seed), int(policy_sha256[:7], 16))
+def stranger_key(protocol: Protocol, params_sha256: str) -> jax.Array:
+    """The PRNG key of a stranger's episodes: the protocol's seed folded with the hash of its
+    params (`checkpoint.params_sha256`), so that strangers draw independent d0 starts and the
+    same network always gets the same states, wherever and however often it was exported."""
+    return jax.random.fold_in(jax.random.PRNGKey(protocol.seed), int(params_sha256[:7], 16))
 
 
 def sample_states(
@@ -1074,9 +1076,9 @@ def controllable_states(
     provenance: Sequence[dict[str, Any]] | None = None,
 ) -> list[StateSet]:
     """Steps 1-4 for strangers of any architectures: their state sets with reference replays,
-    in the input order. `keys` [S] default to `stranger_key` of each policy's content (a hash
-    of its params, or `provenance[i]['policy_sha256']` when given); `provenance[i]` is merged
-    into the state set's meta (e.g. policy_file, policy_sha256)."""
+    in the input order. `keys` [S] default to `stranger_key` of each policy's params hash;
+    `provenance[i]` is merged into the state set's meta (e.g. policy_file, policy_sha256, the
+    file's hash; without it policy_sha256 is the params hash)."""
     if not policies:
         raise ValueError("no stranger policies given")
     env = env or make_env(policies[0].meta["env"])
@@ -1084,9 +1086,10 @@ def controllable_states(
         _check_fits(env, p.meta, p.name)
     prov = [dict(pv) for pv in provenance] if provenance is not None else [{} for _ in policies]
     for pol, pv in zip(policies, prov, strict=True):
-        pv.setdefault("policy_sha256", _params_sha256(pol))
+        pv["params_sha256"] = checkpoint.params_sha256(pol)
+        pv.setdefault("policy_sha256", pv["params_sha256"])
     if keys is None:
-        keys = jnp.stack([stranger_key(protocol, pv["policy_sha256"]) for pv in prov])
+        keys = jnp.stack([stranger_key(protocol, pv["params_sha256"]) for pv in prov])
     out: list[StateSet | None] = [None] * len(policies)
     for g in group_by_arch(policies):
         stack = checkpoint.stack_policies([policies[i] for i in g])
@@ -1097,10 +1100,3 @@ def controllable_states(
             s.meta.update(env=env.name, algo=m.get("algo"), seed=m.get("seed"), **prov[i])
             out[i] = s
     return out  # type: ignore[return-value]
-
-
-def _params_sha256(policy: Policy) -> str:
-    h = hashlib.sha256(json.dumps(policy.meta, sort_keys=True, default=str).encode())
-    for leaf in jax.tree.leaves((policy.params, policy.normalizer)):
-        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    return h.hexdigest()

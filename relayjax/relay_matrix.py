@@ -229,7 +229,8 @@ def _ensure_states(
                     sets[a.sha256] = relay.load_states(p)
                 continue
             log(f"generating controllable states for {len(part)} stranger(s)")
-            keys = jax.numpy.stack([relay.stranger_key(protocol, a.sha256) for a in part])
+            digests = [checkpoint.params_sha256(a.policy) for a in part]
+            keys = jax.numpy.stack([relay.stranger_key(protocol, d) for d in digests])
             stack = checkpoint.stack_policies([a.policy for a in part])
             # the replay stack is padded to the matrix's stack size (padding strangers get no
             # states): the same compiled program as the test runs of this architecture, whose
@@ -255,7 +256,7 @@ def _ensure_states(
             t = time.perf_counter()
             replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])
             timings["replay_s"] = timings.get("replay_s", 0.0) + time.perf_counter() - t
-            for a, s, p in zip(part, replayed[: len(part)], paths, strict=True):
+            for a, s, p, d in zip(part, replayed[: len(part)], paths, digests, strict=True):
                 if p.is_file():
                     sets[a.sha256] = relay.load_states(p)
                     continue
@@ -267,6 +268,7 @@ def _ensure_states(
                     seed=m.get("seed"),
                     policy_file=str(a.path),
                     policy_sha256=a.sha256,
+                    params_sha256=d,
                 )
                 relay.save_states(p, s)
                 sets[a.sha256] = s

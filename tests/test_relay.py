@@ -103,10 +103,13 @@ def test_states_follow_the_protocol(state_sets):
 
 def test_reference_replay_reproduces_the_strangers_own_rewards(state_sets):
     """Restore fidelity as relay uses it: a stranger replaying its own restored states earns, at
-    every checkpoint, exactly (bit for bit, on the CPU) the rewards it earned in the episode."""
+    every checkpoint, the rewards it earned in the episode, to float32 rounding. The physics is
+    bit-identical, but the reward arithmetic is not: the replay runs at another batch shape, and
+    XLA's CPU code for it rounds a forward-velocity reward differently by an ulp now and then
+    (seen on one state, at 3 of its 20 steps)."""
     for s in state_sets[:3]:
         recorded = np.cumsum(s.rewards_after, 1, dtype=np.float32)[:, [c - 1 for c in CPS]].T
-        np.testing.assert_array_equal(s.reference.ret_at, recorded)
+        np.testing.assert_allclose(s.reference.ret_at, recorded, rtol=1e-6, atol=0)
         assert not s.reference.terminated.any()
 
 

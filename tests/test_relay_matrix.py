@@ -9,12 +9,13 @@ test-only. Shapes match test_relay.py, so the two files share compiled programs.
 import csv
 import json
 
+import jax
 import numpy as np
 import pytest
 import relay_helpers as H
 
-from relayjax import relay, relay_matrix
-from relayjax.checkpoint import Policy, save_policy
+from relayjax import checkpoint, relay, relay_matrix
+from relayjax.checkpoint import Policy, load_policy, save_policy
 
 FLAGS = [
     "--episodes", "4", "--horizon", "60", "--states-per-episode", "2", "--length", "20",
@@ -130,6 +131,33 @@ def test_state_files_are_loadable_and_keyed_by_file(full_run, agent_dirs):
     assert s.meta["policy_sha256"] == want and s.meta["agent"] == "sac_stand0"
     assert s.meta["env"] == "hopper" and s.meta["algo"] == "sac" and s.meta["seed"] == 0
     assert s.meta["protocol"]["episodes"] == 4 and len(s) == 4 and s.passed.all()
+
+
+def test_states_depend_on_the_params_not_the_file(agent_dirs, full_run, tmp_path):
+    """The same network exported again, from another run directory, draws the same states and
+    gets the same matrix: strangers' keys hash the params, not the file (whose meta differs)."""
+    run_dir, tiny = agent_dirs
+    moved = tmp_path / "moved" / "policies"
+    for f in sorted((run_dir / "policies").glob("*.policy")):
+        p = load_policy(f)
+        if p.name == "sac_stand0":
+            p = Policy({**p.meta, "run_dir": "/elsewhere/run", "note": "re-exported"}, p.params)
+        save_policy(moved / f.name, p)
+    old, new = run_dir / "policies" / "sac_stand0.policy", moved / "sac_stand0.policy"
+    assert relay.file_sha256(old) != relay.file_sha256(new)
+    assert checkpoint.params_sha256(load_policy(old)) == checkpoint.params_sha256(load_policy(new))
+    out = tmp_path / "out"
+    kwargs = dict(test_only=[tiny], max_batch=64, progress=False, log=lambda m: None)
+    relay_matrix.relay_matrix([moved.parent], out, PROTO, **kwargs)
+    a, b = (
+        relay.load_states(next((d / "states").glob("sac_stand0.*.npz"))) for d in (full_run, out)
+    )
+    assert a.meta["policy_sha256"] != b.meta["policy_sha256"]
+    assert a.meta["params_sha256"] == b.meta["params_sha256"]
+    for x, y in zip(jax.tree.leaves(a.snapshots), jax.tree.leaves(b.snapshots), strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.time, b.time)
+    assert _numbers(out / "pairs.csv") == _numbers(full_run / "pairs.csv")
 
 
 class Killed(Exception):
