@@ -170,11 +170,13 @@ def test_detect_from_matrix_reuses_the_relay_results(matrix_dir, detection):
     assert {(p.stranger, p.test) for p in data.pairs} == set(by_key)
     for p in data.pairs:
         q = by_key[(p.stranger, p.test)]
-        # same states, same compiled relay program on the CPU: the same outcomes
+        # same states, same compiled relay program on the CPU: the same outcomes; the critic's
+        # values and the returns to float32 rounding (the two paths batch the states differently,
+        # and XLA's CPU code rounds a dot product or a reward an ulp apart at another batch size)
         np.testing.assert_array_equal(p.state_index, q.state_index)
         np.testing.assert_array_equal(p.failed, q.failed)
-        np.testing.assert_allclose(p.value, q.value, rtol=1e-6)
-        np.testing.assert_allclose(p.test_return, q.test_return, rtol=1e-6)
+        np.testing.assert_allclose(p.value, q.value, rtol=1e-5)
+        np.testing.assert_allclose(p.test_return, q.test_return, rtol=1e-5)
     # only the sac agents, chosen by file and by group
     sac = qd.detect_from_matrix(out, tests=[files[0]], generate_own=False)
     assert {p.test for p in sac.pairs} == {"sac_stand0"}
