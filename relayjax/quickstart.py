@@ -5,18 +5,27 @@
 CPU-sized: a few minutes on two cores. The agents are far from converged at this budget, so the
 numbers show the pipeline working, not the paper's findings; `--steps` and `--seeds` scale it up
 (and on a GPU, `--preset default`).
+
+On a CPU the two training runs go side by side in two processes (`--jobs`): most of a cold run is
+XLA compiling MJX programs, one thread per compile, so two runs keep both cores busy.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
+import multiprocessing
+import os
+import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 from relayjax import compile_cache, relay_matrix, train
 from relayjax.relay import Protocol
+
+METHODS = (("sac", {}), ("sta", {"sta": True}))
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
@@ -29,30 +38,37 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--episodes", type=int, default=8, help="M: stranger episodes")
     p.add_argument("--horizon", type=int, default=300, help="T: steps per stranger episode")
     p.add_argument("--length", type=int, default=100, help="L: steps after the take-over")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="training runs at once, one process each (default: 2 on a CPU with 2+ cores, else 1)",
+    )
     compile_cache.add_argument(p)
     args = p.parse_args(argv)
     compile_cache.enable(args.compile_cache)
 
     out = Path(args.out)
     t0 = time.perf_counter()
-    runs = []
-    for name, source in (("sac", {}), ("sta", {"sta": True})):
-        run = out / "runs" / name
-        if (run / train.RUN_FILE).exists():
-            print(f"[quickstart] {run} exists; continuing it", file=sys.stderr)
-            train.resume(run)
-        else:
-            print(f"[quickstart] training {name}: {args.seeds} seeds x {args.steps} steps")
-            train.train(
-                args.env,
-                "sac",
-                seeds=args.seeds,
-                steps=args.steps,
-                out=run,
-                preset=args.preset,
-                source_args=source,
-            )
-        runs.append(run)
+    jobs = args.jobs if args.jobs is not None else _default_jobs()
+    if jobs < 1:
+        raise SystemExit(f"--jobs = {jobs}; allowed: an int >= 1")
+    common = dict(env_name=args.env, algo="sac", seeds=args.seeds, steps=args.steps)
+    common["preset"] = args.preset
+    todo = [
+        (name, out / "runs" / name, {**common, "source_args": source}) for name, source in METHODS
+    ]
+    for name, run, _ in todo:
+        what = "continuing it" if (run / train.RUN_FILE).exists() else f"training {name}"
+        print(f"[quickstart] {run}: {what} ({args.seeds} seeds x {args.steps} steps)")
+    if jobs == 1 or len(todo) == 1:
+        for _, run, kwargs in todo:
+            _train_one(run, kwargs, args.compile_cache)
+    else:
+        print(f"[quickstart] {len(todo)} training runs in {jobs} processes side by side")
+        _train_side_by_side(todo, jobs, args.compile_cache, args.steps)
+    runs = [run for _, run, _ in todo]
+    print(f"[quickstart] training done after {time.perf_counter() - t0:.0f} s")
 
     protocol = Protocol(
         episodes=args.episodes,
@@ -67,6 +83,73 @@ def main(argv: Sequence[str] | None = None) -> Path:
     print(result.failure.markdown())
     print(f"[quickstart] done in {time.perf_counter() - t0:.0f} s; results under {out}/")
     return out
+
+
+def _default_jobs() -> int:
+    import jax
+
+    # on an accelerator, processes would contend for its memory (jax preallocates most of it)
+    return min(len(METHODS), os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+
+
+def _train_one(
+    run: Path,
+    kwargs: dict[str, Any],
+    cache: str,
+    callback: Any = None,
+) -> Path:
+    """Train (or continue) one run; in a worker process this is the whole job."""
+    compile_cache.enable(cache)
+    progress = callback is None
+    if (run / train.RUN_FILE).exists():
+        return train.resume(run, progress=progress, callback=callback)
+    return train.train(out=run, progress=progress, callback=callback, **kwargs)
+
+
+def _train_in_worker(run: Path, kwargs: dict[str, Any], cache: str, queue: Any) -> Path:
+    name = run.name
+
+    def report(info: dict[str, Any]) -> None:
+        rets = [r["return"] for r in info["rows"] if r.get("return") is not None]
+        queue.put((name, int(min(info["env_steps"])), sum(rets) / len(rets) if rets else None))
+
+    return _train_one(run, kwargs, cache, report)
+
+
+def _train_side_by_side(
+    todo: list[tuple[str, Path, dict[str, Any]]], jobs: int, cache: str, steps: int
+) -> None:
+    """The runs in `jobs` spawned processes, with one progress bar per run in this one."""
+    from tqdm.auto import tqdm
+
+    ctx = multiprocessing.get_context("spawn")  # fork after jax has started threads can hang
+    with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        queue = manager.Queue()
+        bars = {
+            name: tqdm(total=steps, unit="step", unit_scale=True, position=i, desc=name)
+            for i, (name, _, _) in enumerate(todo)
+        }
+        for bar in bars.values():
+            bar.set_postfix_str("tracing and compiling")
+
+        def show() -> None:
+            while (item := queue.get()) is not None:
+                name, done, ret = item
+                bar = bars[name]
+                bar.update(min(done, steps) - bar.n)
+                bar.set_postfix_str(f"ret {ret:.1f}" if ret is not None else "")
+
+        shower = threading.Thread(target=show, daemon=True)
+        shower.start()
+        try:
+            futures = [pool.submit(_train_in_worker, run, kw, cache, queue) for _, run, kw in todo]
+            for f in futures:
+                f.result()  # a worker's exception is raised here, with its traceback
+        finally:
+            queue.put(None)
+            shower.join()
+            for bar in bars.values():
+                bar.close()
 
 
 if __name__ == "__main__":
