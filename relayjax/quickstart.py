@@ -17,7 +17,7 @@ import multiprocessing
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -53,17 +53,18 @@ def main(argv: Sequence[str] | None = None) -> Path:
     jobs = args.jobs if args.jobs is not None else _default_jobs()
     if jobs < 1:
         raise SystemExit(f"--jobs = {jobs}; allowed: an int >= 1")
-    common = dict(env_name=args.env, algo="sac", seeds=args.seeds, steps=args.steps)
-    common["preset"] = args.preset
+    common = dict(
+        env_name=args.env, algo="sac", seeds=args.seeds, steps=args.steps, preset=args.preset
+    )
     todo = [
         (name, out / "runs" / name, {**common, "source_args": source}) for name, source in METHODS
     ]
     for name, run, _ in todo:
         what = "continuing it" if (run / train.RUN_FILE).exists() else f"training {name}"
         print(f"[quickstart] {run}: {what} ({args.seeds} seeds x {args.steps} steps)")
-    if jobs == 1 or len(todo) == 1:
+    if jobs == 1:
         for _, run, kwargs in todo:
-            _train_one(run, kwargs, args.compile_cache)
+            _train_one(run, kwargs)
     else:
         print(f"[quickstart] {len(todo)} training runs in {jobs} processes side by side")
         _train_side_by_side(todo, jobs, args.compile_cache, args.steps)
@@ -93,13 +94,9 @@ def _default_jobs() -> int:
 
 
 def _train_one(
-    run: Path,
-    kwargs: dict[str, Any],
-    cache: str,
-    callback: Any = None,
+    run: Path, kwargs: dict[str, Any], callback: Callable[[dict[str, Any]], None] | None = None
 ) -> Path:
-    """Train (or continue) one run; in a worker process this is the whole job."""
-    compile_cache.enable(cache)
+    """Train (or continue) one run: with its own progress bar, or reporting to `callback`."""
     progress = callback is None
     if (run / train.RUN_FILE).exists():
         return train.resume(run, progress=progress, callback=callback)
@@ -107,13 +104,15 @@ def _train_one(
 
 
 def _train_in_worker(run: Path, kwargs: dict[str, Any], cache: str, queue: Any) -> Path:
+    """A worker process's whole job: one run, its progress sent to the parent's `queue`."""
+    compile_cache.enable(cache)  # a spawned process starts with jax's defaults
     name = run.name
 
     def report(info: dict[str, Any]) -> None:
         rets = [r["return"] for r in info["rows"] if r.get("return") is not None]
         queue.put((name, int(min(info["env_steps"])), sum(rets) / len(rets) if rets else None))
 
-    return _train_one(run, kwargs, cache, report)
+    return _train_one(run, kwargs, report)
 
 
 def _train_side_by_side(
