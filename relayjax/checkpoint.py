@@ -55,7 +55,13 @@ class Policy:
         return str(self.meta.get("name") or f"{self.meta['algo']}_s{self.meta['seed']}")
 
     def arch(self) -> tuple:
-        return tuple(_hashable(self.meta.get(k)) for k in ARCH_KEYS)
+        return arch_of(self.meta)
+
+
+def arch_of(meta: dict[str, Any]) -> tuple:
+    """The hashable architecture tuple of a policy's meta (its `ARCH_KEYS` values): policies
+    with equal tuples act through the same program, stacked."""
+    return tuple(_hashable(meta.get(k)) for k in ARCH_KEYS)
 
 
 def params_sha256(policy: Policy) -> str:
@@ -155,6 +161,11 @@ def act_fn(meta: dict[str, Any]) -> Callable[[Any, Normalizer | None, jax.Array]
         return networks.deterministic_action(net.apply(params, networks.normalize(norm, obs)), a)
 
     return act
+
+
+def act_of_arch(arch: tuple) -> Callable[[Any, Normalizer | None, jax.Array], jax.Array]:
+    """`act_fn` of the meta that `arch_of` made `arch` from."""
+    return act_fn(dict(zip(ARCH_KEYS, arch, strict=True)))
 
 
 def value_fn(meta: dict[str, Any]) -> Callable[[Any, Any, Normalizer | None, jax.Array], jax.Array]:

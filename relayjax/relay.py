@@ -98,7 +98,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from relayjax import checkpoint, rollout, sharding
-from relayjax.checkpoint import ARCH_KEYS, Policy, PolicyStack
+from relayjax.checkpoint import Policy, PolicyStack
 from relayjax.envs import Env, Snapshot, make_env, snapshot
 
 STATES_FORMAT = "relayjax.states/1"
@@ -421,13 +421,8 @@ def _snap_numpy(s: Snapshot) -> dict[str, np.ndarray]:
 # keeps one compiled program per shape; the host loops below keep shapes fixed to reuse it.
 
 
-def arch_of(meta: dict[str, Any]) -> tuple:
-    """The hashable architecture tuple of a policy's meta (see checkpoint.ARCH_KEYS)."""
-    return tuple(tuple(v) if isinstance(v, list) else v for v in (meta.get(k) for k in ARCH_KEYS))
-
-
-def _act(arch: tuple) -> Callable[[Any, Any, jax.Array], jax.Array]:
-    return checkpoint.act_fn(dict(zip(ARCH_KEYS, arch, strict=True)))
+arch_of = checkpoint.arch_of
+_act = checkpoint.act_of_arch
 
 
 def _grouped_act(arch: tuple, params: Any, normalizer: Any, groups: int) -> Callable:

@@ -44,7 +44,7 @@ import numpy as np
 
 from relayjax import checkpoint, compile_cache, replay, rollout, sharding
 from relayjax.agents import ALGOS, get_agent
-from relayjax.agents.base import PRESETS, check_preset, replace_config
+from relayjax.agents.base import PRESETS, check_preset, env_sizes, replace_config, start_envs
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
 from relayjax.sources import add_source_args, build_source
 
@@ -323,11 +323,20 @@ def _programs(
     if shard:
         placement = sharding.leading_axis_sharding(sharding.mesh(sharding.SEED_AXIS))
 
-    def eval_one(state: Any, key: jax.Array) -> dict[str, jax.Array]:
+    start = _start_program(env, *env_sizes(cfg), placement)
+    init_rest = jax.jit(
+        jax.vmap(lambda k, e: agent.init(cfg, env, source, k, env_state=e)),
+        out_shardings=placement,
+    )
+
+    def init(keys: jax.Array) -> Any:
+        return init_rest(keys, start(keys))
+
+    def evaluate(state: Any, keys: jax.Array) -> dict[str, jax.Array]:
+        # the export of a stacked state is the stack of the seeds' exports (it only selects)
         parts = agent.export(cfg, env, state)
-        act = checkpoint.act_fn(parts.meta)
-        policy = partial(act, parts.params, parts.normalizer)
-        return rollout.evaluate(env, policy, key, eval_episodes, eval_steps)
+        prog = _eval_program(env, checkpoint.arch_of(parts.meta), eval_episodes, eval_steps)
+        return prog(parts.params, parts.normalizer, keys)
 
     none = jnp.zeros((0, 2), jnp.uint32)
     return Population(
@@ -338,7 +347,7 @@ def _programs(
         keys=none,
         eval_keys=none,
         sharding=placement,
-        init=jax.jit(jax.vmap(partial(agent.init, cfg, env, source)), out_shardings=placement),
+        init=init,
         # donating the state lets XLA update replay buffers and env states in place
         # out_shardings: the state leaves as it came in. Left to XLA, zero-size leaves (MJX has
         # some) come out replicated, and the next call, seeing new input shardings, recompiles.
@@ -348,8 +357,33 @@ def _programs(
             out_shardings=(placement, None),
         ),
         env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),
-        evaluate=jax.jit(jax.vmap(eval_one)),
+        evaluate=evaluate,
     )
+
+
+# Programs that do not depend on the algorithm or the reset source, shared by every run of the
+# process that needs them (and, with the same shapes, found in the compile cache by later
+# processes): SAC, STA and the naive method of a study compile their MJX resets and their
+# evaluation once, not three times.
+
+
+@functools.lru_cache(maxsize=16)
+def _start_program(env: Env, num_envs: int, d0_size: int | None, placement: Any) -> Callable:
+    """keys [N, 2] -> the N seeds' first envs and d0 banks (`agents.base.start_envs`)."""
+    start = partial(start_envs, env, num_envs=num_envs, d0_size=d0_size)
+    return jax.jit(jax.vmap(start), out_shardings=placement)
+
+
+@functools.lru_cache(maxsize=16)
+def _eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Callable:
+    """(policy params [N], normalizers [N], keys [N, 2]) -> each seed's ordinary evaluation
+    (`rollout.evaluate` of its deterministic policy), for policies of architecture `arch`."""
+    act = checkpoint.act_of_arch(arch)
+
+    def one(params: Any, normalizer: Any, key: jax.Array) -> dict[str, jax.Array]:
+        return rollout.evaluate(env, partial(act, params, normalizer), key, episodes, steps)
+
+    return jax.jit(jax.vmap(one))
 
 
 def replay_bytes(state: Any) -> int:

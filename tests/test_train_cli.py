@@ -137,6 +137,41 @@ def test_population_equals_single_seed_runs(cli_run, tmp_path):
         _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=False)
 
 
+def test_methods_share_the_start_and_evaluation_programs(cli_run):
+    """SAC and SAC + STA of one env and size start their envs and evaluate their policies through
+    the same compiled programs (the MJX resets and the evaluation rollout are not compiled per
+    method), and the start is the one each agent's own `init` makes."""
+    from jax import monitoring
+
+    from relayjax.analysis.ablations import SMALL_STA_ARGS
+
+    kw = dict(preset="tiny", overrides={"total_steps": 12_000}, eval_steps=200)
+    sac = train.build_population(train.make_spec(ENV, "sac", 2, STEPS, **kw))
+    sta_args = {"sta": True, **SMALL_STA_ARGS}
+    sta = train.build_population(train.make_spec(ENV, "sac", 2, STEPS, source_args=sta_args, **kw))
+    assert sta.source is not sac.source  # two methods: their own init and chunk programs
+    jax.block_until_ready(sac.evaluate(sac.init(sac.keys), sac.eval_keys))  # compiled (cli_run)
+
+    traced = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced.append(kw.get("fun_name"))
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        state = sta.init(sta.keys)
+        ev = sta.evaluate(state, sta.eval_keys)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert "<lambda>" in traced  # STA's own init (its pool) was traced ...
+    assert "start_envs" not in traced and "one" not in traced  # ... its start and eval were not
+    assert set(ev) == {"eval_return", "eval_failure_rate", "eval_length"}
+    own = jax.jit(jax.vmap(lambda k: sta.agent.init(sta.cfg, sta.env, sta.source, k)))(sta.keys)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(own), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_existing_run_dir_is_refused_and_resume_of_finished_run_is_a_no_op(cli_run, tmp_path):
     with pytest.raises(SystemExit, match="already holds a run"):
         train.main([*ARGS, "--out", str(cli_run)])

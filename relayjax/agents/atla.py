@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from relayjax import networks, resets
 from relayjax.agents import ppo, sappo
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts, ModuleAgent
+from relayjax.agents.base import ExportParts, ModuleAgent, env_sizes, start_envs
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
 from relayjax.rollout import ResetSource, RolloutState, ValueFn, episode_stats
@@ -145,10 +145,15 @@ def init(
     key: jax.Array,
     agent: ppo.Learner | None = None,
     normalizer: Normalizer | None = None,
+    *,
+    env_state: resets.EnvState | None = None,
 ) -> ATLAState:
-    """A fresh agent and adversary (or the given agent and normaliser, e.g. to attack it)."""
+    """A fresh agent and adversary (or the given agent and normaliser, e.g. to attack it), and
+    the envs (`env_state`, or `base.start_envs` of this key)."""
     validate(cfg)
-    k_agent, k_adv, k_env, k_src, k_run = jax.random.split(key, 5)
+    k_agent, k_adv, k_src, k_run = jax.random.split(key, 4)
+    if env_state is None:
+        env_state = start_envs(env, key, *env_sizes(cfg))
     nets = ppo.make_nets(cfg, env.action_size)
     acfg = adversary_config(cfg)
     adv_nets = ppo.make_nets(acfg, env.obs_size)
@@ -159,9 +164,7 @@ def init(
         adversary=ppo.init_learner(acfg, adv_nets, env.obs_size, k_adv),
         normalizer=normalizer if normalizer is not None else networks.normalizer_init(env.obs_size),
         reward_stats=L.return_stats_init(cfg.num_envs),
-        rollout=RolloutState(
-            resets.init(env, k_env, cfg.num_envs, cfg.d0_size or None), source.init(k_src)
-        ),
+        rollout=RolloutState(env_state, source.init(k_src)),
         key=k_run,
         env_steps=jnp.zeros((), jnp.int32),
     )

@@ -6,7 +6,10 @@ An agent module (relayjax/agents/<name>.py) exposes an object `AGENT` with:
   name: str                                  'sac', 'td3', 'ppo', ...
   config_cls: type                           a frozen dataclass of hyperparameters
   default_config(env_name, preset) -> cfg    preset in PRESETS; per-env defaults
-  init(cfg, env, source, key) -> state       ONE seed's training state (a pytree)
+  init(cfg, env, source, key, *, env_state=None) -> state
+                                             ONE seed's training state (a pytree); its envs are
+                                             `start_envs(env, key, *env_sizes(cfg))` unless
+                                             `env_state` hands them over (see start_envs)
   train_chunk(cfg, env, source, state) -> (state, metrics)
                                              pure and jittable: `cfg.chunk_iters` iterations of
                                              collect + update for ONE seed; metrics is a dict of
@@ -29,8 +32,10 @@ from typing import Any, NamedTuple, Protocol
 
 import jax
 
+from relayjax import resets
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
+from relayjax.resets import EnvState
 from relayjax.rollout import ResetSource, ValueFn
 
 PRESETS = ("default", "cpu", "paper", "tiny")
@@ -49,7 +54,15 @@ class Agent(Protocol):
 
     def default_config(self, env_name: str, preset: str = "default") -> Any: ...
 
-    def init(self, cfg: Any, env: Env, source: ResetSource, key: jax.Array) -> Any: ...
+    def init(
+        self,
+        cfg: Any,
+        env: Env,
+        source: ResetSource,
+        key: jax.Array,
+        *,
+        env_state: EnvState | None = None,
+    ) -> Any: ...
 
     def train_chunk(
         self, cfg: Any, env: Env, source: ResetSource, state: Any
@@ -71,13 +84,33 @@ class ModuleAgent:
     config_cls: type
     default_config: Callable[..., Any] = dataclasses.field(repr=False)
     check: Callable[[Any], Any] = dataclasses.field(repr=False)
-    init: Callable[[Any, Env, ResetSource, jax.Array], Any] = dataclasses.field(repr=False)
+    init: Callable[..., Any] = dataclasses.field(repr=False)
     train_chunk: Callable[..., tuple[Any, dict[str, jax.Array]]] = dataclasses.field(repr=False)
     export: Callable[[Any, Env, Any], ExportParts] = dataclasses.field(repr=False)
     value_fn: Callable[[Any, Any], ValueFn] = dataclasses.field(repr=False)
     env_steps: Callable[[Any, Any], jax.Array] = dataclasses.field(
         default=lambda cfg, state: state.env_steps, repr=False
     )
+
+
+# folded into a seed's init key for its envs: independent of how an agent splits the rest
+_START_TAG = 0x53544152
+
+
+def env_sizes(cfg: Any) -> tuple[int, int | None]:
+    """(num_envs, d0 bank rows or None for resets.init's default) of an agent's config."""
+    return int(cfg.num_envs), int(getattr(cfg, "d0_size", 0) or 0) or None
+
+
+def start_envs(env: Env, key: jax.Array, num_envs: int, d0_size: int | None = None) -> EnvState:
+    """A seed's first `num_envs` envs and its d0 bank (`resets.init`), from the seed's init key.
+
+    Every agent's `init` starts from these, and none of them depends on the algorithm, so
+    relayjax.train computes them in a program of its own that runs of every algorithm with the
+    same env, num_envs and bank size share: its MJX resets, which take most of an init's compile
+    time (about 94% of SAC's on Hopper on the CPU), compile once per process (and once per
+    compile cache), not once per algorithm and reset source."""
+    return resets.init(env, jax.random.fold_in(key, _START_TAG), num_envs, d0_size)
 
 
 def check_preset(preset: str) -> str:

@@ -30,7 +30,13 @@ import jax.numpy as jnp
 from flax import struct
 
 from relayjax import networks, replay, resets
-from relayjax.agents.base import ExportParts, check_preset, replace_config
+from relayjax.agents.base import (
+    ExportParts,
+    check_preset,
+    env_sizes,
+    replace_config,
+    start_envs,
+)
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
 from relayjax.replay import Batch, ReplayState
@@ -218,10 +224,19 @@ class OffPolicyAgent:
         return cfg
 
     # -- state
-    def init(self, cfg: Any, env: Env, source: ResetSource, key: jax.Array) -> OffPolicyState:
-        k_learn, k_env, k_src, k_state = jax.random.split(key, 4)
+    def init(
+        self,
+        cfg: Any,
+        env: Env,
+        source: ResetSource,
+        key: jax.Array,
+        *,
+        env_state: resets.EnvState | None = None,
+    ) -> OffPolicyState:
+        k_learn, k_src, k_state = jax.random.split(key, 3)
         learner = self.learner.init_learner(cfg, env.obs_size, env.action_size, k_learn)
-        env_state = resets.init(env, k_env, cfg.num_envs)
+        if env_state is None:
+            env_state = start_envs(env, key, *env_sizes(cfg))
         example = Batch(
             obs=jax.ShapeDtypeStruct((env.obs_size,), jnp.float32),
             action=jax.ShapeDtypeStruct((env.action_size,), jnp.float32),

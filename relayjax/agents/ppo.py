@@ -36,7 +36,7 @@ import optax
 
 from relayjax import networks, resets, rollout
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts, ModuleAgent, check_preset
+from relayjax.agents.base import ExportParts, ModuleAgent, check_preset, env_sizes, start_envs
 from relayjax.envs import ENV_NAMES, Env
 from relayjax.networks import Normalizer
 from relayjax.resets import Transition
@@ -534,12 +534,21 @@ class PPOState(NamedTuple):
     env_steps: jax.Array  # int32 []
 
 
-def init(cfg: PPOConfig, env: Env, source: ResetSource, key: jax.Array) -> PPOState:
-    """One seed's training state: fresh networks, Adam, normaliser and num_envs envs from d0."""
+def init(
+    cfg: PPOConfig,
+    env: Env,
+    source: ResetSource,
+    key: jax.Array,
+    *,
+    env_state: resets.EnvState | None = None,
+) -> PPOState:
+    """One seed's training state: fresh networks, Adam, normaliser and num_envs envs from d0
+    (`env_state`, or `base.start_envs` of this key)."""
     validate(cfg)
-    k_net, k_env, k_src, k_run = jax.random.split(key, 4)
+    k_net, k_src, k_run = jax.random.split(key, 3)
     nets = make_nets(cfg, env.action_size)
-    env_state = resets.init(env, k_env, cfg.num_envs, cfg.d0_size or None)
+    if env_state is None:
+        env_state = start_envs(env, key, *env_sizes(cfg))
     return PPOState(
         learner=init_learner(cfg, nets, env.obs_size, k_net),
         normalizer=networks.normalizer_init(env.obs_size),
