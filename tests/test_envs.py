@@ -3,15 +3,19 @@
 Per env, B trajectories of K steps of random actions, each beside an unrelated one that serves as
 a "dirty" target for the fast restore; snapshot the originals, restore them with `env.restore`
 and with `restore_into` the dirty states, then step the originals and both restored batches N more
-steps with the same actions, one start batch after the other through the same loop body. On the
-CPU all three must agree bit for bit. (Stacking the three into one batch instead would compare
-rows at different batch positions, which XLA may round differently: that tests the compiler, not
-the restore.)
+steps with the same actions. On the CPU all three must agree bit for bit. Every batch of B steps
+through ONE compiled program (a K-step scan; N = 2K steps are two calls of it), so rows are
+compared at the same batch positions of the same executable: stacking the three into one batch
+would compare rows that XLA may round differently, which tests the compiler, not the restore.
+(One program for all the stepping also keeps the test's MJX compiles to one reset and one step
+per env; `env.restore` has no physics to compile.)
 
 K = 15 full-range steps over B = 8 trajectories: enough that a restore re-running brax's
 `pipeline_init` forward pass (it re-normalises free-joint quaternions in qpos, which moves some by
 an ulp) makes Humanoid's and Ant's trajectories part; a single short trajectory often does not.
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -23,50 +27,51 @@ from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_int
 B, K, N = 8, 15, 30
 
 
-def _fidelity_program(env):
-    """keys [B] -> the snapshots, the recorded and both restored observations, and the N-step
-    trajectories (qpos, obs, reward, terminated) [3, N, B, ...] of the originals, the full
-    restores and the fast restores, in that order."""
+@functools.cache
+def _programs(env):
+    """(reset: keys [B] -> states, roll: (states [B], actions [K, B, A]) -> (states, (qpos, obs,
+    reward, terminated) [K, B, ...]), restore: snapshots [B] -> states)."""
 
-    def starts(key):
-        k0, k1, ka = jax.random.split(key, 3)
-        s = jax.vmap(env.reset)(jnp.stack([k0, k1]))
-        acts = jax.random.uniform(ka, (K, 2, env.action_size), minval=-1, maxval=1)
-        s, _ = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a)[0], None), s, acts)
-        orig = jax.tree.map(lambda x: x[0], s)
-        dirty = jax.tree.map(lambda x: x[1], s)
-        snap = snapshot(orig, K)
-        full = env.restore(snap)
-        fast = restore_into(dirty, snap)
-        # the full restore builds fresh metrics / info: give the others the same containers
-        orig = orig.replace(metrics=full.metrics, info=full.info)
-        fast = fast.replace(metrics=full.metrics, info=full.info)
-        return snap, orig, full, fast
+    def roll(states, acts):
+        def body(s, a):
+            s, term = jax.vmap(env.step)(s, a)
+            return s, (s.pipeline_state.qpos, s.obs, s.reward, term)
 
-    def run(keys):
-        snap, orig, full, fast = jax.vmap(starts)(keys)
-        acts = jax.random.uniform(jax.random.PRNGKey(4), (N, B, env.action_size), minval=-1)
+        return jax.lax.scan(body, states, acts)
 
-        def trajectory(states):
-            def body(s, a):
-                s, term = jax.vmap(env.step)(s, a)
-                return s, (s.pipeline_state.qpos, s.obs, s.reward, term)
+    return jax.jit(jax.vmap(env.reset)), jax.jit(roll), jax.jit(jax.vmap(env.restore))
 
-            return jax.lax.scan(body, states, acts)[1]
 
-        # lax.map, not a batch of 3: each start batch goes through the same loop body at the
-        # same batch positions, so any difference is the restore's, not XLA's rounding
-        three = jax.tree.map(lambda *x: jnp.stack(x), orig, full, fast)
-        return snap, orig.obs, full.obs, fast.obs, jax.lax.map(trajectory, three)
-
-    return jax.jit(run)
+def _fidelity(env):
+    """The snapshots, the recorded and both restored observations, and the N-step trajectories
+    (qpos, obs, reward, terminated) [3, N, B, ...] of the originals, the full restores and the
+    fast restores, in that order."""
+    reset, roll, restore = _programs(env)
+    ks = jax.random.split(jax.random.PRNGKey(3), 4)
+    acts = lambda k, t: jax.random.uniform(k, (t, B, env.action_size), minval=-1)  # noqa: E731
+    orig, _ = roll(reset(jax.random.split(ks[0], B)), acts(ks[2], K))
+    dirty, _ = roll(reset(jax.random.split(ks[1], B)), acts(ks[2], K)[:, ::-1])
+    snap = jax.jit(jax.vmap(lambda s: snapshot(s, K)))(orig)
+    full = restore(snap)
+    fast = jax.jit(jax.vmap(restore_into))(dirty, snap)
+    # the full restore builds fresh metrics / info: give the others the same containers
+    orig = orig.replace(metrics=full.metrics, info=full.info)
+    fast = fast.replace(metrics=full.metrics, info=full.info)
+    later = acts(ks[3], N)
+    trajs = []
+    for s in (orig, full, fast):
+        s, first = roll(s, later[:K])
+        trajs.append(
+            jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, roll(s, later[K:])[1])
+        )
+    three = jax.tree.map(lambda *x: jnp.stack(x), *trajs)
+    return snap, orig.obs, full.obs, fast.obs, three
 
 
 @pytest.mark.parametrize("name", PAPER_ENVS)
 def test_restore_is_bit_exact(name):
     env = make_env(name)
-    keys = jax.random.split(jax.random.PRNGKey(3), B)
-    snap, rec_obs, full_obs, fast_obs, trajs = _fidelity_program(env)(keys)
+    snap, rec_obs, full_obs, fast_obs, trajs = _fidelity(env)
     # the observation after a restore is the one recorded at that moment
     np.testing.assert_array_equal(full_obs, rec_obs)
     np.testing.assert_array_equal(fast_obs, rec_obs)
