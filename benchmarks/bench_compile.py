@@ -62,7 +62,7 @@ def main(argv=None) -> None:
     stack = checkpoint.stack_policies(
         random_policies(env, args.agents, (256, 256), jax.random.PRNGKey(0))
     )
-    arch = relay.arch_of(stack.meta)
+    arch = checkpoint.arch_of(stack.meta)
     snaps = relay._abstract(env.snapshot_spec(), (args.agents, args.states))
     keys = jax.ShapeDtypeStruct((args.agents, 2), jnp.uint32)
     episodes = (args.agents, args.episodes)

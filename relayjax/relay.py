@@ -421,16 +421,12 @@ def _snap_numpy(s: Snapshot) -> dict[str, np.ndarray]:
 # keeps one compiled program per shape; the host loops below keep shapes fixed to reuse it.
 
 
-arch_of = checkpoint.arch_of
-_act = checkpoint.act_of_arch
-
-
 def _grouped_act(arch: tuple, params: Any, normalizer: Any, groups: int) -> Callable:
     """obs [G * B, O] -> actions [G * B, A], rows g * B .. (g + 1) * B - 1 acting with policy g.
 
     The physics runs on one flat batch of G * B envs, exactly the program of plain vectorised
     stepping at that batch; only the policy networks are vmapped over the G stacked params."""
-    act = _act(arch)
+    act = checkpoint.act_of_arch(arch)
 
     def f(obs: jax.Array) -> jax.Array:
         o = obs.reshape((groups, -1) + obs.shape[1:])
@@ -509,7 +505,9 @@ def _relay_statics(
     """The static arguments of `_relay_kernel` for a stack and an L: one place, so that a
     program compiled ahead (`precompile_relay`) is the one the host loop then calls."""
     cps = tuple(sorted(set(int(c) for c in checkpoints) | {int(length)}))
-    return dict(env=env, arch=arch_of(meta), num_steps=int(length), checkpoints=cps, mesh=mesh)
+    return dict(
+        env=env, arch=checkpoint.arch_of(meta), num_steps=int(length), checkpoints=cps, mesh=mesh
+    )
 
 
 def precompile_relay(
@@ -882,7 +880,7 @@ def group_by_arch(policies: Sequence[Policy]) -> list[list[int]]:
     """Indices of `policies` grouped by architecture (first-appearance order)."""
     groups: dict[tuple, list[int]] = {}
     for i, p in enumerate(policies):
-        groups.setdefault(arch_of(p.meta), []).append(i)
+        groups.setdefault(checkpoint.arch_of(p.meta), []).append(i)
     return list(groups.values())
 
 
@@ -922,7 +920,7 @@ def sample_states(
     m = protocol.episodes
     statics = dict(
         env=env,
-        arch=arch_of(stack.meta),
+        arch=checkpoint.arch_of(stack.meta),
         horizon=protocol.horizon,
         candidates=protocol.candidates,
         length=protocol.length,

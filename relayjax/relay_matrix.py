@@ -215,7 +215,7 @@ def _ensure_states(
     sets: dict[str, StateSet] = {}
     by_arch: dict[tuple, list[Agent]] = {}
     for a in strangers:
-        by_arch.setdefault(relay.arch_of(a.policy.meta), []).append(a)
+        by_arch.setdefault(checkpoint.arch_of(a.policy.meta), []).append(a)
     for arch, group in by_arch.items():
         size = stack_size[arch]
         compile_ahead = overlap_compile  # once per architecture: later parts hit jax's cache
@@ -468,7 +468,7 @@ def relay_matrix(
     # architecture, shared with the reference replay of that architecture's strangers.
     by_arch: dict[tuple, list[Agent]] = {}
     for a in agents:
-        by_arch.setdefault(relay.arch_of(a.policy.meta), []).append(a)
+        by_arch.setdefault(checkpoint.arch_of(a.policy.meta), []).append(a)
     stack_size = {k: min(agents_per_call or len(v), len(v)) for k, v in by_arch.items()}
     per_stranger = protocol.episodes_kept * protocol.states_per_episode
     if protocol.max_states is not None:

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from relayjax import checkpoint, compile_cache
-from relayjax.checkpoint import ARCH_KEYS, Policy
+from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 
 GL_BACKENDS = ("egl", "osmesa")
@@ -203,10 +203,6 @@ class Trajectory:
         return int(lo + hits[0] + 1) if hits.size else None
 
 
-def _act(arch: tuple) -> Any:
-    return checkpoint.act_fn(dict(zip(ARCH_KEYS, arch, strict=True)))
-
-
 @functools.partial(jax.jit, static_argnames=("env", "arch_s", "arch_t", "steps"))
 def _relay_scan(
     params_s: Any,
@@ -222,7 +218,7 @@ def _relay_scan(
     steps: int,
 ) -> tuple[jax.Array, ...]:
     # switch is a traced argument: one compiled program for every switch step
-    act_s, act_t = _act(arch_s), _act(arch_t)
+    act_s, act_t = checkpoint.act_of_arch(arch_s), checkpoint.act_of_arch(arch_t)
     start = env.reset(key)
 
     def body(state, i):
@@ -253,7 +249,6 @@ def relay_trajectory(
 ) -> Trajectory:
     """Simulate: the stranger acts on steps 0 .. switch_step-1 from a d0 state drawn with `key`,
     the test agent from then on, `steps` steps in all (physics runs on through terminations)."""
-    from relayjax.relay import arch_of
 
     env = env or make_env(stranger.meta["env"])
     for p in (stranger, test):
@@ -276,8 +271,8 @@ def relay_trajectory(
         key,
         jnp.asarray(switch_step, jnp.int32),
         env=env,
-        arch_s=arch_of(stranger.meta),
-        arch_t=arch_of(test.meta),
+        arch_s=checkpoint.arch_of(stranger.meta),
+        arch_t=checkpoint.arch_of(test.meta),
         steps=int(steps),
     )
     qpos, qvel, reward, term = (np.asarray(x) for x in out)

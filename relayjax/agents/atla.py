@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from relayjax import networks, resets
 from relayjax.agents import ppo, sappo
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts, ModuleAgent, env_sizes, start_envs
+from relayjax.agents.base import ExportParts, ModuleAgent, init_envs
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
 from relayjax.rollout import ResetSource, RolloutState, ValueFn, episode_stats
@@ -152,8 +152,7 @@ def init(
     the envs (`env_state`, or `base.start_envs` of this key)."""
     validate(cfg)
     k_agent, k_adv, k_src, k_run = jax.random.split(key, 4)
-    if env_state is None:
-        env_state = start_envs(env, key, *env_sizes(cfg))
+    env_state = init_envs(cfg, env, key, env_state)
     nets = ppo.make_nets(cfg, env.action_size)
     acfg = adversary_config(cfg)
     adv_nets = ppo.make_nets(acfg, env.obs_size)

@@ -113,6 +113,11 @@ def start_envs(env: Env, key: jax.Array, num_envs: int, d0_size: int | None = No
     return resets.init(env, jax.random.fold_in(key, _START_TAG), num_envs, d0_size)
 
 
+def init_envs(cfg: Any, env: Env, key: jax.Array, env_state: EnvState | None) -> EnvState:
+    """What an agent's `init` starts from: the `env_state` it was handed, else `start_envs`."""
+    return env_state if env_state is not None else start_envs(env, key, *env_sizes(cfg))
+
+
 def check_preset(preset: str) -> str:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

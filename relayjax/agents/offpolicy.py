@@ -33,9 +33,8 @@ from relayjax import networks, replay, resets
 from relayjax.agents.base import (
     ExportParts,
     check_preset,
-    env_sizes,
+    init_envs,
     replace_config,
-    start_envs,
 )
 from relayjax.envs import Env
 from relayjax.networks import Normalizer
@@ -235,8 +234,7 @@ class OffPolicyAgent:
     ) -> OffPolicyState:
         k_learn, k_src, k_state = jax.random.split(key, 3)
         learner = self.learner.init_learner(cfg, env.obs_size, env.action_size, k_learn)
-        if env_state is None:
-            env_state = start_envs(env, key, *env_sizes(cfg))
+        env_state = init_envs(cfg, env, key, env_state)
         example = Batch(
             obs=jax.ShapeDtypeStruct((env.obs_size,), jnp.float32),
             action=jax.ShapeDtypeStruct((env.action_size,), jnp.float32),

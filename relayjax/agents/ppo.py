@@ -36,7 +36,7 @@ import optax
 
 from relayjax import networks, resets, rollout
 from relayjax.agents import ppo_losses as L
-from relayjax.agents.base import ExportParts, ModuleAgent, check_preset, env_sizes, start_envs
+from relayjax.agents.base import ExportParts, ModuleAgent, check_preset, init_envs
 from relayjax.envs import ENV_NAMES, Env
 from relayjax.networks import Normalizer
 from relayjax.resets import Transition
@@ -547,8 +547,7 @@ def init(
     validate(cfg)
     k_net, k_src, k_run = jax.random.split(key, 3)
     nets = make_nets(cfg, env.action_size)
-    if env_state is None:
-        env_state = start_envs(env, key, *env_sizes(cfg))
+    env_state = init_envs(cfg, env, key, env_state)
     return PPOState(
         learner=init_learner(cfg, nets, env.obs_size, k_net),
         normalizer=networks.normalizer_init(env.obs_size),
