@@ -149,6 +149,8 @@ class Unroll(NamedTuple):
 
 Tap = Callable[[Any, jax.Array, State, State, jax.Array], tuple[Any, Any]]
 
+EPISODE_BLOCK = 16  # steps between `play_episodes`' checks for whether every env has ended
+
 
 def unroll(
     env: Env,
@@ -221,12 +223,69 @@ def evaluate(
 ) -> dict[str, jax.Array]:
     """Ordinary evaluation: `num_episodes` episodes from d0 with a deterministic policy.
 
-    Returns mean return, failure (termination) rate and mean length over the episodes.
+    Returns mean return, failure (termination) rate and mean length over the episodes. The
+    episodes stop together once all have terminated (`play_episodes`).
     """
     start = jax.vmap(env.reset)(jax.random.split(key, num_episodes))
-    u = unroll(env, act, start, num_steps or env.episode_length)
+    ep = play_episodes(env, act, start, num_steps or env.episode_length)
     return {
-        "eval_return": jnp.mean(u.ret),
-        "eval_failure_rate": jnp.mean(u.terminated.astype(jnp.float32)),
-        "eval_length": jnp.mean(u.length.astype(jnp.float32)),
+        "eval_return": jnp.mean(ep.ret),
+        "eval_failure_rate": jnp.mean(ep.terminated.astype(jnp.float32)),
+        "eval_length": jnp.mean(ep.length.astype(jnp.float32)),
     }
+
+
+class Episodes(NamedTuple):
+    """`play_episodes`' results: `Unroll`'s first three, [N] each, and the steps it played."""
+
+    ret: jax.Array
+    length: jax.Array
+    terminated: jax.Array
+    played: jax.Array  # int32 scalar: steps every env took (a multiple of the block, or more)
+
+
+def play_episodes(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    start: State,
+    num_steps: int,
+    block: int = EPISODE_BLOCK,
+) -> Episodes:
+    """`unroll`'s (ret, length, terminated) [N] from `start`, but stopping as soon as every env
+    has terminated: a while loop over scans of `block` steps, which exits at the first block
+    boundary after the last termination (or at num_steps).
+
+    An agent early in training falls within ~100 of its 1000 steps, so this makes its ordinary
+    evaluations several times cheaper; the block keeps the loop's per-iteration condition (a
+    device-to-host read on a GPU) to one per `block` steps. The numbers equal `unroll`'s: after
+    an env terminates nothing of it is counted, and the envs still running step as they would.
+    Under vmap (a population's seeds) the loop runs until every seed's episodes have ended.
+    """
+    block = max(1, min(int(block), int(num_steps)))
+
+    def step(c, i):
+        core, alive, ret, length = c
+        nxt, term = jax.vmap(env.step)(core, act(core.obs))
+        live = alive & (i < num_steps)  # the last block may run past num_steps: not counted
+        ret = ret + jnp.where(live, nxt.reward, 0.0)
+        ended = live & term
+        return (nxt, alive & ~ended, ret, jnp.where(ended, i + 1, length)), None
+
+    def body(c):
+        i0, inner = c
+        inner, _ = jax.lax.scan(step, inner, i0 + jnp.arange(block, dtype=jnp.int32))
+        return i0 + block, inner
+
+    def cond(c):
+        i0, (_, alive, _, _) = c
+        return (i0 < num_steps) & jnp.any(alive)
+
+    n = start.obs.shape[0]
+    inner = (
+        start,
+        jnp.ones((n,), bool),
+        jnp.zeros((n,), jnp.float32),
+        jnp.full((n,), num_steps, jnp.int32),
+    )
+    played, (_, alive, ret, length) = jax.lax.while_loop(cond, body, (jnp.int32(0), inner))
+    return Episodes(ret, length, ~alive, played)
