@@ -7,7 +7,8 @@ numbers show the pipeline working, not the paper's findings; `--steps` and `--se
 (and on a GPU, `--preset default`).
 
 On a CPU the two training runs go side by side in two processes (`--jobs`): most of a cold run is
-XLA compiling MJX programs, one thread per compile, so two runs keep both cores busy.
+XLA compiling MJX programs, one thread per compile, so two runs keep both cores busy. The relay
+evaluation then runs on one jax device per core (`--cpu-devices`), its states split over them.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from relayjax import compile_cache, relay_matrix, train
+from relayjax import compile_cache, relay_matrix, sharding, train
 from relayjax.relay import Protocol
 
 METHODS = (("sac", {}), ("sta", {"sta": True}))
@@ -44,9 +45,16 @@ def main(argv: Sequence[str] | None = None) -> Path:
         default=None,
         help="training runs at once, one process each (default: 2 on a CPU with 2+ cores, else 1)",
     )
+    sharding.cpu_devices_argument(p)
     compile_cache.add_argument(p)
     args = p.parse_args(argv)
     compile_cache.enable(args.compile_cache)
+    # this process's relay evaluation on every core (the training runs are processes of their own,
+    # each with jax's one CPU device: both cores are busy with them already)
+    try:
+        sharding.use_cpu_cores(args.cpu_devices)
+    except ValueError as e:
+        raise SystemExit(f"--cpu-devices: {e}") from None
 
     out = Path(args.out)
     t0 = time.perf_counter()

@@ -525,21 +525,34 @@ def precompile_relay(
     first chunk then starts at once. Returns a Future: `.result()` waits and re-raises any error;
     wait for it before the first chunk, or that call compiles the same program a second time.
 
-    On several devices nothing is compiled ahead (the Future is already done): the sharded
-    layout of the inputs is decided inside iter_relay_chunks.
+    On several `devices` (default: `jax.devices()`) it is the sharded program, at the layout
+    iter_relay_chunks gives its inputs: params replicated, states split along their rows.
     """
-    if sharding.state_mesh(devices) is not None:
-        return _done()
-    snaps = _abstract(env.snapshot_spec(), (len(stack), int(rows)))
-    statics = _relay_statics(env, stack.meta, length, checkpoints, None)
+    mesh = sharding.state_mesh(devices)
+    lead = (len(stack), sharding.padded_size(int(rows), sharding.num_devices(mesh)))
+    statics = _relay_statics(env, stack.meta, length, checkpoints, mesh)
+    params, normalizer = stack.params, stack.normalizer
+    snaps = _abstract(env.snapshot_spec(), lead)
+    if mesh is not None:
+        params, normalizer = _abstract((params, normalizer), (), 0, _replicated(mesh))
+        split = sharding.leading_axis_sharding(mesh, ndim_before=1)
+        snaps = _abstract(env.snapshot_spec(), lead, 0, split)
     return _compile_in_background(
-        "relay-precompile", _relay_kernel, stack.params, stack.normalizer, snaps, **statics
+        "relay-precompile", _relay_kernel, params, normalizer, snaps, **statics
     )
 
 
-def _abstract(tree: Any, lead: tuple[int, ...], drop: int = 0) -> Any:
-    """The leaves' shapes and dtypes with their first `drop` axes replaced by `lead`."""
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(lead + x.shape[drop:], x.dtype), tree)
+def _abstract(tree: Any, lead: tuple[int, ...], drop: int = 0, placed: Any = None) -> Any:
+    """The leaves' shapes and dtypes with their first `drop` axes replaced by `lead` (and, with
+    `placed`, that sharding: an input's layout as a call on a mesh will see it)."""
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(lead + x.shape[drop:], x.dtype, sharding=placed), tree
+    )
+
+
+def _replicated(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
+    """Whole on every device of the mesh (the relay programs' params and generation inputs)."""
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
 
 def _done() -> Future:
@@ -799,8 +812,7 @@ def iter_relay_chunks(
     rows_per_call = sharding.padded_size(chunk, sharding.num_devices(mesh))
     params, normalizer = stack.params, stack.normalizer
     if mesh is not None:
-        whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        params, normalizer = jax.device_put((params, normalizer), whole)
+        params, normalizer = jax.device_put((params, normalizer), _replicated(mesh))
         split = sharding.leading_axis_sharding(mesh, ndim_before=1)  # [P, B, ...] along B
 
     def launch(lo: int) -> rollout.Unroll:
@@ -926,17 +938,18 @@ def sample_states(
         length=protocol.length,
         mesh=mesh,
     )
-    compiling = _done()
-    if mesh is None:  # compiled on a thread while this one compiles and runs _d0_kernel
-        abstract = (
-            _abstract(stack.params, (per_call,), 1),
-            _abstract(stack.normalizer, (per_call,), 1),
-            _abstract(env.snapshot_spec(), (per_call, m)),
-            _abstract(keys, (per_call, m), 1),  # the episodes' keys: one stranger key each
-        )
-        compiling = _compile_in_background(
-            "generate-precompile", _generate_kernel, *abstract, **statics
-        )
+    # compiled on a thread while this one compiles and runs _d0_kernel; on a mesh every input
+    # is replicated (the program splits the episodes itself)
+    placed = None if mesh is None else _replicated(mesh)
+    abstract = (
+        _abstract(stack.params, (per_call,), 1, placed),
+        _abstract(stack.normalizer, (per_call,), 1, placed),
+        _abstract(env.snapshot_spec(), (per_call, m), 0, placed),
+        _abstract(keys, (per_call, m), 1, placed),  # the episodes' keys: one stranger key each
+    )
+    compiling = _compile_in_background(
+        "generate-precompile", _generate_kernel, *abstract, **statics
+    )
     out: list[StateSet] = []
     for lo in range(0, s_total, per_call):
         idx = np.arange(lo, min(lo + per_call, s_total))
@@ -945,8 +958,7 @@ def sample_states(
         starts, time_keys = _d0_kernel(keys[pad], env=env, episodes=m)
         inputs = (take(stack.params), take(stack.normalizer), starts, time_keys)
         if mesh is not None:  # replicated on every device (from wherever they were)
-            whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-            inputs = jax.device_put(inputs, whole)
+            inputs = jax.device_put(inputs, _replicated(mesh))
         compiling.result()  # before the first call, or it would compile the program again
         res = _generate_kernel(*inputs, **statics)
         res = jax.tree.map(sharding.to_host, res)

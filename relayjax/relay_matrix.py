@@ -45,7 +45,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay
+from relayjax import checkpoint, compile_cache, relay, sharding
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -452,7 +452,7 @@ def relay_matrix(
     on_pair_done(stranger_label, test_label): called after each pair's result is on disk (a hook
       for progress reporting, or for tests that simulate a kill).
     overlap_compile: compile the relay program on a background thread while the strangers'
-      episodes run (`relay.precompile_relay`; one device only); off, it compiles on first use.
+      episodes run (`relay.precompile_relay`); off, it compiles on first use.
     Returns a MatrixResult and, with `write`, writes every output file into `out`.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -745,6 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=d.seed)
     r = p.add_argument_group("execution")
     r.add_argument("--max-batch", type=int, default=8192, help="envs per device call")
+    sharding.cpu_devices_argument(r)
     r.add_argument(
         "--agents-per-call",
         type=int,
@@ -766,6 +767,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     compile_cache.enable(args.compile_cache)
     try:
+        sharding.use_cpu_cores(args.cpu_devices)  # before anything starts jax's backends
         protocol = Protocol(
             episodes=args.episodes,
             horizon=args.horizon,

@@ -61,6 +61,11 @@ def test_helpers():
     one = sharding.seed_sharding(3, jax.devices()[:1])
     assert isinstance(one, jax.sharding.SingleDeviceSharding) and not sharding.is_sharded(one)
     assert sharding.state_mesh(jax.devices()[:1]) is None
+    # the CPU's device count is fixed once jax has started (it has, above): nothing changes
+    with pytest.raises(ValueError, match="CPU device count 0; allowed: an int >= 1"):
+        sharding.use_cpu_cores(0)
+    before = len(jax.devices())
+    assert sharding.use_cpu_cores(before + 1) is False and len(jax.devices()) == before
 
 
 # --------------------------------------------------------------------------------------------
@@ -84,6 +89,11 @@ def test_relay_sharded_equals_unsharded(relay_child):
     gen = res["generation"]
     assert gen["bool_equal"] and gen["int_equal"] and gen["max_float_diff"] == 0.0, gen
     assert res["generation_devices"] == [NDEV, 1]  # sharded, then on one device
+    # the sharded programs compiled ahead (on a thread) are the ones that ran: the generation
+    # compiled once; the first relay case (12 states) found its program, the second (chunks of
+    # 6 rows padded to 8) compiled its own after the first case's plain run
+    assert res["generate_compiles"] == 1
+    assert res["relay_compiles"] == [1, 1, 3]
     assert [(c["n"], c["chunk"]) for c in res["cases"]] == [(12, None), (10, 6)]
     for case in res["cases"]:
         assert 0 < case["failures"] < 3 * case["n"], case  # some agents fail, not all
@@ -197,7 +207,17 @@ def _run_relay() -> dict:
 
     gen_spy.lower = generate.lower  # sample_states compiles the program ahead through it
     relay._generate_kernel = gen_spy
+    # XLA compiles (or persistent-cache loads) per program: a program compiled ahead on a
+    # background thread must be the one the call then runs, or it compiles twice
+    compiles: dict[str, int] = {}
+
+    def listen(event, secs, fun_name="", **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles[fun_name] = compiles.get(fun_name, 0) + 1
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
     (states,) = relay.sample_states(env, stack, keys, proto)
+    gen_compiles = compiles.get("jit(_generate_kernel)", 0)
     (states1,) = relay.sample_states(env, stack, keys, proto, devices=one)
     snaps = states.snapshots
     assert len(states) == 12, len(states)
@@ -213,7 +233,11 @@ def _run_relay() -> dict:
         calls.append((kwargs.get("mesh") is not None, u.terminated.sharding, u.ret_at.sharding))
         return u
 
+    spy.lower = kernel.lower  # precompile_relay compiles the program ahead through it
     relay._relay_kernel = spy
+    # the first case's sharded program, compiled ahead as relay_matrix does during generation
+    relay.precompile_relay(env, stack_policies(agents), 12, 10, (5, 10)).result()
+    relay_compiles = [compiles.get("jit(_relay_kernel)", 0)]
     cases = []
     # 12 states in one chunk (3 a device); 10 states in chunks of 6, each padded to 8 (2 a
     # device), the second with 4 real rows
@@ -221,6 +245,7 @@ def _run_relay() -> dict:
         sub = jax.tree.map(lambda x, n=n: x[:n], snaps)
         kw = dict(env=env, checkpoints=(5, 10), chunk=chunk)
         sharded = relay.relay_evaluate(agents, sub, 10, **kw)
+        relay_compiles.append(compiles.get("jit(_relay_kernel)", 0))
         plain = relay.relay_evaluate(agents, sub, 10, devices=one, **kw)
         assert sharded.terminated.shape == (3, n)
         case = _compare(
@@ -236,9 +261,12 @@ def _run_relay() -> dict:
         failures = int(np.sum(plain.terminated))
         cases.append({"n": n, "chunk": chunk, "failures": failures, **case})
     relay._relay_kernel = kernel
+    jax.monitoring.unregister_event_duration_listener(listen)
     sharded_calls = [c for c in calls if c[0]]
     return {
         "devices": len(jax.devices()),
+        "generate_compiles": gen_compiles,
+        "relay_compiles": relay_compiles,
         "generation": generation,
         "generation_devices": gen_devices,
         "cases": cases,
