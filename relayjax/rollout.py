@@ -149,8 +149,6 @@ class Unroll(NamedTuple):
 
 Tap = Callable[[Any, jax.Array, State, State, jax.Array], tuple[Any, Any]]
 
-EPISODE_BLOCK = 16  # steps between `play_episodes`' checks for whether every env has ended
-
 
 def unroll(
     env: Env,
@@ -221,17 +219,44 @@ def evaluate(
     num_episodes: int,
     num_steps: int | None = None,
 ) -> dict[str, jax.Array]:
-    """Ordinary evaluation: `num_episodes` episodes from d0 with a deterministic policy.
+    """Ordinary evaluation: `num_episodes` episodes from d0 with a deterministic policy
+    `act(obs [E, O]) -> [E, A]`.
 
-    Returns mean return, failure (termination) rate and mean length over the episodes. The
-    episodes stop together once all have terminated (`play_episodes`).
+    Returns mean return, failure (termination) rate and mean length over the episodes. Stepping
+    stops once all have terminated (`play_episodes`).
     """
-    start = jax.vmap(env.reset)(jax.random.split(key, num_episodes))
-    ep = play_episodes(env, act, start, num_steps or env.episode_length)
+    out = evaluate_batched(env, lambda obs: act(obs[0])[None], key[None], num_episodes, num_steps)
+    return {k: v[0] for k, v in out.items()}
+
+
+def evaluate_batched(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    keys: jax.Array,
+    num_episodes: int,
+    num_steps: int | None = None,
+) -> dict[str, jax.Array]:
+    """`evaluate` of S policies at once: keys [S, 2]; `act(obs [S, E, O]) -> [S, E, A]`, policy
+    s acting on the rows of its own E episodes (whose starts are those `evaluate` draws from
+    keys[s]). Returns each policy's means, [S] each.
+
+    All S x E episodes step as one batch of envs, not under a vmap over the policies, so that
+    stepping stops when the last of them has ended: a vmapped `lax.cond` runs both branches.
+    """
+    s, e = keys.shape[0], int(num_episodes)
+    start = jax.vmap(lambda k: jax.vmap(env.reset)(jax.random.split(k, e)))(keys)  # [S, E]
+    flat = jax.tree.map(lambda x: x.reshape((s * e,) + x.shape[2:]), start)
+
+    def act_flat(obs: jax.Array) -> jax.Array:
+        a = act(obs.reshape((s, e) + obs.shape[1:]))
+        return a.reshape((s * e,) + a.shape[2:])
+
+    ep = play_episodes(env, act_flat, flat, num_steps or env.episode_length)
+    per = lambda x: x.reshape(s, e).astype(jnp.float32)  # noqa: E731
     return {
-        "eval_return": jnp.mean(ep.ret),
-        "eval_failure_rate": jnp.mean(ep.terminated.astype(jnp.float32)),
-        "eval_length": jnp.mean(ep.length.astype(jnp.float32)),
+        "eval_return": jnp.mean(per(ep.ret), 1),
+        "eval_failure_rate": jnp.mean(per(ep.terminated), 1),
+        "eval_length": jnp.mean(per(ep.length), 1),
     }
 
 
@@ -241,7 +266,7 @@ class Episodes(NamedTuple):
     ret: jax.Array
     length: jax.Array
     terminated: jax.Array
-    played: jax.Array  # int32 scalar: steps every env took (a multiple of the block, or more)
+    played: jax.Array  # int32 scalar: steps simulated, the longest length (num_steps at most)
 
 
 def play_episodes(
@@ -249,43 +274,40 @@ def play_episodes(
     act: Callable[[jax.Array], jax.Array],
     start: State,
     num_steps: int,
-    block: int = EPISODE_BLOCK,
 ) -> Episodes:
-    """`unroll`'s (ret, length, terminated) [N] from `start`, but stopping as soon as every env
-    has terminated: a while loop over scans of `block` steps, which exits at the first block
-    boundary after the last termination (or at num_steps).
+    """`unroll`'s (ret, length, terminated) [N] from `start`, but simulating no step after the
+    last env has terminated: a scan of num_steps whose body steps the envs under a `lax.cond`
+    on any of them being alive, and otherwise passes its carry through.
 
     An agent early in training falls within ~100 of its 1000 steps, so this makes its ordinary
-    evaluations several times cheaper; the block keeps the loop's per-iteration condition (a
-    device-to-host read on a GPU) to one per `block` steps. The numbers equal `unroll`'s: after
-    an env terminates nothing of it is counted, and the envs still running step as they would.
-    Under vmap (a population's seeds) the loop runs until every seed's episodes have ended.
+    evaluations several times cheaper (Hopper, 2 seeds x 4 episodes on a 2-core CPU: 1.2 s
+    against 7-13 s). A scan, not a while loop: XLA compiles this one about as fast as `unroll`
+    and the while loop about 1.5x slower (its HLO came out twice the size). The numbers are
+    `unroll`'s: nothing is counted after an env terminates, and the envs still running step as
+    they would, up to float rounding in the policy (XLA may fuse its arithmetic differently
+    inside the cond's branch; a high-gain feedback controller on inverted_pendulum turned that
+    into episodes a few steps longer or shorter). Under vmap the cond becomes a select and
+    every step runs, so batch several policies' episodes into one env batch instead
+    (`evaluate_batched`).
     """
-    block = max(1, min(int(block), int(num_steps)))
+    n = start.obs.shape[0]
 
     def step(c, i):
-        core, alive, ret, length = c
+        core, alive, ret, length, played = c
         nxt, term = jax.vmap(env.step)(core, act(core.obs))
-        live = alive & (i < num_steps)  # the last block may run past num_steps: not counted
-        ret = ret + jnp.where(live, nxt.reward, 0.0)
-        ended = live & term
-        return (nxt, alive & ~ended, ret, jnp.where(ended, i + 1, length)), None
+        ret = ret + jnp.where(alive, nxt.reward, 0.0)
+        ended = alive & term
+        return nxt, alive & ~ended, ret, jnp.where(ended, i + 1, length), played + 1
 
-    def body(c):
-        i0, inner = c
-        inner, _ = jax.lax.scan(step, inner, i0 + jnp.arange(block, dtype=jnp.int32))
-        return i0 + block, inner
+    def body(c, i):
+        return jax.lax.cond(jnp.any(c[1]), step, lambda c, i: c, c, i), None
 
-    def cond(c):
-        i0, (_, alive, _, _) = c
-        return (i0 < num_steps) & jnp.any(alive)
-
-    n = start.obs.shape[0]
-    inner = (
+    init = (
         start,
         jnp.ones((n,), bool),
         jnp.zeros((n,), jnp.float32),
         jnp.full((n,), num_steps, jnp.int32),
+        jnp.int32(0),
     )
-    played, (_, alive, ret, length) = jax.lax.while_loop(cond, body, (jnp.int32(0), inner))
+    (_, alive, ret, length, played), _ = jax.lax.scan(body, init, jnp.arange(num_steps))
     return Episodes(ret, length, ~alive, played)

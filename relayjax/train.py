@@ -380,10 +380,12 @@ def _eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Callable:
     (`rollout.evaluate` of its deterministic policy), for policies of architecture `arch`."""
     act = checkpoint.act_of_arch(arch)
 
-    def one(params: Any, normalizer: Any, key: jax.Array) -> dict[str, jax.Array]:
-        return rollout.evaluate(env, partial(act, params, normalizer), key, episodes, steps)
+    def evaluate(params: Any, normalizer: Any, keys: jax.Array) -> dict[str, jax.Array]:
+        # the seeds' episodes as one batch (not a vmap over seeds): stepping stops at the last end
+        act_all = partial(jax.vmap(act), params, normalizer)  # obs [N, E, O] -> [N, E, A]
+        return rollout.evaluate_batched(env, act_all, keys, episodes, steps)
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(evaluate)
 
 
 def replay_bytes(state: Any) -> int:
