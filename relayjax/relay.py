@@ -532,11 +532,11 @@ def precompile_relay(
     lead = (len(stack), sharding.padded_size(int(rows), sharding.num_devices(mesh)))
     statics = _relay_statics(env, stack.meta, length, checkpoints, mesh)
     params, normalizer = stack.params, stack.normalizer
-    snaps = _abstract(env.snapshot_spec(), lead)
+    split = None
     if mesh is not None:
-        params, normalizer = _abstract((params, normalizer), (), 0, _replicated(mesh))
-        split = sharding.leading_axis_sharding(mesh, ndim_before=1)
-        snaps = _abstract(env.snapshot_spec(), lead, 0, split)
+        whole, split = _relay_placements(mesh)
+        params, normalizer = _abstract((params, normalizer), (), 0, whole)
+    snaps = _abstract(env.snapshot_spec(), lead, 0, split)
     return _compile_in_background(
         "relay-precompile", _relay_kernel, params, normalizer, snaps, **statics
     )
@@ -553,6 +553,12 @@ def _abstract(tree: Any, lead: tuple[int, ...], drop: int = 0, placed: Any = Non
 def _replicated(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
     """Whole on every device of the mesh (the relay programs' params and generation inputs)."""
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+def _relay_placements(mesh: jax.sharding.Mesh) -> tuple[Any, Any]:
+    """The relay program's input layout on a mesh, for the host loop and the compile ahead
+    alike: (params / normalizer replicated, states [P, B, ...] split along B)."""
+    return _replicated(mesh), sharding.leading_axis_sharding(mesh, ndim_before=1)
 
 
 def _done() -> Future:
@@ -812,8 +818,8 @@ def iter_relay_chunks(
     rows_per_call = sharding.padded_size(chunk, sharding.num_devices(mesh))
     params, normalizer = stack.params, stack.normalizer
     if mesh is not None:
-        params, normalizer = jax.device_put((params, normalizer), _replicated(mesh))
-        split = sharding.leading_axis_sharding(mesh, ndim_before=1)  # [P, B, ...] along B
+        whole, split = _relay_placements(mesh)
+        params, normalizer = jax.device_put((params, normalizer), whole)
 
     def launch(lo: int) -> rollout.Unroll:
         hi = min(lo + chunk, n)
