@@ -1,4 +1,5 @@
-"""Sharding over several devices (relayjax.sharding): sharded results equal unsharded ones.
+"""Sharding over several devices (relayjax.sharding): sharded results equal unsharded ones (ints
+and bools exactly, floats up to rounding: ROUNDING below).
 
 XLA's device count is fixed when jax starts, so the multi-device checks run in a child process
 (this file run as a script) with `--xla_force_host_platform_device_count=4`: 4 CPU devices. The
@@ -82,12 +83,22 @@ def train_child():
     return _child("train")
 
 
+# Floats of a sharded run against the same run on one device, |x - y| / (1 + |y|). A device
+# runs its share of the batch (here 2 or 3 rows against 6 or 12), and XLA's CPU dot can round
+# such a batch differently: on an AMD EPYC host (AVX2) the policy's actions at 2 rows differ from
+# those at 6 by 1.5e-8, which 30 steps of a feedback policy grow to 3.3e-6 in the generated
+# states' qvel (an Intel host of earlier runs gave 0). The physics alone is exact at any batch.
+# A sharding bug (wrong episode, key or padding row) would differ by O(1), and the ints and
+# bools (which states, which times, failures, lengths) must match exactly.
+ROUNDING = 1e-5
+
+
 def test_relay_sharded_equals_unsharded(relay_child):
     res, _ = relay_child
     assert res["devices"] == NDEV
     # state generation, its 6 episodes split over the 4 devices (padded to 8)
     gen = res["generation"]
-    assert gen["bool_equal"] and gen["int_equal"] and gen["max_float_diff"] == 0.0, gen
+    assert gen["bool_equal"] and gen["int_equal"] and gen["max_scaled_diff"] <= ROUNDING, gen
     assert res["generation_devices"] == [NDEV, 1]  # sharded, then on one device
     # the sharded programs compiled ahead (on a thread) are the ones that ran: the generation
     # compiled once; the first relay case (12 states) found its program, the second (chunks of
@@ -98,7 +109,7 @@ def test_relay_sharded_equals_unsharded(relay_child):
     for case in res["cases"]:
         assert 0 < case["failures"] < 3 * case["n"], case  # some agents fail, not all
         assert case["bool_equal"] and case["int_equal"], case
-        assert case["max_float_diff"] == 0.0, case
+        assert case["max_scaled_diff"] <= ROUNDING, case
     # every relay kernel call of the sharded runs returned arrays split over the 4 devices along
     # the state axis; the unsharded runs stayed on one device
     assert res["sharded_calls"] == 3  # one chunk, then two
@@ -114,11 +125,10 @@ def test_population_sharded_equals_unsharded(train_child):
     assert res["state_devices"] == NDEV and res["state_spec"] == ["seed"]
     assert res["after_chunk_devices"] == NDEV and res["resharded_leaves"] == 0
     assert res["int_equal"]
-    # Not bit-exact on the CPU: a device's share of the vmapped program (1 seed) is vectorised
-    # differently from the 4-seed batch, so floats differ by rounding (seen: <= 3.3e-7 relative
-    # to 1 + |x|, a few float32 ulps, after 2 chunks). 1e-5 leaves room for that and no more.
-    assert res["max_scaled_diff"] <= 1e-5, res
-    assert res["params"]["count"] > 0 and res["params"]["max_scaled_diff"] <= 1e-5, res
+    # Not bit-exact on the CPU (ROUNDING above): a device's share of the vmapped program (1 seed)
+    # is vectorised differently from the 4-seed batch (seen: <= 3.3e-7 after 2 chunks)
+    assert res["max_scaled_diff"] <= ROUNDING, res
+    assert res["params"]["count"] > 0 and res["params"]["max_scaled_diff"] <= ROUNDING, res
     assert res["param_changed"] > 0  # the chunks did train
     # 3 seeds do not split over 4 devices: one device, and a note that says so, once
     assert res["fallback_devices"] == 1
