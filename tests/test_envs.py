@@ -25,6 +25,10 @@ import pytest
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
 B, K, N = 8, 15, 30
+# XLA's CPU backend without its expensive optimisations, for these programs only: compiling the
+# MJX step dominates the test (15 + 30 steps of 8 envs), and what is pinned is that the three
+# batches agree within each program, whatever the compiler made of it
+CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 @functools.cache
@@ -39,7 +43,8 @@ def _programs(env):
 
         return jax.lax.scan(body, states, acts)
 
-    return jax.jit(jax.vmap(env.reset)), jax.jit(roll), jax.jit(jax.vmap(env.restore))
+    jit = functools.partial(jax.jit, compiler_options=CHEAP_COMPILE)
+    return jit(jax.vmap(env.reset)), jit(roll), jit(jax.vmap(env.restore))
 
 
 def _fidelity(env):
@@ -51,9 +56,9 @@ def _fidelity(env):
     acts = lambda k, t: jax.random.uniform(k, (t, B, env.action_size), minval=-1)  # noqa: E731
     orig, _ = roll(reset(jax.random.split(ks[0], B)), acts(ks[2], K))
     dirty, _ = roll(reset(jax.random.split(ks[1], B)), acts(ks[2], K)[:, ::-1])
-    snap = jax.jit(jax.vmap(lambda s: snapshot(s, K)))(orig)
+    snap = jax.jit(jax.vmap(lambda s: snapshot(s, K)), compiler_options=CHEAP_COMPILE)(orig)
     full = restore(snap)
-    fast = jax.jit(jax.vmap(restore_into))(dirty, snap)
+    fast = jax.jit(jax.vmap(restore_into), compiler_options=CHEAP_COMPILE)(dirty, snap)
     # the full restore builds fresh metrics / info: give the others the same containers
     orig = orig.replace(metrics=full.metrics, info=full.info)
     fast = fast.replace(metrics=full.metrics, info=full.info)
