@@ -25,9 +25,10 @@ import pytest
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
 B, K, N = 8, 15, 30
-# XLA's CPU backend without its expensive optimisations, for these programs only: compiling the
-# MJX step dominates the test (15 + 30 steps of 8 envs), and what is pinned is that the three
-# batches agree within each program, whatever the compiler made of it
+# XLA's CPU backend without its expensive optimisations, for this file's programs only: compiling
+# MJX dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
+# batches agree within each program, actions are clipped, the torso's tilt terminates) holds
+# whatever the compiler made of it
 CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
@@ -104,9 +105,9 @@ def test_env_registry_and_sizes():
 
 def test_snapshot_numpy_round_trip(hopper):
     # jitted: an eager vmap of the MJX reset runs op by op (tens of seconds on the CPU)
-    snap = jax.jit(jax.vmap(lambda k: snapshot(hopper.reset(k), 3)))(
-        jax.random.split(jax.random.PRNGKey(0), 4)
-    )
+    snap = jax.jit(
+        jax.vmap(lambda k: snapshot(hopper.reset(k), 3)), compiler_options=CHEAP_COMPILE
+    )(jax.random.split(jax.random.PRNGKey(0), 4))
     arrays = snap.to_numpy()
     back = Snapshot.from_numpy(arrays)
     for a, b in zip(jax.tree.leaves(snap), jax.tree.leaves(back), strict=True):
@@ -117,8 +118,8 @@ def test_snapshot_numpy_round_trip(hopper):
 
 
 def test_step_clips_actions_and_flags_termination(hopper):
-    s = jax.jit(hopper.reset)(jax.random.PRNGKey(0))
-    step = jax.jit(hopper.step)
+    s = jax.jit(hopper.reset, compiler_options=CHEAP_COMPILE)(jax.random.PRNGKey(0))
+    step = jax.jit(hopper.step, compiler_options=CHEAP_COMPILE)
     a, ta = step(s, jnp.full((3,), 5.0))
     b, tb = step(s, jnp.ones((3,)))
     np.testing.assert_array_equal(a.obs, b.obs)  # actions are clipped to [-1, 1]
