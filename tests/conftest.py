@@ -18,6 +18,12 @@ _CACHE = os.environ.get(
 compile_cache.enable(_CACHE)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+# XLA's CPU backend without its expensive optimisations, as `jax.jit(f, compiler_options=...)`,
+# for tests whose time is compiling MJX and whose assertions hold whatever the compiler made of
+# the program (logic, or agreement within one program). Not suite-wide: run-heavy tests (the
+# study's training) then take over 2.5x longer.
+CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
 
 @pytest.fixture(scope="session")
 def hopper():

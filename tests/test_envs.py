@@ -21,15 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import CHEAP_COMPILE
 
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
 B, K, N = 8, 15, 30
-# XLA's CPU backend without its expensive optimisations, for this file's programs only: compiling
-# MJX dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
-# batches agree within each program, actions are clipped, the torso's tilt terminates) holds
-# whatever the compiler made of it
-CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# compiling MJX dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they
+# pin (three batches agree within each program, actions are clipped, the torso's tilt
+# terminates) holds whatever the compiler made of it
 
 
 @functools.cache
