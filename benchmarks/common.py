@@ -121,7 +121,7 @@ def print_table(rows: list[dict[str, Any]], cols: Sequence[str]) -> None:
         return str(v)
 
     cells = [[fmt(r.get(c, "")) for c in cols] for r in rows]
-    widths = [max(len(c), *(len(x[i]) for x in cells)) for i, c in enumerate(cols)]
+    widths = [max([len(c), *(len(x[i]) for x in cells)]) for i, c in enumerate(cols)]
     print(" | ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)))
     print("-+-".join("-" * w for w in widths))
     for x in cells:
