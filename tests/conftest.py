@@ -39,22 +39,24 @@ def pendulum():
     return make_env("inverted_pendulum")
 
 
-# The slowest files first (cold-cache seconds on the 2-core CPU, measured 2026-12-12), so that
-# pytest-xdist's --dist loadfile does not leave one worker alone with a long file at the end.
-# Files not listed follow in their usual order.
+# The slowest files first (cold-cache seconds per file on the 2-core CPU, fresh-clone CI of
+# 2026-12-17, before the cheap compiles of test_envs / test_resets), so that pytest-xdist's
+# --dist loadfile does not leave one worker alone with a long file at the end. Files not listed
+# follow in their usual order.
 _SLOW_FIRST = (
-    "test_study.py",  # ~270 s
-    "test_envs.py",  # ~200 s (2026-12-16: 8 restores after 15 full-range steps per env)
-    "test_sta.py",  # ~200 s
-    "test_notebooks.py",  # ~175 s
-    "test_ppo.py",  # ~140 s
-    "test_atla.py",  # ~130 s
-    "test_train_cli.py",  # ~115 s
-    "test_resets.py",  # ~110 s
-    "test_sharding.py",  # ~100 s
-    "test_sappo.py",  # ~85 s
-    "test_sac.py",  # ~75 s
-    "test_td3.py",  # ~65 s
+    "test_study.py",  # ~510 s
+    "test_train_cli.py",  # ~470 s
+    "test_envs.py",  # ~430 s
+    "test_notebooks.py",  # ~365 s
+    "test_sta.py",  # ~325 s
+    "test_atla.py",  # ~310 s
+    "test_sharding.py",  # ~295 s
+    "test_ppo.py",  # ~225 s
+    "test_resets.py",  # ~210 s
+    "test_sappo.py",  # ~195 s
+    "test_td3.py",  # ~185 s
+    "test_analysis.py",  # ~105 s
+    "test_relay.py",  # ~90 s
 )
 
 
