@@ -1,6 +1,7 @@
 """Shared test set-up: JAX's persistent compilation cache (MJX compiles slowly on a CPU) and
 module-scoped environments so compiled functions are reused across tests."""
 
+import functools
 import os
 from pathlib import Path
 
@@ -18,11 +19,13 @@ _CACHE = os.environ.get(
 compile_cache.enable(_CACHE)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-# XLA's CPU backend without its expensive optimisations, as `jax.jit(f, compiler_options=...)`,
-# for tests whose time is compiling MJX and whose assertions hold whatever the compiler made of
-# the program (logic, or agreement within one program). Not suite-wide: run-heavy tests (the
-# study's training) then take over 2.5x longer.
+# XLA's CPU backend without its expensive optimisations, for tests whose time is compiling MJX
+# and whose assertions hold whatever the compiler made of the program (logic, or agreement within
+# one program): `cheap_jit` per program, `CHEAP_XLA_FLAGS` for a child process (the notebooks).
+# Not suite-wide: run-heavy tests (the study's training) then take over 2.5x longer.
 CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+CHEAP_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_COMPILE.items())
+cheap_jit = functools.partial(jax.jit, compiler_options=CHEAP_COMPILE)
 
 
 @pytest.fixture(scope="session")

@@ -5,19 +5,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import CHEAP_COMPILE
+from conftest import cheap_jit
 
 from relayjax import resets
 from relayjax.envs import snapshot
 
+# compiling the hopper programs is these tests' time; what they pin is logic (conftest.cheap_jit)
 B = 4
-# compiling the hopper programs is these tests' time; what they pin is logic (conftest.py)
-CHEAP = dict(compiler_options=CHEAP_COMPILE)
 
 
 @pytest.fixture(scope="module")
 def step_fn(hopper):
-    return jax.jit(lambda s, a, k, p: resets.step(hopper, s, a, k, p), **CHEAP)
+    return cheap_jit(lambda s, a, k, p: resets.step(hopper, s, a, k, p))
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +28,7 @@ def pool(hopper):
             s, _ = jax.vmap(hopper.step)(s, jnp.zeros((8, 3)))
         return jax.vmap(snapshot)(s, jnp.arange(8, dtype=jnp.int32) + 100)
 
-    return jax.jit(run, **CHEAP)(jax.random.PRNGKey(7))
+    return cheap_jit(run)(jax.random.PRNGKey(7))
 
 
 def _plan(pool, use_pool, rows, limit):
@@ -41,7 +40,7 @@ def _plan(pool, use_pool, rows, limit):
 
 
 def _state(hopper, limit=None):
-    st = jax.jit(lambda k: resets.init(hopper, k, B, d0_size=16), **CHEAP)(jax.random.PRNGKey(0))
+    st = cheap_jit(lambda k: resets.init(hopper, k, B, d0_size=16))(jax.random.PRNGKey(0))
     if limit is not None:
         st = st.replace(limit=jnp.asarray(limit, jnp.int32))
     return st
