@@ -172,9 +172,15 @@ class Env:
 
     def reset(self, key: jax.Array) -> State:
         """A state from the initial distribution d0 (vmappable over keys)."""
-        return _as_float_reward(self.brax_env.reset(key))
+        return _reset(self, key)
 
     def step(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
+        return _step(self, state, action)
+
+    def _reset(self, key: jax.Array) -> State:
+        return _as_float_reward(self.brax_env.reset(key))
+
+    def _step(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
         action = jnp.clip(action, -1.0, 1.0)
         nxt = _as_float_reward(self.brax_env.step(state, action))
         ps = nxt.pipeline_state
@@ -212,6 +218,15 @@ class Env:
     def snapshot_spec(self) -> Snapshot:
         """Shapes and dtypes of one snapshot (a pytree of ShapeDtypeStruct)."""
         return jax.eval_shape(lambda s: snapshot(s, 0), self._state_shapes)
+
+
+# One env's reset and step, each traced once per process and env: every program that resets or
+# steps an env (training chunks, evaluation, relay kernels, their vmaps over envs and seeds) calls
+# these, and jit reuses their jaxpr instead of tracing MJX's Python again (seconds per program on
+# a CPU). XLA inlines the call, so the compiled programs are the same as with the step traced in
+# place. Env is static: equal envs (same name, length and options) share the trace.
+_reset = jax.jit(Env._reset, static_argnums=0)
+_step = jax.jit(Env._step, static_argnums=0)
 
 
 def _as_float_reward(state: State) -> State:

@@ -25,6 +25,9 @@ from conftest import cheap_jit
 
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 # Every program here compiles with XLA's cheap CPU passes (conftest.cheap_jit): compiling MJX
 # dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
 # batches agree within each program, actions are clipped, the torso's tilt terminates) holds
@@ -114,6 +117,34 @@ def test_snapshot_numpy_round_trip(hopper):
     assert len(back) == 4 and back.take(jnp.array([2])).qpos.shape == (1, 6)
     with pytest.raises(ValueError, match="missing arrays"):
         Snapshot.from_numpy({"qpos": arrays["qpos"]})
+
+
+def test_programs_share_one_trace_of_the_physics():
+    # an env no other test makes, so that no earlier program has traced its step yet
+    env = make_env("inverted_pendulum", episode_length=123)
+    calls = []
+    inner = env.brax_env.step
+    object.__setattr__(env.brax_env, "step", lambda s, a: calls.append(1) or inner(s, a))
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+
+    def steps(n):
+        return lambda s, a: jax.lax.fori_loop(0, n, lambda _, c: env.step(c, a)[0], s)
+
+    for n in (1, 2):  # two programs, and a batch of another size
+        jax.jit(jax.vmap(steps(n))).lower(states, jnp.ones((3, 1)))
+    jax.jit(jax.vmap(env.step)).lower(jax.tree.map(lambda x: x[:2], states), jnp.ones((2, 1)))
+    assert len(calls) == 1
+    # an equal env (same name, length and options) shares that trace; another length does not
+    again = make_env("inverted_pendulum", episode_length=123)
+    object.__setattr__(again.brax_env, "step", lambda s, a: calls.append(2) or inner(s, a))
+    jax.jit(jax.vmap(again.step)).lower(states, jnp.ones((3, 1)))
+    assert calls == [1]
+    # the jitted step computes what the traced-in-place one does
+    a = jnp.linspace(-1.0, 1.0, 3)[:, None]
+    got = cheap_jit(jax.vmap(env.step))(states, a)
+    want = cheap_jit(jax.vmap(env._step))(states, a)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(x, y)
 
 
 def test_step_clips_actions_and_flags_termination(hopper):
