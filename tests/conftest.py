@@ -1,6 +1,7 @@
 """Shared test set-up: JAX's persistent compilation cache (MJX compiles slowly on a CPU) and
 module-scoped environments so compiled functions are reused across tests."""
 
+import contextlib
 import functools
 import os
 from pathlib import Path
@@ -21,11 +22,48 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # XLA's CPU backend without its expensive optimisations, for tests whose time is compiling MJX
 # and whose assertions hold whatever the compiler made of the program (logic, or agreement within
-# one program): `cheap_jit` per program, `CHEAP_XLA_FLAGS` for a child process (the notebooks).
-# Not suite-wide: run-heavy tests (the study's training) then take over 2.5x longer.
+# one program): `cheap_jit` per program, `cheap_compiles()` for every program compiled inside it
+# (the library's own jits too), `CHEAP_XLA_FLAGS` for a child process (the notebooks).
+# Not suite-wide: run-heavy tests (learning a task, long rollouts) then take several times longer.
 CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 CHEAP_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_COMPILE.items())
 cheap_jit = functools.partial(jax.jit, compiler_options=CHEAP_COMPILE)
+
+
+@contextlib.contextmanager
+def cheap_compiles():
+    """Compile every program inside with CHEAP_COMPILE: jax's `jax_disable_most_optimizations`
+    sets exactly those two XLA options, and jax reads it at each compile (and keys its
+    persistent cache on it). RELAYJAX_TEST_OPTIMIZE=1 turns it off (to compare timings)."""
+    if os.environ.get("RELAYJAX_TEST_OPTIMIZE"):
+        yield
+        return
+    saved = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", saved)
+
+
+def _cheap_if_marked(node):
+    if node.get_closest_marker("cheap_compile"):
+        with cheap_compiles():
+            yield
+    else:
+        yield
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _cheap_compile_module(request):
+    # a module marked `pytestmark = pytest.mark.cheap_compile`: its module-scoped fixtures too
+    # (autouse fixtures are set up before the others of their scope)
+    yield from _cheap_if_marked(request.node)
+
+
+@pytest.fixture(autouse=True)
+def _cheap_compile_test(request):
+    yield from _cheap_if_marked(request.node)
 
 
 @pytest.fixture(scope="session")
@@ -42,24 +80,25 @@ def pendulum():
     return make_env("inverted_pendulum")
 
 
-# The slowest files first (cold-cache seconds per file on the 2-core CPU, fresh-clone CI of
-# 2026-12-17, before the cheap compiles of test_envs / test_resets), so that pytest-xdist's
-# --dist loadfile does not leave one worker alone with a long file at the end. Files not listed
-# follow in their usual order.
+# The slowest files first (cold-cache seconds per file on the 2-core CPU, a full run of
+# 2026-12-17 afternoon with the cheap-compile marks), so that pytest-xdist's --dist loadfile
+# does not leave one worker alone with a long file at the end. Files not listed follow in their
+# usual order.
 _SLOW_FIRST = (
-    "test_study.py",  # ~510 s
-    "test_train_cli.py",  # ~470 s
-    "test_envs.py",  # ~430 s
-    "test_notebooks.py",  # ~365 s
-    "test_sta.py",  # ~325 s
-    "test_atla.py",  # ~310 s
-    "test_sharding.py",  # ~295 s
-    "test_ppo.py",  # ~225 s
-    "test_resets.py",  # ~210 s
-    "test_sappo.py",  # ~195 s
-    "test_td3.py",  # ~185 s
-    "test_analysis.py",  # ~105 s
-    "test_relay.py",  # ~90 s
+    "test_study.py",  # ~360 s
+    "test_notebooks.py",  # ~270 s
+    "test_envs.py",  # ~250 s
+    "test_train_cli.py",  # ~210 s
+    "test_sta.py",  # ~205 s
+    "test_atla.py",  # ~205 s
+    "test_ppo.py",  # ~150 s
+    "test_sappo.py",  # ~150 s
+    "test_sharding.py",  # ~135 s
+    "test_sac.py",  # ~90 s
+    "test_resets.py",  # ~80 s
+    "test_td3.py",  # ~75 s
+    "test_analysis.py",  # ~75 s
+    "test_relay.py",  # ~60 s
 )
 
 

@@ -7,6 +7,9 @@ import pytest
 
 from relayjax.agents import attacks, ppo
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 STEPS = 200  # the pendulum falls within tens of steps under a random-init policy
 
 

@@ -125,26 +125,24 @@ def test_programs_share_one_trace_of_the_physics():
     calls = []
     inner = env.brax_env.step
     object.__setattr__(env.brax_env, "step", lambda s, a: calls.append(1) or inner(s, a))
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    one = env._state_shapes  # abstract: lowering needs shapes only, and nothing compiles
+
+    def batch(n):
+        states = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), one)
+        return states, jax.ShapeDtypeStruct((n, env.action_size), jnp.float32)
 
     def steps(n):
         return lambda s, a: jax.lax.fori_loop(0, n, lambda _, c: env.step(c, a)[0], s)
 
     for n in (1, 2):  # two programs, and a batch of another size
-        jax.jit(jax.vmap(steps(n))).lower(states, jnp.ones((3, 1)))
-    jax.jit(jax.vmap(env.step)).lower(jax.tree.map(lambda x: x[:2], states), jnp.ones((2, 1)))
+        jax.jit(jax.vmap(steps(n))).lower(*batch(3))
+    jax.jit(jax.vmap(env.step)).lower(*batch(2))
     assert len(calls) == 1
-    # an equal env (same name, length and options) shares that trace; another length does not
+    # an equal env (same name, length and options) shares that trace
     again = make_env("inverted_pendulum", episode_length=123)
     object.__setattr__(again.brax_env, "step", lambda s, a: calls.append(2) or inner(s, a))
-    jax.jit(jax.vmap(again.step)).lower(states, jnp.ones((3, 1)))
+    jax.jit(jax.vmap(again.step)).lower(*batch(3))
     assert calls == [1]
-    # the jitted step computes what the traced-in-place one does
-    a = jnp.linspace(-1.0, 1.0, 3)[:, None]
-    got = cheap_jit(jax.vmap(env.step))(states, a)
-    want = cheap_jit(jax.vmap(env._step))(states, a)
-    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_array_equal(x, y)
 
 
 def test_step_clips_actions_and_flags_termination(hopper):

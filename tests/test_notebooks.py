@@ -42,7 +42,8 @@ def test_notebooks_run_top_to_bottom(tmp_path):
     env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     # XLA's CPU backend without its expensive optimisations: compiling the notebooks' MJX programs
     # dominates their run time (about 40% less here), and their tiny runs hardly notice slower code
-    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {CHEAP_XLA_FLAGS}".strip()
+    if not os.environ.get("RELAYJAX_TEST_OPTIMIZE"):
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {CHEAP_XLA_FLAGS}".strip()
     # the video cell compiles its own MJX program; rendering is tested in test_render.py
     env["RELAYJAX_NB_VIDEO"] = "0"
     km = jupyter_client.KernelManager(kernel_name="python3")

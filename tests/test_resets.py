@@ -10,6 +10,9 @@ from conftest import cheap_jit
 from relayjax import resets
 from relayjax.envs import snapshot
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 # compiling the hopper programs is these tests' time; what they pin is logic (conftest.cheap_jit)
 B = 4
 

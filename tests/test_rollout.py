@@ -6,8 +6,12 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from relayjax import rollout
+
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
 
 STEPS, EPISODES = 25, 12
 # constant pushes on the cart: with none, 7 of the 12 poles stay up through the 25 steps (the

@@ -18,18 +18,27 @@ from pathlib import Path
 
 import pytest
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = os.environ.get("RELAYJAX_JAX_CACHE", str(ROOT / ".jax_cache"))  # as tests/conftest.py
 NDEV = 4
 
 
 def _child(what: str) -> tuple[dict, str]:
+    import jax
+
     env = dict(os.environ)
     env.update(
         XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
         RELAYJAX_JAX_CACHE=CACHE,
         JAX_PLATFORMS="cpu",
         XLA_PYTHON_CLIENT_PREALLOCATE="false",
+        # the cheap compiles of this module's mark (conftest) in the child too
+        JAX_DISABLE_MOST_OPTIMIZATIONS=str(
+            int(jax.config.values["jax_disable_most_optimizations"])
+        ),
     )
     proc = subprocess.run(
         [sys.executable, __file__, what], env=env, cwd=ROOT, capture_output=True, text=True

@@ -13,6 +13,9 @@ from relayjax.envs import Snapshot
 from relayjax.resets import EnvState, Transition
 from relayjax.sta import STASource, masked_quantile
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 # a tiny snapshot layout: obs[0] carries a marker that identifies the state in the tests
 LAYOUT = (
     ("qpos", (2,), "float32"),

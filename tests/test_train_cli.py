@@ -11,6 +11,9 @@ import pytest
 
 from relayjax import checkpoint, train
 
+# compile-bound: see conftest.cheap_compiles
+pytestmark = pytest.mark.cheap_compile
+
 # The tiny preset: 8 envs x 10 iterations = 80 steps a chunk, updates from step 500 on. Same
 # config and evaluation as tests/test_sac.py's learning run, so the compiled programs are shared.
 ENV, STEPS = "inverted_pendulum", 800
