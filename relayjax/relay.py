@@ -660,8 +660,18 @@ def _generate_rows(
     }
 
 
+# The generation program runs once per batch of strangers (seconds of device time), and on a
+# GPU its compile is on the critical path of a cold matrix: with XLA's GEMM autotuning off
+# everywhere, the cold 10 x 10 Humanoid's generation took ~4 s less (H100, 2026-12-17) while
+# the relay evaluation ran 4% slower. So only the generation goes without it; the relay
+# program, which runs for most of a matrix's time, keeps it. (Ignored on the CPU.)
+_GENERATE_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
+
+
 @functools.partial(
-    jax.jit, static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh")
+    jax.jit,
+    static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh"),
+    compiler_options=_GENERATE_COMPILER_OPTIONS,
 )
 def _generate_kernel(
     params: Any,
