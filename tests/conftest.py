@@ -2,7 +2,6 @@
 module-scoped environments so compiled functions are reused across tests."""
 
 import contextlib
-import functools
 import os
 from pathlib import Path
 
@@ -22,12 +21,11 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # XLA's CPU backend without its expensive optimisations, for tests whose time is compiling MJX
 # and whose assertions hold whatever the compiler made of the program (logic, or agreement within
-# one program): `cheap_jit` per program, `cheap_compiles()` for every program compiled inside it
-# (the library's own jits too), `CHEAP_XLA_FLAGS` for a child process (the notebooks).
+# one program): `cheap_compiles()` (or a file's `cheap_compile` mark) for every program compiled
+# inside it, the library's own jits too; `CHEAP_XLA_FLAGS` for a child process (the notebooks).
 # Not suite-wide: run-heavy tests (learning a task, long rollouts) then take several times longer.
 CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 CHEAP_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_COMPILE.items())
-cheap_jit = functools.partial(jax.jit, compiler_options=CHEAP_COMPILE)
 
 
 @contextlib.contextmanager

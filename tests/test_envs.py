@@ -21,17 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import cheap_jit
 
 from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
 
-# compile-bound: see conftest.cheap_compiles
-pytestmark = pytest.mark.cheap_compile
-
-# Every program here compiles with XLA's cheap CPU passes (conftest.cheap_jit): compiling MJX
-# dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
+# Every program here compiles with XLA's cheap CPU passes (conftest.cheap_compiles): compiling
+# MJX dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
 # batches agree within each program, actions are clipped, the torso's tilt terminates) holds
 # whatever the compiler made of it.
+pytestmark = pytest.mark.cheap_compile
 B, K, N = 8, 15, 30
 
 
@@ -47,7 +44,7 @@ def _programs(env):
 
         return jax.lax.scan(body, states, acts)
 
-    return cheap_jit(jax.vmap(env.reset)), cheap_jit(roll), cheap_jit(jax.vmap(env.restore))
+    return jax.jit(jax.vmap(env.reset)), jax.jit(roll), jax.jit(jax.vmap(env.restore))
 
 
 def _fidelity(env):
@@ -59,9 +56,9 @@ def _fidelity(env):
     acts = lambda k, t: jax.random.uniform(k, (t, B, env.action_size), minval=-1)  # noqa: E731
     orig, _ = roll(reset(jax.random.split(ks[0], B)), acts(ks[2], K))
     dirty, _ = roll(reset(jax.random.split(ks[1], B)), acts(ks[2], K)[:, ::-1])
-    snap = cheap_jit(jax.vmap(lambda s: snapshot(s, K)))(orig)
+    snap = jax.jit(jax.vmap(lambda s: snapshot(s, K)))(orig)
     full = restore(snap)
-    fast = cheap_jit(jax.vmap(restore_into))(dirty, snap)
+    fast = jax.jit(jax.vmap(restore_into))(dirty, snap)
     # the full restore builds fresh metrics / info: give the others the same containers
     orig = orig.replace(metrics=full.metrics, info=full.info)
     fast = fast.replace(metrics=full.metrics, info=full.info)
@@ -107,7 +104,7 @@ def test_env_registry_and_sizes():
 
 def test_snapshot_numpy_round_trip(hopper):
     # jitted: an eager vmap of the MJX reset runs op by op (tens of seconds on the CPU)
-    snap = cheap_jit(jax.vmap(lambda k: snapshot(hopper.reset(k), 3)))(
+    snap = jax.jit(jax.vmap(lambda k: snapshot(hopper.reset(k), 3)))(
         jax.random.split(jax.random.PRNGKey(0), 4)
     )
     arrays = snap.to_numpy()
@@ -146,8 +143,8 @@ def test_programs_share_one_trace_of_the_physics():
 
 
 def test_step_clips_actions_and_flags_termination(hopper):
-    s = cheap_jit(hopper.reset)(jax.random.PRNGKey(0))
-    step = cheap_jit(hopper.step)
+    s = jax.jit(hopper.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(hopper.step)
     a, ta = step(s, jnp.full((3,), 5.0))
     b, tb = step(s, jnp.ones((3,)))
     np.testing.assert_array_equal(a.obs, b.obs)  # actions are clipped to [-1, 1]

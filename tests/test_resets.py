@@ -5,21 +5,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import cheap_jit
 
 from relayjax import resets
 from relayjax.envs import snapshot
 
-# compile-bound: see conftest.cheap_compiles
+# compiling the hopper programs is these tests' time; what they pin is logic, so they compile
+# with XLA's cheap CPU passes (conftest.cheap_compiles)
 pytestmark = pytest.mark.cheap_compile
-
-# compiling the hopper programs is these tests' time; what they pin is logic (conftest.cheap_jit)
 B = 4
 
 
 @pytest.fixture(scope="module")
 def step_fn(hopper):
-    return cheap_jit(lambda s, a, k, p: resets.step(hopper, s, a, k, p))
+    return jax.jit(lambda s, a, k, p: resets.step(hopper, s, a, k, p))
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +29,7 @@ def pool(hopper):
             s, _ = jax.vmap(hopper.step)(s, jnp.zeros((8, 3)))
         return jax.vmap(snapshot)(s, jnp.arange(8, dtype=jnp.int32) + 100)
 
-    return cheap_jit(run)(jax.random.PRNGKey(7))
+    return jax.jit(run)(jax.random.PRNGKey(7))
 
 
 def _plan(pool, use_pool, rows, limit):
@@ -43,7 +41,7 @@ def _plan(pool, use_pool, rows, limit):
 
 
 def _state(hopper, limit=None):
-    st = cheap_jit(lambda k: resets.init(hopper, k, B, d0_size=16))(jax.random.PRNGKey(0))
+    st = jax.jit(lambda k: resets.init(hopper, k, B, d0_size=16))(jax.random.PRNGKey(0))
     if limit is not None:
         st = st.replace(limit=jnp.asarray(limit, jnp.int32))
     return st

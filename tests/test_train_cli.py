@@ -15,7 +15,8 @@ from relayjax import checkpoint, train
 pytestmark = pytest.mark.cheap_compile
 
 # The tiny preset: 8 envs x 10 iterations = 80 steps a chunk, updates from step 500 on. Same
-# config and evaluation as tests/test_sac.py's learning run, so the compiled programs are shared.
+# config and evaluation as tests/test_sac.py's learning run (which compiles its programs
+# optimised, so the two files no longer share them through the compile cache).
 ENV, STEPS = "inverted_pendulum", 800
 # (total_steps is pinned to the preset's 12000: an explicit --steps would otherwise write itself
 # into the config, and a different config means retracing the same programs)
