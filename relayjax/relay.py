@@ -1117,7 +1117,14 @@ def controllable_states(
         sets = sample_states(env, stack, keys[np.asarray(g)], protocol, max_batch)
         sets = reference_replay(env, stack, sets, protocol, chunk, max_batch)
         for i, s in zip(g, sets, strict=True):
-            m = policies[i].meta
-            s.meta.update(env=env.name, algo=m.get("algo"), seed=m.get("seed"), **prov[i])
+            stamp_provenance(s, env, policies[i].meta, **prov[i])
             out[i] = s
     return out  # type: ignore[return-value]
+
+
+def stamp_provenance(states: StateSet, env: Env, policy_meta: dict[str, Any], **extra: Any) -> None:
+    """Records in `states.meta` (in place) where the states came from: the env, the stranger's
+    algo and seed (from its policy meta) and `extra` (policy_file, policy_sha256, params_sha256,
+    label...), so that a state file names its stranger without the policy beside it."""
+    m = policy_meta
+    states.meta.update(env=env.name, algo=m.get("algo"), seed=m.get("seed"), **extra)

@@ -260,12 +260,11 @@ def _ensure_states(
                 if p.is_file():
                     sets[a.sha256] = relay.load_states(p)
                     continue
-                m = a.policy.meta
-                s.meta.update(
-                    env=env.name,
+                relay.stamp_provenance(
+                    s,
+                    env,
+                    a.policy.meta,
                     agent=a.label,
-                    algo=m.get("algo"),
-                    seed=m.get("seed"),
                     policy_file=str(a.path),
                     policy_sha256=a.sha256,
                     params_sha256=d,
