@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from relayjax import networks
+from relayjax import networks, zoo
 from relayjax.networks import Normalizer
 
 POLICY_FORMAT = "relayjax.policy/1"
@@ -131,9 +131,14 @@ def load_policy(path: str | os.PathLike) -> Policy:
 
 
 def find_policies(paths: Sequence[str | os.PathLike]) -> list[Path]:
-    """Policy files named directly, or found (recursively, sorted) under directories."""
+    """Policy files named directly, found (recursively, sorted) under directories, or named by a
+    zoo spec (`zoo:ENV`, `zoo:ENV/METHOD`: the agents shipped in relayjax.zoo)."""
     found: list[Path] = []
-    for p in map(Path, paths):
+    for spec in paths:
+        if zoo.is_spec(spec):
+            found += zoo.resolve(str(spec))
+            continue
+        p = Path(spec)
         if p.is_dir():
             hits = sorted(p.rglob(f"*{POLICY_SUFFIX}"))
             if not hits:

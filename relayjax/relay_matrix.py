@@ -686,7 +686,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m relayjax.relay_matrix",
         description="Relay evaluation matrix (paper Table 1) of saved agents of one env.",
     )
-    p.add_argument("agents", nargs="+", help="run directories or .policy files (strangers + tests)")
+    p.add_argument(
+        "agents",
+        nargs="+",
+        help="run directories, .policy files or zoo:ENV[/METHOD] (strangers + tests)",
+    )
     p.add_argument("--out", required=True, help="output and cache directory")
     p.add_argument(
         "--test-only",

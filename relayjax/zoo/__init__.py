@@ -1,0 +1,188 @@
+"""The zoo: small trained agents shipped with relayjax, so relay evaluation runs without training.
+
+    python -m relayjax.zoo                                  # what is in it
+    python -m relayjax.relay_matrix zoo:hopper --out results/hopper_zoo
+    python -m relayjax.zoo add --env hopper runs/hopper/sac runs/hopper/sta   # (maintainers)
+
+Layout: `relayjax/zoo/<env>/` holds `.policy` files (relayjax.checkpoint's format, critics
+included for Q detection) and `zoo.json`, the manifest: for every file its sha256, algorithm,
+method, seed, training steps and final evaluation, and for the whole folder where and how the
+agents were trained (the command, the machine, the date). `verify(env)` checks the folder
+against its manifest; the tests run it on every env.
+
+Everywhere a tool takes policy files or run directories (`checkpoint.find_policies`), the spec
+`zoo:ENV` names every agent of an env's zoo and `zoo:ENV/METHOD` those of one method
+(`sac`, `sta`, `ppo`, ...).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+ZOO_DIR = Path(__file__).resolve().parent
+MANIFEST = "zoo.json"
+FORMAT = "relayjax.zoo/1"
+PREFIX = "zoo:"
+MAX_BYTES = 8 << 20  # the zoo ships inside the package: a few MB in all
+
+
+def envs(zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
+    """Envs that have agents in the zoo, sorted."""
+    return sorted(p.parent.name for p in Path(zoo_dir).glob(f"*/{MANIFEST}"))
+
+
+def manifest(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> dict[str, Any]:
+    """The env's manifest (see the module docstring); ValueError naming the zoo's envs if none."""
+    path = Path(zoo_dir) / env / MANIFEST
+    if not path.is_file():
+        have = ", ".join(envs(zoo_dir)) or "nothing"
+        raise ValueError(f"no zoo for env {env!r}; the zoo has: {have}")
+    return json.loads(path.read_text())
+
+
+def policy_files(
+    env: str, method: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
+) -> list[Path]:
+    """The env's policy files (of one `method` if given), in the manifest's order."""
+    agents = manifest(env, zoo_dir)["agents"]
+    if method is not None:
+        methods = sorted({a["method"] for a in agents})
+        agents = [a for a in agents if a["method"] == method]
+        if not agents:
+            raise ValueError(f"zoo:{env} has no {method!r} agents; it has: {', '.join(methods)}")
+    return [Path(zoo_dir) / env / a["file"] for a in agents]
+
+
+def is_spec(path: str | os.PathLike) -> bool:
+    return str(path).startswith(PREFIX)
+
+
+def resolve(spec: str) -> list[Path]:
+    """`zoo:ENV` or `zoo:ENV/METHOD` -> policy files."""
+    if not is_spec(spec):
+        raise ValueError(f"{spec!r} is not a zoo spec; allowed: zoo:ENV or zoo:ENV/METHOD")
+    env, _, method = spec[len(PREFIX) :].partition("/")
+    return policy_files(env, method or None)
+
+
+def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
+    """Problems with the env's folder: files missing, not matching their sha256 or their policy's
+    meta, or not in the manifest; and the zoo over MAX_BYTES. Empty when all is well."""
+    from relayjax import checkpoint, relay  # lazy: `python -m relayjax.zoo` lists without jax
+
+    m = manifest(env, zoo_dir)
+    folder = Path(zoo_dir) / env
+    problems = []
+    if m.get("format") != FORMAT:
+        problems.append(f"{MANIFEST}: format {m.get('format')!r}, expected {FORMAT!r}")
+    listed = {a["file"] for a in m["agents"]}
+    for a in m["agents"]:
+        path = folder / a["file"]
+        if not path.is_file():
+            problems.append(f"{a['file']}: missing")
+            continue
+        if relay.file_sha256(path) != a["sha256"]:
+            problems.append(f"{a['file']}: sha256 differs from the manifest's")
+        meta = checkpoint.load_policy(path).meta
+        for k in ("env", "algo", "seed", "method"):
+            if meta.get(k) != a.get(k):
+                problems.append(f"{a['file']}: meta {k} = {meta.get(k)!r}, manifest {a.get(k)!r}")
+    for p in folder.glob(f"*{checkpoint.POLICY_SUFFIX}"):
+        if p.name not in listed:
+            problems.append(f"{p.name}: not in {MANIFEST}")
+    total = sum(p.stat().st_size for p in Path(zoo_dir).rglob("*") if p.is_file())
+    if total > MAX_BYTES:
+        problems.append(f"the zoo holds {total / 2**20:.1f} MiB (> {MAX_BYTES / 2**20:.0f} MiB)")
+    return problems
+
+
+def add_runs(
+    env: str,
+    run_dirs: Sequence[str | os.PathLike],
+    trained_on: str,
+    command: str,
+    notes: str = "",
+    zoo_dir: str | os.PathLike = ZOO_DIR,
+) -> Path:
+    """Replace the env's zoo by the policies of training runs (relayjax.train run directories of
+    that env). Each policy is copied as `<method>_s<seed>.policy`; its entry takes the run's
+    steps, preset and final evaluation (summary.json). Returns the manifest's path."""
+    from relayjax import checkpoint, relay
+
+    folder = Path(zoo_dir) / env
+    entries, copies = [], []
+    for run in map(Path, run_dirs):
+        spec = json.loads((run / "run.json").read_text())
+        if spec["env"] != env:
+            raise ValueError(f"{run}: a run of env {spec['env']!r}, not {env!r}")
+        summary = {
+            Path(r["policy"]).name: r for r in json.loads((run / "summary.json").read_text())
+        }
+        for src in checkpoint.find_policies([run / "policies"]):
+            meta = checkpoint.load_policy(src).meta
+            name = f"{meta.get('method') or meta['algo']}_s{meta['seed']}{checkpoint.POLICY_SUFFIX}"
+            if name in {e["file"] for e in entries}:
+                raise ValueError(f"two agents would both be {name} (from {run})")
+            final = summary.get(src.name, {})
+            entries.append(
+                {
+                    "file": name,
+                    "sha256": relay.file_sha256(src),
+                    "env": env,
+                    "algo": meta["algo"],
+                    "method": meta.get("method"),
+                    "seed": meta["seed"],
+                    "preset": spec["preset"],
+                    "env_steps": final.get("env_steps", spec["steps"]),
+                    "eval_return": final.get("eval_return"),
+                    "eval_failure_rate": final.get("eval_failure_rate"),
+                    "eval_length": final.get("eval_length"),
+                }
+            )
+            copies.append((src, name))
+    if not entries:
+        raise ValueError(f"no policies under {[str(r) for r in run_dirs]}")
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    for src, name in copies:
+        shutil.copyfile(src, folder / name)
+    doc = {
+        "format": FORMAT,
+        "env": env,
+        "trained_on": trained_on,
+        "command": command,
+        "date": datetime.date.today().isoformat(),
+        "notes": notes,
+        "agents": entries,
+    }
+    path = folder / MANIFEST
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path
+
+
+def describe(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> str:
+    """A markdown table of the env's agents with where they were trained."""
+    m = manifest(env, zoo_dir)
+    lines = [
+        f"**zoo:{env}**: trained on {m['trained_on']}, {m['date']}: `{m['command']}`",
+        "",
+        "| file | method | seed | env steps | eval return | eval failure rate |",
+        "|---|---|---|---|---|---|",
+    ]
+    for a in m["agents"]:
+        ret, fail = a.get("eval_return"), a.get("eval_failure_rate")
+        lines.append(
+            f"| {a['file']} | {a['method']} | {a['seed']} | {a['env_steps']:,} "
+            f"| {'-' if ret is None else f'{ret:.0f}'} "
+            f"| {'-' if fail is None else f'{100 * fail:.0f}%'} |"
+        )
+    if m.get("notes"):
+        lines += ["", m["notes"]]
+    return "\n".join(lines)

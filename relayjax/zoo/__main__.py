@@ -1,0 +1,51 @@
+"""`python -m relayjax.zoo`: list the zoo, check it, or (maintainers) fill it from training runs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from relayjax import zoo
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.zoo",
+        description=zoo.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="cmd")
+    sub.add_parser("list", help="the zoo's agents per env (the default)")
+    sub.add_parser("verify", help="check every env's folder against its manifest")
+    add = sub.add_parser("add", help="replace an env's zoo by the policies of training runs")
+    add.add_argument("runs", nargs="+", help="relayjax.train run directories")
+    add.add_argument("--env", required=True)
+    add.add_argument("--trained-on", required=True, help="the machine, e.g. 'NVIDIA H100 80GB'")
+    add.add_argument("--command", required=True, help="the command that trained the runs")
+    add.add_argument("--notes", default="")
+    args = p.parse_args(argv)
+    if args.cmd == "add":
+        try:
+            path = zoo.add_runs(args.env, args.runs, args.trained_on, args.command, args.notes)
+        except (ValueError, FileNotFoundError) as e:
+            raise SystemExit(f"relayjax.zoo add: {e}") from None
+        print(f"wrote {path}")
+        print(zoo.describe(args.env))
+        return 0
+    if not zoo.envs():
+        print("the zoo is empty")
+        return 0
+    bad = 0
+    for env in zoo.envs():
+        if args.cmd == "verify":
+            problems = zoo.verify(env)
+            bad += len(problems)
+            print(f"zoo:{env}: " + ("ok" if not problems else "; ".join(problems)))
+        else:
+            print(zoo.describe(env) + "\n")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
