@@ -46,6 +46,8 @@ def test_notebooks_run_top_to_bottom(tmp_path):
         env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {CHEAP_XLA_FLAGS}".strip()
     # the video cell compiles its own MJX program; rendering is tested in test_render.py
     env["RELAYJAX_NB_VIDEO"] = "0"
+    # the zoo's relay run compiles programs of another architecture; test_zoo.py runs the zoo
+    env["RELAYJAX_NB_ZOO"] = "0"
     km = jupyter_client.KernelManager(kernel_name="python3")
     km.start_kernel(env=env, cwd=str(tmp_path))
     times = {}
