@@ -110,6 +110,13 @@ def save_policy(path: str | os.PathLike, policy: Policy) -> Path:
 
 
 def load_policy(path: str | os.PathLike) -> Policy:
+    """The policy in a .policy file, or the one zoo agent a spec names (`zoo:hopper/sac_s1`)."""
+    if zoo.is_spec(path):
+        files = zoo.resolve(str(path))
+        if len(files) != 1:
+            names = ", ".join(f"zoo:{f.parent.name}/{f.stem}" for f in files)
+            raise ValueError(f"{path} names {len(files)} agents; one policy is needed: {names}")
+        path = files[0]
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no policy file at {path}")

@@ -450,7 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Render a relay take-over (the stranger drives, the test agent takes over) "
         "to MP4 or GIF with MuJoCo's offscreen renderer.",
     )
-    p.add_argument("--stranger", required=True, metavar="POLICY", help="who drives first")
+    p.add_argument(
+        "--stranger", required=True, metavar="POLICY", help="who drives first (or zoo:ENV/AGENT)"
+    )
     p.add_argument("--test", required=True, metavar="POLICY", help="who takes over")
     p.add_argument("--switch-step", type=int, default=200, help="steps the stranger drives")
     p.add_argument("--steps", type=int, default=None, help="total steps (default switch + 300)")

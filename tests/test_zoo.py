@@ -35,8 +35,13 @@ def test_zoo_specs_resolve_wherever_policies_are_taken():
     assert {a.group for a in agents if a.stranger} == {"sac"}
     with pytest.raises(ValueError, match=r"no zoo for env 'walker9'.*hopper"):
         checkpoint.find_policies(["zoo:walker9"])
-    with pytest.raises(ValueError, match=r"no 'td4' agents; it has: .*sac"):
+    with pytest.raises(ValueError, match=r"no 'td4' agents; methods: sac, sta; agents: sac_s0"):
         zoo.resolve("zoo:hopper/td4")
+    # one agent by its name, where a tool loads a single policy
+    one = checkpoint.load_policy("zoo:hopper/sac_s1")
+    assert one.meta["seed"] == 1 and one.meta["method"] == "sac"
+    with pytest.raises(ValueError, match=r"zoo:hopper/sta names 2 agents.*zoo:hopper/sta_s0"):
+        checkpoint.load_policy("zoo:hopper/sta")
 
 
 def _fake_run(root, env, method, seeds):

@@ -12,7 +12,9 @@ against its manifest; the tests run it on every env.
 
 Everywhere a tool takes policy files or run directories (`checkpoint.find_policies`), the spec
 `zoo:ENV` names every agent of an env's zoo and `zoo:ENV/METHOD` those of one method
-(`sac`, `sta`, `ppo`, ...).
+(`sac`, `sta`, `ppo`, ...); where it takes one policy file (`checkpoint.load_policy`, e.g.
+`python -m relayjax.render --stranger zoo:hopper/sac_s1 --test zoo:hopper/sta_s0`),
+`zoo:ENV/AGENT` names one agent.
 """
 
 from __future__ import annotations
@@ -47,15 +49,21 @@ def manifest(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> dict[str, Any]:
 
 
 def policy_files(
-    env: str, method: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
+    env: str, which: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
 ) -> list[Path]:
-    """The env's policy files (of one `method` if given), in the manifest's order."""
+    """The env's policy files in the manifest's order: all, or those of one method (`which` =
+    "sac", "sta", ...), or one agent (`which` = its file's stem, e.g. "sac_s1")."""
     agents = manifest(env, zoo_dir)["agents"]
-    if method is not None:
-        methods = sorted({a["method"] for a in agents})
-        agents = [a for a in agents if a["method"] == method]
-        if not agents:
-            raise ValueError(f"zoo:{env} has no {method!r} agents; it has: {', '.join(methods)}")
+    if which is not None:
+        chosen = [a for a in agents if a["method"] == which]
+        chosen = chosen or [a for a in agents if Path(a["file"]).stem == which]
+        if not chosen:
+            methods = ", ".join(sorted({a["method"] for a in agents}))
+            names = ", ".join(Path(a["file"]).stem for a in agents)
+            raise ValueError(
+                f"zoo:{env} has no {which!r} agents; methods: {methods}; agents: {names}"
+            )
+        agents = chosen
     return [Path(zoo_dir) / env / a["file"] for a in agents]
 
 
@@ -64,11 +72,13 @@ def is_spec(path: str | os.PathLike) -> bool:
 
 
 def resolve(spec: str) -> list[Path]:
-    """`zoo:ENV` or `zoo:ENV/METHOD` -> policy files."""
+    """`zoo:ENV`, `zoo:ENV/METHOD` or `zoo:ENV/AGENT` (e.g. zoo:hopper/sac_s1) -> policy files."""
     if not is_spec(spec):
-        raise ValueError(f"{spec!r} is not a zoo spec; allowed: zoo:ENV or zoo:ENV/METHOD")
-    env, _, method = spec[len(PREFIX) :].partition("/")
-    return policy_files(env, method or None)
+        raise ValueError(
+            f"{spec!r} is not a zoo spec; allowed: zoo:ENV, zoo:ENV/METHOD, zoo:ENV/AGENT"
+        )
+    env, _, which = spec[len(PREFIX) :].partition("/")
+    return policy_files(env, which or None)
 
 
 def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
