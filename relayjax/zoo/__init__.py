@@ -84,7 +84,8 @@ def resolve(spec: str) -> list[Path]:
 def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
     """Problems with the env's folder: files missing, not matching their sha256 or their policy's
     meta, or not in the manifest; and the zoo over MAX_BYTES. Empty when all is well."""
-    from relayjax import checkpoint, relay  # lazy: `python -m relayjax.zoo` lists without jax
+    # lazy: checkpoint imports this module (for zoo: specs), and listing needs neither jax nor MJX
+    from relayjax import checkpoint, relay
 
     m = manifest(env, zoo_dir)
     folder = Path(zoo_dir) / env
@@ -123,7 +124,7 @@ def add_runs(
     """Replace the env's zoo by the policies of training runs (relayjax.train run directories of
     that env). Each policy is copied as `<method>_s<seed>.policy`; its entry takes the run's
     steps, preset and final evaluation (summary.json). Returns the manifest's path."""
-    from relayjax import checkpoint, relay
+    from relayjax import checkpoint, relay  # lazy, as in verify
 
     folder = Path(zoo_dir) / env
     entries, copies = [], []
