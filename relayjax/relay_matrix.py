@@ -45,7 +45,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay, sharding
+from relayjax import checkpoint, compile_cache, relay, sharding, zoo
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -224,6 +224,9 @@ def _ensure_states(
         for lo in range(0, len(group), size):
             part = group[lo : lo + size]
             paths = [states_path(out, a, env, protocol) for a in part]
+            shipped = _copy_shipped_states(part, paths, env, protocol)
+            if shipped:
+                log(f"states of {shipped} stranger(s) from state files beside their policies")
             if all(p.is_file() for p in paths):
                 for a, p in zip(part, paths, strict=True):
                     sets[a.sha256] = relay.load_states(p)
@@ -272,6 +275,29 @@ def _ensure_states(
                 relay.save_states(p, s)
                 sets[a.sha256] = s
     return sets
+
+
+def shipped_states_path(agent: Agent, env: Env, protocol: Protocol) -> Path:
+    """Where a state file shipped with a policy lies: in `states/` beside the policy file, named
+    as in a matrix's cache (the zoo ships its agents' states so; `relayjax.zoo.add_states`)."""
+    return states_path(agent.path.parent, agent, env, protocol)
+
+
+def _copy_shipped_states(part: list[Agent], paths: list[Path], env: Env, protocol: Protocol) -> int:
+    """Copies into the cache (`paths`) the shipped state files of the part's strangers that have
+    one for this protocol and no cached file yet; returns how many."""
+    n = 0
+    for a, p in zip(part, paths, strict=True):
+        src = shipped_states_path(a, env, protocol)
+        if p.is_file() or not src.is_file():
+            continue
+        s = relay.load_states(src)
+        if s.meta.get("policy_sha256") != a.sha256:
+            raise ValueError(f"{src}: a state file of another policy than {a.path}")
+        s.meta["policy_file"] = str(a.path)
+        relay.save_states(p, s)
+        n += 1
+    return n
 
 
 def _empty_set(s: StateSet) -> StateSet:
@@ -680,26 +706,48 @@ def _pair_row(s: Agent, t: Agent, is_self: bool, metrics: dict[str, float]) -> d
 # CLI
 
 
-def build_parser() -> argparse.ArgumentParser:
-    d = Protocol()
-    p = argparse.ArgumentParser(
-        prog="python -m relayjax.relay_matrix",
-        description="Relay evaluation matrix (paper Table 1) of saved agents of one env.",
-    )
-    p.add_argument(
-        "agents",
-        nargs="+",
-        help="run directories, .policy files or zoo:ENV[/METHOD] (strangers + tests)",
-    )
-    p.add_argument("--out", required=True, help="output and cache directory")
-    p.add_argument(
-        "--test-only",
-        nargs="+",
-        default=[],
-        metavar="PATH",
-        help="agents that are only tested, never strangers (e.g. STA agents)",
-    )
-    g = p.add_argument_group("protocol (defaults: the paper)")
+def load_protocol(source: str | os.PathLike) -> Protocol:
+    """A protocol from `zoo:ENV` (the one the zoo's state files were made with), a matrix's
+    output directory or its summary.json, or a JSON file of Protocol's fields."""
+    if zoo.is_spec(source):
+        env = str(source)[len(zoo.PREFIX) :]
+        return zoo.protocol(env)
+    path = Path(source)
+    if path.is_dir():
+        path = path / "summary.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--protocol {source}: no such file; allowed: zoo:ENV, a relay_matrix output "
+            "directory, its summary.json, or a JSON file of protocol fields"
+        )
+    d = json.loads(path.read_text())
+    d = d.get("protocol", d)
+    fields = {f.name for f in dataclasses.fields(Protocol)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"{path}: unknown protocol fields {unknown}; allowed: {sorted(fields)}")
+    return Protocol(**d)
+
+
+# the protocol fields that have a flag (require_survival has none: it changes what a state is)
+PROTOCOL_FLAGS = (
+    "episodes",
+    "horizon",
+    "eta",
+    "states_per_episode",
+    "length",
+    "lengths",
+    "thresholds",
+    "max_reference_failure",
+    "keep_all_states",
+    "max_states",
+    "oversample",
+    "seed",
+)
+
+
+def add_protocol_arguments(g: Any, d: Protocol) -> None:
+    """The protocol's flags (defaults from `d`) on a parser or argument group."""
     g.add_argument("--episodes", type=int, default=d.episodes, help="M, stranger episodes")
     g.add_argument("--horizon", type=int, default=d.horizon, help="T, steps per episode")
     g.add_argument("--eta", type=float, default=d.eta, help="fraction of episodes kept")
@@ -726,17 +774,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="strangers failing more of their own states are flagged",
     )
     g.add_argument(
-        "--keep-bad-strangers", action="store_true", help="keep flagged strangers in the matrix"
-    )
-    g.add_argument(
         "--keep-all-states",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=d.keep_all_states,
         help="test agents also get states the stranger failed itself",
     )
     g.add_argument(
         "--max-states",
         type=int,
-        default=None,
+        default=d.max_states,
         help="at most this many states per stranger for test agents",
     )
     g.add_argument(
@@ -746,6 +792,53 @@ def build_parser() -> argparse.ArgumentParser:
         help="candidate times drawn per state (to find states the stranger survived)",
     )
     g.add_argument("--seed", type=int, default=d.seed)
+
+
+def protocol_from_args(args: argparse.Namespace, base: Protocol) -> Protocol:
+    """`base` with the values of the protocol flags (`add_protocol_arguments`)."""
+    values = {k: getattr(args, k) for k in PROTOCOL_FLAGS}
+    values["lengths"], values["thresholds"] = tuple(args.lengths), tuple(args.thresholds)
+    return dataclasses.replace(base, **values)
+
+
+def _protocol_base(argv: Sequence[str] | None) -> Protocol:
+    """The protocol named by --protocol in argv (the flags' defaults), else the paper's."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--protocol")
+    known, _ = pre.parse_known_args(argv)
+    return load_protocol(known.protocol) if known.protocol else Protocol()
+
+
+def build_parser(defaults: Protocol | None = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.relay_matrix",
+        description="Relay evaluation matrix (paper Table 1) of saved agents of one env.",
+    )
+    p.add_argument(
+        "agents",
+        nargs="+",
+        help="run directories, .policy files or zoo:ENV[/METHOD] (strangers + tests)",
+    )
+    p.add_argument("--out", required=True, help="output and cache directory")
+    p.add_argument(
+        "--test-only",
+        nargs="+",
+        default=[],
+        metavar="PATH",
+        help="agents that are only tested, never strangers (e.g. STA agents)",
+    )
+    g = p.add_argument_group("protocol (defaults: the paper, or --protocol's)")
+    g.add_argument(
+        "--protocol",
+        metavar="SRC",
+        help="start from this protocol, the flags below overriding it: zoo:ENV (the one the "
+        "zoo's state files were made with: no stranger episodes to play), an earlier "
+        "matrix's --out directory or summary.json, or a JSON file of protocol fields",
+    )
+    add_protocol_arguments(g, defaults or Protocol())
+    g.add_argument(
+        "--keep-bad-strangers", action="store_true", help="keep flagged strangers in the matrix"
+    )
     r = p.add_argument_group("execution")
     r.add_argument("--max-batch", type=int, default=8192, help="envs per device call")
     sharding.cpu_devices_argument(r)
@@ -767,24 +860,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        base = _protocol_base(argv)
+    except (ValueError, FileNotFoundError, TypeError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    args = build_parser(base).parse_args(argv)
     compile_cache.enable(args.compile_cache)
     try:
         sharding.use_cpu_cores(args.cpu_devices)  # before anything starts jax's backends
-        protocol = Protocol(
-            episodes=args.episodes,
-            horizon=args.horizon,
-            eta=args.eta,
-            states_per_episode=args.states_per_episode,
-            length=args.length,
-            lengths=tuple(args.lengths),
-            thresholds=tuple(args.thresholds),
-            max_reference_failure=args.max_reference_failure,
-            keep_all_states=args.keep_all_states,
-            max_states=args.max_states,
-            oversample=args.oversample,
-            seed=args.seed,
-        )
+        protocol = protocol_from_args(args, base)
         if args.max_batch < 1:
             raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
         result = relay_matrix(

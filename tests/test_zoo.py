@@ -1,9 +1,11 @@
-"""The zoo: the shipped agents match their manifest, `zoo:` specs resolve wherever policies are
-taken, `add_runs` writes a folder that verifies, and `verify` catches a changed, missing or stray
-file. Nothing here compiles a program."""
+"""The zoo: the shipped agents and state files match their manifest, `zoo:` specs resolve
+wherever policies are taken, `add_runs` / `add_states` write folders that verify, `verify` catches
+a changed, missing or stray file, and relay_matrix takes shipped states instead of playing the
+strangers' episodes. Only the last two tests compile programs."""
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +14,7 @@ import pytest
 import relay_helpers as H
 
 from relayjax import checkpoint, relay, relay_matrix, zoo
+from relayjax.relay import Protocol
 
 
 def test_the_shipped_zoo_matches_its_manifests():
@@ -22,6 +25,51 @@ def test_the_shipped_zoo_matches_its_manifests():
         assert files and all(f.parent.name == env for f in files)
         # strangers of more than one method: the relay matrix has off-diagonal cells to show
         assert len({checkpoint.load_policy(f).meta["method"] for f in files}) >= 2
+        # every agent's states, for the protocol the manifest names, where relay_matrix looks
+        proto, states = zoo.protocol(env), zoo.manifest(env)["states"]["files"]
+        assert [e["agent"] for e in states] == [f.name for f in files]
+        env_obj, agents = relay_matrix.load_agents([f"zoo:{env}"])
+        for a in agents:
+            path = relay_matrix.shipped_states_path(a, env_obj, proto)
+            assert path.is_file() and relay.load_states(path).meta["policy_sha256"] == a.sha256
+
+
+def test_verify_catches_changed_stale_and_stray_state_files(tmp_path):
+    z = tmp_path / "zoo"
+    shutil.copytree(zoo.ZOO_DIR / "hopper", z / "hopper")
+    assert zoo.verify("hopper", z) == []
+    states = z / "hopper" / "states"
+    first, second = sorted(states.glob("*.npz"))[:2]
+    first.write_bytes(second.read_bytes())
+    shutil.copyfile(second, states / "stray.npz")
+    problems = zoo.verify("hopper", z)
+    assert f"states/{first.name}: sha256 differs from the manifest's" in problems
+    assert any(p.startswith(f"states/{first.name}: meta policy_sha256 is not") for p in problems)
+    assert "states/stray.npz: not in zoo.json" in problems
+    # the protocol's digest (or relay.CACHE_VERSION) changed: no file is where relay_matrix looks
+    m = zoo.manifest("hopper", z)
+    m["states"]["protocol"]["episodes"] += 1
+    (z / "hopper" / "zoo.json").write_text(json.dumps(m))
+    looks = [p for p in zoo.verify("hopper", z) if "relay_matrix looks for" in p]
+    assert len(looks) == len(m["states"]["files"])
+
+
+def test_protocol_flags_start_from_the_protocol_of_protocol(tmp_path):
+    base = relay_matrix._protocol_base(["zoo:hopper", "--protocol", "zoo:hopper", "--out", "x"])
+    assert base == zoo.protocol("hopper") and base != Protocol()
+    args = relay_matrix.build_parser(base).parse_args(["a", "--out", "x", "--max-states", "7"])
+    assert relay_matrix.protocol_from_args(args, base) == Protocol(
+        **{**base.to_dict(), "max_states": 7}
+    )
+    # an earlier matrix's summary.json (or its directory), and a plain JSON of fields
+    (tmp_path / "summary.json").write_text(json.dumps({"protocol": {"episodes": 3}, "x": 1}))
+    assert relay_matrix.load_protocol(tmp_path) == Protocol(episodes=3)
+    (tmp_path / "p.json").write_text(json.dumps({"episodes": 3, "lenght": 9}))
+    with pytest.raises(ValueError, match=r"unknown protocol fields \['lenght'\]; allowed"):
+        relay_matrix.load_protocol(tmp_path / "p.json")
+    with pytest.raises(FileNotFoundError, match="--protocol nope.json: no such file; allowed"):
+        relay_matrix.load_protocol("nope.json")
+    assert relay_matrix.main(["zoo:hopper", "--out", "x", "--protocol", "nope.json"]) == 2
 
 
 def test_zoo_specs_resolve_wherever_policies_are_taken():
@@ -95,17 +143,16 @@ def test_cli_lists_and_verifies_the_zoo():
     assert "**zoo:hopper**: trained on" in listing.stdout
 
 
-@pytest.mark.cheap_compile
-def test_relay_matrix_of_the_zoos_agents(tmp_path):
+def test_relay_matrix_takes_the_zoos_shipped_states(tmp_path, capsys):
     out = tmp_path / "m"
-    flags = [
-        "--episodes", "2", "--horizon", "40", "--states-per-episode", "2", "--length", "10",
-        "--lengths", "5", "10", "--thresholds", "5", "--max-batch", "64", "--no-progress",
-    ]  # fmt: skip
+    flags = ["--protocol", "zoo:hopper", "--max-states", "6", "--max-batch", "64", "--no-progress"]
     rc = relay_matrix.main(
         ["zoo:hopper/sac", "--test-only", "zoo:hopper/sta", "--out", str(out)] + flags
     )
     assert rc == 0
+    err = capsys.readouterr().err
+    assert "states of 2 stranger(s) from state files beside their policies" in err
+    assert "generating" not in err  # no stranger episodes played
     with open(out / "pairs.csv") as f:
         pairs = list(csv.DictReader(f))
     n_sac, n_sta = len(zoo.policy_files("hopper", "sac")), len(zoo.policy_files("hopper", "sta"))
@@ -113,6 +160,36 @@ def test_relay_matrix_of_the_zoos_agents(tmp_path):
     assert len(pairs) == n_sac * (n_sac + n_sta)
     assert sum(r["self"] == "True" for r in pairs) == n_sac
     assert {r["stranger"].split("_")[0] for r in pairs} == {"sac"}
+    assert {r["n_states"] for r in pairs if r["self"] == "False"} == {"6"}
+    # the cache holds the shipped states, naming the policy where it was found
     states = [relay.load_states(p) for p in (out / "states").glob("*.npz")]
     assert len(states) == n_sac
     assert all(Path(s.meta["policy_file"]).parent == zoo.ZOO_DIR / "hopper" for s in states)
+
+
+@pytest.mark.cheap_compile
+def test_add_states_ships_states_that_relay_matrix_then_takes(tmp_path, capsys):
+    z = tmp_path / "zoo"
+    (z / "hopper").mkdir(parents=True)
+    for f in zoo.policy_files("hopper", "sac"):
+        shutil.copyfile(f, z / "hopper" / f.name)
+    m = zoo.manifest("hopper")
+    m["agents"] = [a for a in m["agents"] if a["method"] == "sac"]
+    del m["states"]
+    (z / "hopper" / "zoo.json").write_text(json.dumps(m))
+    proto = Protocol(episodes=2, horizon=40, states_per_episode=2, length=10, lengths=(5,))
+    made = zoo.add_states("hopper", proto, zoo_dir=z, max_batch=64, progress=False)
+    assert zoo.verify("hopper", z) == [] and zoo.protocol("hopper", z) == proto
+    assert "generating controllable states for 2 stranger(s)" in capsys.readouterr().err
+    entries = zoo.manifest("hopper", z)["states"]["files"]
+    assert [e["n_states"] for e in entries] == [2, 2]
+    assert all(e["file"].startswith("states/") for e in entries)
+
+    again = relay_matrix.relay_matrix(
+        [z / "hopper"], tmp_path / "m", proto, max_batch=64, progress=False
+    )
+    err = capsys.readouterr().err
+    assert "from state files beside their policies" in err and "generating" not in err
+    # the same states, so the same matrix as the run that made them
+    assert again.failure.markdown() == made.failure.markdown()
+    assert again.pairs == made.pairs

@@ -1,7 +1,7 @@
 """The zoo: small trained agents shipped with relayjax, so relay evaluation runs without training.
 
     python -m relayjax.zoo                                  # what is in it
-    python -m relayjax.relay_matrix zoo:hopper --out results/hopper_zoo
+    python -m relayjax.relay_matrix zoo:hopper --protocol zoo:hopper --out results/hopper_zoo
     python -m relayjax.zoo add --env hopper runs/hopper/sac runs/hopper/sta   # (maintainers)
 
 Layout: `relayjax/zoo/<env>/` holds `.policy` files (relayjax.checkpoint's format, critics
@@ -15,6 +15,12 @@ Everywhere a tool takes policy files or run directories (`checkpoint.find_polici
 (`sac`, `sta`, `ppo`, ...); where it takes one policy file (`checkpoint.load_policy`, e.g.
 `python -m relayjax.render --stranger zoo:hopper/sac_s1 --test zoo:hopper/sta_s0`),
 `zoo:ENV/AGENT` names one agent.
+
+The zoo also ships its agents' controllable states for one protocol (`protocol(env)`, smaller
+than the paper's: these agents fall within 1000 steps) in `<env>/states/`, named as in a relay
+matrix's cache. relay_matrix takes state files from beside a policy, so with that protocol it
+plays no stranger episodes: `python -m relayjax.relay_matrix zoo:hopper --protocol zoo:hopper`.
+`add_states` (`python -m relayjax.zoo states`) makes them.
 """
 
 from __future__ import annotations
@@ -32,6 +38,16 @@ MANIFEST = "zoo.json"
 FORMAT = "relayjax.zoo/1"
 PREFIX = "zoo:"
 MAX_BYTES = 8 << 20  # the zoo ships inside the package: a few MB in all
+STATES_DIR = "states"
+# the protocol of the shipped state files unless `add_states` is given another: the paper's
+# numbers scaled to agents that hop for a few hundred steps, and a few minutes on a CPU
+STATES_PROTOCOL = {
+    "episodes": 20,
+    "horizon": 400,
+    "length": 200,
+    "lengths": [50, 100, 200],
+    "thresholds": [300.0, 600.0],
+}
 
 
 def envs(zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
@@ -67,6 +83,16 @@ def policy_files(
     return [Path(zoo_dir) / env / a["file"] for a in agents]
 
 
+def protocol(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> Any:
+    """The relay Protocol the env's shipped state files were made with; ValueError if none."""
+    from relayjax.relay import Protocol  # lazy, as in verify
+
+    states = manifest(env, zoo_dir).get("states")
+    if not states:
+        raise ValueError(f"zoo:{env} ships no state files (python -m relayjax.zoo states)")
+    return Protocol(**states["protocol"])
+
+
 def is_spec(path: str | os.PathLike) -> bool:
     return str(path).startswith(PREFIX)
 
@@ -85,7 +111,7 @@ def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
     """Problems with the env's folder: files missing, not matching their sha256 or their policy's
     meta, or not in the manifest; and the zoo over MAX_BYTES. Empty when all is well."""
     # lazy: checkpoint imports this module (for zoo: specs), and listing needs neither jax nor MJX
-    from relayjax import checkpoint, relay
+    from relayjax import checkpoint
 
     m = manifest(env, zoo_dir)
     folder = Path(zoo_dir) / env
@@ -95,11 +121,8 @@ def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
     listed = {a["file"] for a in m["agents"]}
     for a in m["agents"]:
         path = folder / a["file"]
-        if not path.is_file():
-            problems.append(f"{a['file']}: missing")
+        if not _intact(path, a, problems):
             continue
-        if relay.file_sha256(path) != a["sha256"]:
-            problems.append(f"{a['file']}: sha256 differs from the manifest's")
         meta = checkpoint.load_policy(path).meta
         for k in ("env", "algo", "seed", "method"):
             if meta.get(k) != a.get(k):
@@ -107,10 +130,104 @@ def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
     for p in folder.glob(f"*{checkpoint.POLICY_SUFFIX}"):
         if p.name not in listed:
             problems.append(f"{p.name}: not in {MANIFEST}")
+    problems += _verify_states(env, m, folder)
     total = sum(p.stat().st_size for p in Path(zoo_dir).rglob("*") if p.is_file())
     if total > MAX_BYTES:
         problems.append(f"the zoo holds {total / 2**20:.1f} MiB (> {MAX_BYTES / 2**20:.0f} MiB)")
     return problems
+
+
+def _intact(path: Path, entry: dict[str, Any], problems: list[str]) -> bool:
+    """Whether a manifest entry's file exists (appending to `problems` if it is missing or its
+    sha256 is not the entry's)."""
+    from relayjax import relay
+
+    if not path.is_file():
+        problems.append(f"{entry['file']}: missing")
+        return False
+    if relay.file_sha256(path) != entry["sha256"]:
+        problems.append(f"{entry['file']}: sha256 differs from the manifest's")
+    return True
+
+
+def _verify_states(env: str, m: dict[str, Any], folder: Path) -> list[str]:
+    """The state files: listed, intact, and named as relay_matrix looks for them (the agent's
+    hash and the protocol's digest: a changed policy or relay cache version shows here)."""
+    from relayjax import relay
+
+    states = m.get("states")
+    on_disk = {p.relative_to(folder).as_posix() for p in (folder / STATES_DIR).glob("*.npz")}
+    if not states:
+        return [f"{f}: not in {MANIFEST}" for f in sorted(on_disk)]
+    problems = []
+    digest = relay.Protocol(**states["protocol"]).states_digest(env)
+    sha_of = {a["file"]: a["sha256"] for a in m["agents"]}
+    for e in states["files"]:
+        path = folder / e["file"]
+        if not _intact(path, e, problems):
+            continue
+        agent_sha = sha_of.get(e["agent"])
+        if agent_sha is None:
+            problems.append(f"{e['file']}: states of {e['agent']}, which is not in the zoo")
+            continue
+        want = f"{Path(e['agent']).stem}.{agent_sha[:16]}.{digest}.npz"
+        if path.name != want:
+            problems.append(
+                f"{e['file']}: relay_matrix looks for {STATES_DIR}/{want} (made with another "
+                "policy or relay cache version: python -m relayjax.zoo states)"
+            )
+        if relay.load_states(path).meta.get("policy_sha256") != agent_sha:
+            problems.append(f"{e['file']}: meta policy_sha256 is not {e['agent']}'s")
+    listed = {e["file"] for e in states["files"]}
+    problems += [f"{f}: not in {MANIFEST}" for f in sorted(on_disk - listed)]
+    return problems
+
+
+def add_states(
+    env: str,
+    protocol: Any = None,
+    zoo_dir: str | os.PathLike = ZOO_DIR,
+    max_batch: int = 8192,
+    progress: bool = True,
+) -> Any:
+    """Make the controllable states of every agent of the env's zoo for `protocol` (a relay
+    Protocol; default STATES_PROTOCOL) and ship them in `<env>/states/`, replacing any there,
+    with their entries in the manifest. It runs the relay matrix of the zoo's agents (each a
+    stranger; in a temporary directory) and returns its MatrixResult."""
+    import tempfile
+
+    from relayjax import relay, relay_matrix  # lazy, as in verify
+
+    protocol = protocol or relay.Protocol(**STATES_PROTOCOL)
+    m = manifest(env, zoo_dir)
+    folder = Path(zoo_dir) / env
+    with tempfile.TemporaryDirectory() as tmp:
+        result = relay_matrix.relay_matrix(
+            [folder], tmp, protocol, max_batch=max_batch, progress=progress, write=False
+        )
+        shutil.rmtree(folder / STATES_DIR, ignore_errors=True)
+        (folder / STATES_DIR).mkdir()
+        made = {p.name.split(".")[1]: p for p in (Path(tmp) / STATES_DIR).glob("*.npz")}
+        files = []
+        for a in m["agents"]:
+            src = made[a["sha256"][:16]]
+            s = relay.load_states(src)
+            s.meta["policy_file"] = a["file"]  # where it lies beside the states, not in tmp
+            dst = relay.save_states(folder / STATES_DIR / src.name, s)
+            files.append(
+                {
+                    "file": dst.relative_to(folder).as_posix(),
+                    "agent": a["file"],
+                    "sha256": relay.file_sha256(dst),
+                    "n_states": len(s),
+                    "n_passed": int(s.passed.sum()),
+                    "reference_failure_rate": s.reference_failure_rate if len(s) else None,
+                    "flagged": bool(s.flagged),
+                }
+            )
+    m["states"] = {"protocol": protocol.to_dict(), "files": files}
+    (folder / MANIFEST).write_text(json.dumps(m, indent=1) + "\n")
+    return result
 
 
 def add_runs(
@@ -196,4 +313,17 @@ def describe(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> str:
         )
     if m.get("notes"):
         lines += ["", m["notes"]]
+    states = m.get("states")
+    if states:
+        p = states["protocol"]
+        lines += [
+            "",
+            f"State files for the protocol M={p['episodes']}, T={p['horizon']}, "
+            f"L={p['length']} (`--protocol zoo:{env}`): "
+            + ", ".join(
+                f"{Path(e['agent']).stem} {e['n_states']}" + (" (flagged)" if e["flagged"] else "")
+                for e in states["files"]
+            )
+            + " states.",
+        ]
     return "\n".join(lines)

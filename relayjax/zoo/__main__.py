@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from relayjax import zoo
+from relayjax import relay, relay_matrix, zoo
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -24,7 +24,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     add.add_argument("--trained-on", required=True, help="the machine, e.g. 'NVIDIA H100 80GB'")
     add.add_argument("--command", required=True, help="the command that trained the runs")
     add.add_argument("--notes", default="")
+    st = sub.add_parser(
+        "states",
+        help="make the env's agents' controllable states for a protocol and ship them",
+        description="Plays every agent's stranger episodes and reference replay (the relay "
+        "matrix of the zoo's agents) and writes their state files into the zoo. Protocol "
+        f"defaults: {zoo.STATES_PROTOCOL}, the rest the paper's.",
+    )
+    st.add_argument("--env", required=True)
+    st.add_argument("--max-batch", type=int, default=8192, help="envs per device call")
+    relay_matrix.add_protocol_arguments(st, relay.Protocol(**zoo.STATES_PROTOCOL))
     args = p.parse_args(argv)
+    if args.cmd == "states":
+        try:
+            protocol = relay_matrix.protocol_from_args(args, relay.Protocol())
+            result = zoo.add_states(args.env, protocol, max_batch=args.max_batch)
+        except (ValueError, FileNotFoundError) as e:
+            raise SystemExit(f"relayjax.zoo states: {e}") from None
+        print(result.failure.markdown())
+        print(zoo.describe(args.env))
+        return 0
     if args.cmd == "add":
         try:
             path = zoo.add_runs(args.env, args.runs, args.trained_on, args.command, args.notes)
