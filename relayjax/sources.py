@@ -11,6 +11,7 @@ import argparse
 import sys
 from typing import Any
 
+from relayjax import zoo
 from relayjax.envs import Env
 from relayjax.naive import NaiveSource
 from relayjax.rollout import D0Source, ResetSource
@@ -58,7 +59,8 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         metavar="FILE",
         default=None,
-        help="naive method: relay state files (.npz) of N_a pretrained agents to restart from",
+        help="naive method: relay state files (.npz) of N_a pretrained agents to restart from, "
+        "or zoo:ENV[/METHOD] (the zoo's shipped ones)",
     )
     g.add_argument(
         "--pool-p0",
@@ -220,7 +222,11 @@ def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
         elif files:
             eta = args.naive_eta if getattr(args, "naive_eta", None) is not None else 0.75
             src = NaiveSource.from_files(
-                env, files, eta=eta, p0=pool["pool_p0"], segment_steps=pool["pool_steps"]
+                env,
+                zoo.expand_state_files(files),
+                eta=eta,
+                p0=pool["pool_p0"],
+                segment_steps=pool["pool_steps"],
             )
             for w in src.warnings:
                 print(f"warning: {w}", file=sys.stderr)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from relayjax import relay, sources
+from relayjax import relay, sources, zoo
 from relayjax.envs import Snapshot
 from relayjax.naive import NaiveSource, top_episode_states
 from relayjax.resets import EnvState, Transition
@@ -126,3 +126,13 @@ def test_uniform_restarts_with_p0_and_L_r(hopper):
     )
     st = src.observe(st, None, tr)
     assert float(src.metrics(st)["naive_pool_start_frac"]) == pytest.approx(2 / 3)
+
+
+def test_the_zoos_shipped_states_by_spec(hopper):
+    parser = argparse.ArgumentParser()
+    sources.add_source_args(parser)
+    src = sources.build_source(hopper, parser.parse_args(["--init-states", "zoo:hopper/sac"]))
+    assert isinstance(src, NaiveSource) and src.num_agents == 2
+    files = zoo.state_files("hopper", "sac")
+    want = sum(len(top_episode_states(relay.load_states(f), 0.75)[0]) for f in files)
+    assert np.asarray(src.pool.obs).shape[0] == want > 0

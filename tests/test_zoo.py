@@ -34,6 +34,18 @@ def test_the_shipped_zoo_matches_its_manifests():
             assert path.is_file() and relay.load_states(path).meta["policy_sha256"] == a.sha256
 
 
+def test_state_file_specs_name_the_shipped_states_of_those_agents():
+    sac = zoo.state_files("hopper", "sac")
+    assert [relay.load_states(f).meta["policy_file"] for f in sac] == [
+        f.name for f in zoo.policy_files("hopper", "sac")
+    ]
+    assert zoo.expand_state_files(["zoo:hopper/sac", "x.npz"]) == sac + [Path("x.npz")]
+    assert zoo.expand_state_files(["zoo:hopper/sta_s1"]) == zoo.state_files("hopper", "sta_s1")
+    assert len(zoo.expand_state_files(["zoo:hopper"])) == len(zoo.policy_files("hopper"))
+    with pytest.raises(ValueError, match="zoo:hopper has no 'td4' agents"):
+        zoo.expand_state_files(["zoo:hopper/td4"])
+
+
 def test_verify_catches_changed_stale_and_stray_state_files(tmp_path):
     z = tmp_path / "zoo"
     shutil.copytree(zoo.ZOO_DIR / "hopper", z / "hopper")

@@ -36,7 +36,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay
+from relayjax import checkpoint, compile_cache, relay, zoo
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, StateSet
@@ -436,7 +436,12 @@ def build_parser() -> argparse.ArgumentParser:
         "test agent's relay outcome; optionally an STA pool over the map.",
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--states", nargs="+", metavar="NPZ", help="relay state files (.npz)")
+    src.add_argument(
+        "--states",
+        nargs="+",
+        metavar="NPZ",
+        help="relay state files (.npz), or zoo:ENV[/METHOD] (the zoo's shipped ones)",
+    )
     src.add_argument(
         "--policies",
         nargs="+",
@@ -469,7 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     compile_cache.enable(args.compile_cache)
     try:
         if args.states:
-            sets = [relay.load_states(f) for f in args.states]
+            sets = [relay.load_states(f) for f in zoo.expand_state_files(args.states)]
             length = int(sets[0].meta.get("protocol", {}).get("length", args.length))
         else:
             files = checkpoint.find_policies(args.policies)

@@ -20,6 +20,8 @@ The zoo also ships its agents' controllable states for one protocol (`protocol(e
 than the paper's: these agents fall within 1000 steps) in `<env>/states/`, named as in a relay
 matrix's cache. relay_matrix takes state files from beside a policy, so with that protocol it
 plays no stranger episodes: `python -m relayjax.relay_matrix zoo:hopper --protocol zoo:hopper`.
+Where a tool takes state files, the same specs name them (`train --init-states zoo:hopper/sac`:
+the naive method on the zoo's SAC agents' states; `analysis.tsne --states zoo:hopper`).
 `add_states` (`python -m relayjax.zoo states`) makes them.
 """
 
@@ -64,23 +66,49 @@ def manifest(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def _agents(env: str, which: str | None, zoo_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """The manifest entries of the env's agents: all, or those of one method, or one agent."""
+    agents = manifest(env, zoo_dir)["agents"]
+    if which is None:
+        return agents
+    chosen = [a for a in agents if a["method"] == which]
+    chosen = chosen or [a for a in agents if Path(a["file"]).stem == which]
+    if not chosen:
+        methods = ", ".join(sorted({a["method"] for a in agents}))
+        names = ", ".join(Path(a["file"]).stem for a in agents)
+        raise ValueError(f"zoo:{env} has no {which!r} agents; methods: {methods}; agents: {names}")
+    return chosen
+
+
 def policy_files(
     env: str, which: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
 ) -> list[Path]:
     """The env's policy files in the manifest's order: all, or those of one method (`which` =
     "sac", "sta", ...), or one agent (`which` = its file's stem, e.g. "sac_s1")."""
-    agents = manifest(env, zoo_dir)["agents"]
-    if which is not None:
-        chosen = [a for a in agents if a["method"] == which]
-        chosen = chosen or [a for a in agents if Path(a["file"]).stem == which]
-        if not chosen:
-            methods = ", ".join(sorted({a["method"] for a in agents}))
-            names = ", ".join(Path(a["file"]).stem for a in agents)
-            raise ValueError(
-                f"zoo:{env} has no {which!r} agents; methods: {methods}; agents: {names}"
-            )
-        agents = chosen
-    return [Path(zoo_dir) / env / a["file"] for a in agents]
+    return [Path(zoo_dir) / env / a["file"] for a in _agents(env, which, zoo_dir)]
+
+
+def state_files(
+    env: str, which: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
+) -> list[Path]:
+    """The shipped state files of the agents `policy_files(env, which)` names, in its order
+    (made with `protocol(env)`); ValueError if the env ships none."""
+    protocol(env, zoo_dir)  # the error if there are none
+    of_agent = {e["agent"]: e["file"] for e in manifest(env, zoo_dir)["states"]["files"]}
+    return [Path(zoo_dir) / env / of_agent[a["file"]] for a in _agents(env, which, zoo_dir)]
+
+
+def expand_state_files(paths: Sequence[str | os.PathLike]) -> list[Path]:
+    """State file arguments -> files: `zoo:ENV[/METHOD|/AGENT]` names the zoo's shipped state
+    files of those agents (e.g. `train --init-states zoo:hopper/sac`), anything else is a path."""
+    out: list[Path] = []
+    for p in paths:
+        if is_spec(p):
+            env, _, which = str(p)[len(PREFIX) :].partition("/")
+            out += state_files(env, which or None)
+        else:
+            out.append(Path(p))
+    return out
 
 
 def protocol(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> Any:
