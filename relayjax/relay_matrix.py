@@ -27,6 +27,9 @@ Output in --out:
 Resumable: a state file is keyed by the stranger's file hash and the protocol; a pair result by
 both agents' file hashes and the protocol. Both are written atomically as soon as they are done,
 so a killed run continues where it stopped, losing at most the pairs of the chunk in flight.
+A state file that ships with a policy (in `states/` beside it, named as in the cache: the zoo's
+agents have theirs, `relayjax.zoo.add_states`) is taken instead of playing the stranger's
+episodes; `--protocol zoo:ENV` (or an earlier run's --out) sets the protocol it was made with.
 """
 
 from __future__ import annotations
