@@ -75,8 +75,13 @@ On several devices (`jax.devices()`, every host's after `jax.distributed.initial
 relay chunk's state axis and each generation call's episode axis are split over them
 (`relayjax.sharding`): the chunk is padded to a multiple of the device count and the kernel is
 one jitted `shard_map` in which every device runs the same program on its share of the rows,
-with no communication. On the CPU the results are bit-identical to one device's
-(tests/test_sharding.py); with one device the kernels run exactly as before.
+with no communication. Each device then runs the program at a smaller batch, which XLA may
+compile differently (see above): on the CPU, short runs give the same terminations and steps of
+failure as one device, returns up to rounding (tests/test_sharding.py), but over hundreds of steps
+a chaotic env amplifies the rounding: the zoo's Walker2d matrix (L = 500) on 2 CPU devices
+differs from 1 device's in the failure rate of 5 of its 12 pairs, by 1-2 of 50 states, and in
+every pair's mean return, by up to 6%. A matrix is reproducible at a fixed device count; with
+one device the kernels run exactly as before.
 """
 
 from __future__ import annotations

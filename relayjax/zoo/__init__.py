@@ -224,6 +224,8 @@ def add_states(
     stranger; in a temporary directory) and returns its MatrixResult."""
     import tempfile
 
+    import jax
+
     from relayjax import relay, relay_matrix  # lazy, as in verify
 
     protocol = protocol or relay.Protocol(**STATES_PROTOCOL)
@@ -253,7 +255,8 @@ def add_states(
                     "flagged": bool(s.flagged),
                 }
             )
-    m["states"] = {"protocol": protocol.to_dict(), "files": files}
+    # the device count too: each device's batch compiles apart, which chaotic envs amplify
+    m["states"] = {"protocol": protocol.to_dict(), "devices": jax.device_count(), "files": files}
     (folder / MANIFEST).write_text(json.dumps(m, indent=1) + "\n")
     return result
 

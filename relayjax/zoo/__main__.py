@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from relayjax import relay, relay_matrix, zoo
+from relayjax import relay, relay_matrix, sharding, zoo
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -33,10 +33,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     st.add_argument("--env", required=True)
     st.add_argument("--max-batch", type=int, default=8192, help="envs per device call")
+    sharding.cpu_devices_argument(st)
     relay_matrix.add_protocol_arguments(st, relay.Protocol(**zoo.STATES_PROTOCOL))
     args = p.parse_args(argv)
     if args.cmd == "states":
         try:
+            sharding.use_cpu_cores(args.cpu_devices)  # before anything starts jax's backends
             protocol = relay_matrix.protocol_from_args(args, relay.Protocol())
             result = zoo.add_states(args.env, protocol, max_batch=args.max_batch)
         except (ValueError, FileNotFoundError) as e:
