@@ -143,6 +143,28 @@ def test_add_runs_writes_a_zoo_that_verifies_and_verify_catches_changes(tmp_path
         zoo.add_runs("hopper", [_fake_run(tmp_path / "w", "walker2d", "sac", [0])], "", "", z)
 
 
+def test_add_runs_keep_adds_agents_with_their_own_provenance(tmp_path):
+    z = tmp_path / "zoo"
+    zoo.add_runs("hopper", [_fake_run(tmp_path, "hopper", "sac", [0])], "cpu", "first", zoo_dir=z)
+    td3 = _fake_run(tmp_path, "hopper", "td3", [0, 1])
+    zoo.add_runs("hopper", [td3], "a GPU", "second", "late", zoo_dir=z, keep=True)
+    assert zoo.verify("hopper", z) == []
+    names = [p.name for p in zoo.policy_files("hopper", zoo_dir=z)]
+    assert names == ["sac_s0.policy", "td3_s0.policy", "td3_s1.policy"]
+    text = zoo.describe("hopper", z)
+    assert "trained on cpu" in text and "td3_s0, td3_s1: trained on a GPU" in text
+    assert "`second`. late" in text
+    with pytest.raises(ValueError, match="two agents would both be td3_s0.policy"):
+        zoo.add_runs("hopper", [td3], "a GPU", "again", zoo_dir=z, keep=True)
+
+
+def test_states_cli_defaults_to_the_envs_shipped_protocol():
+    from relayjax.zoo import __main__ as cli
+
+    assert cli._states_protocol(["states", "--env", "walker2d"]) == zoo.protocol("walker2d")
+    assert cli._states_protocol(["states", "--env", "ant"]) == Protocol(**zoo.STATES_PROTOCOL)
+
+
 def test_cli_lists_and_verifies_the_zoo():
     out = subprocess.run(
         [sys.executable, "-m", "relayjax.zoo", "verify"], capture_output=True, text=True

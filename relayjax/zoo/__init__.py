@@ -268,14 +268,19 @@ def add_runs(
     command: str,
     notes: str = "",
     zoo_dir: str | os.PathLike = ZOO_DIR,
+    keep: bool = False,
 ) -> Path:
     """Replace the env's zoo by the policies of training runs (relayjax.train run directories of
-    that env). Each policy is copied as `<method>_s<seed>.policy`; its entry takes the run's
-    steps, preset and final evaluation (summary.json). Returns the manifest's path."""
+    that env), or with `keep` add them to it. Each policy is copied as `<method>_s<seed>.policy`;
+    its entry takes the run's steps, preset and final evaluation (summary.json). Added agents
+    carry their own trained_on / command / date / notes; the kept agents keep their state files
+    (`add_states` then makes only the new agents'). Returns the manifest's path."""
     from relayjax import checkpoint, relay  # lazy, as in verify
 
     folder = Path(zoo_dir) / env
+    old = manifest(env, zoo_dir) if keep else None
     entries, copies = [], []
+    taken = {a["file"] for a in old["agents"]} if old else set()
     for run in map(Path, run_dirs):
         spec = json.loads((run / "run.json").read_text())
         if spec["env"] != env:
@@ -286,7 +291,7 @@ def add_runs(
         for src in checkpoint.find_policies([run / "policies"]):
             meta = checkpoint.load_policy(src).meta
             name = f"{meta.get('method') or meta['algo']}_s{meta['seed']}{checkpoint.POLICY_SUFFIX}"
-            if name in {e["file"] for e in entries}:
+            if name in {e["file"] for e in entries} | taken:
                 raise ValueError(f"two agents would both be {name} (from {run})")
             final = summary.get(src.name, {})
             entries.append(
@@ -307,6 +312,16 @@ def add_runs(
             copies.append((src, name))
     if not entries:
         raise ValueError(f"no policies under {[str(r) for r in run_dirs]}")
+    today = datetime.date.today().isoformat()
+    if old is not None:
+        for e in entries:
+            e.update(trained_on=trained_on, command=command, date=today, notes=notes)
+        for src, name in copies:
+            shutil.copyfile(src, folder / name)
+        old["agents"] += entries
+        path = folder / MANIFEST
+        path.write_text(json.dumps(old, indent=1) + "\n")
+        return path
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
@@ -317,7 +332,7 @@ def add_runs(
         "env": env,
         "trained_on": trained_on,
         "command": command,
-        "date": datetime.date.today().isoformat(),
+        "date": today,
         "notes": notes,
         "agents": entries,
     }
@@ -344,6 +359,18 @@ def describe(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> str:
         )
     if m.get("notes"):
         lines += ["", m["notes"]]
+    # agents added later (add_runs(keep=True)) carry their own provenance
+    later: dict[tuple, list[str]] = {}
+    for a in m["agents"]:
+        if "trained_on" in a:
+            key = (a["trained_on"], a["date"], a["command"], a.get("notes", ""))
+            later.setdefault(key, []).append(Path(a["file"]).stem)
+    for (on, date, cmd, notes), names in later.items():
+        lines += [
+            "",
+            f"{', '.join(names)}: trained on {on}, {date}: `{cmd}`"
+            + (f". {notes}" if notes else ""),
+        ]
     states = m.get("states")
     if states:
         p = states["protocol"]
