@@ -156,6 +156,13 @@ def test_add_runs_keep_adds_agents_with_their_own_provenance(tmp_path):
     assert "`second`. late" in text
     with pytest.raises(ValueError, match="two agents would both be td3_s0.policy"):
         zoo.add_runs("hopper", [td3], "a GPU", "again", zoo_dir=z, keep=True)
+    # added to the shipped zoo: the kept agents keep their states, the new have none yet
+    z2 = tmp_path / "zoo2"
+    shutil.copytree(zoo.ZOO_DIR / "hopper", z2 / "hopper")
+    zoo.add_runs("hopper", [td3], "a GPU", "second", zoo_dir=z2, keep=True)
+    assert zoo.verify("hopper", z2) == [] and len(zoo.state_files("hopper", "sac", z2)) == 2
+    with pytest.raises(ValueError, match="no state files for td3_s0.policy, td3_s1.policy"):
+        zoo.state_files("hopper", zoo_dir=z2)
 
 
 def test_states_cli_defaults_to_the_envs_shipped_protocol():

@@ -95,7 +95,13 @@ def state_files(
     (made with `protocol(env)`); ValueError if the env ships none."""
     protocol(env, zoo_dir)  # the error if there are none
     of_agent = {e["agent"]: e["file"] for e in manifest(env, zoo_dir)["states"]["files"]}
-    return [Path(zoo_dir) / env / of_agent[a["file"]] for a in _agents(env, which, zoo_dir)]
+    agents = _agents(env, which, zoo_dir)
+    lacking = [a["file"] for a in agents if a["file"] not in of_agent]
+    if lacking:
+        raise ValueError(
+            f"zoo:{env}: no state files for {', '.join(lacking)} (python -m relayjax.zoo states)"
+        )
+    return [Path(zoo_dir) / env / of_agent[a["file"]] for a in agents]
 
 
 def expand_state_files(paths: Sequence[str | os.PathLike]) -> list[Path]:
@@ -219,9 +225,10 @@ def add_states(
     progress: bool = True,
 ) -> Any:
     """Make the controllable states of every agent of the env's zoo for `protocol` (a relay
-    Protocol; default STATES_PROTOCOL) and ship them in `<env>/states/`, replacing any there,
-    with their entries in the manifest. It runs the relay matrix of the zoo's agents (each a
-    stranger; in a temporary directory) and returns its MatrixResult."""
+    Protocol; default STATES_PROTOCOL) and ship them in `<env>/states/` with their entries in
+    the manifest, replacing those of another protocol (an agent whose file for this protocol is
+    there keeps it). It runs the relay matrix of the zoo's agents (each a stranger; in a
+    temporary directory) and returns its MatrixResult."""
     import tempfile
 
     import jax
@@ -237,7 +244,8 @@ def add_states(
         )
         shutil.rmtree(folder / STATES_DIR, ignore_errors=True)
         (folder / STATES_DIR).mkdir()
-        made = {p.name.split(".")[1]: p for p in (Path(tmp) / STATES_DIR).glob("*.npz")}
+        # cache names end in .<policy key>.<protocol digest>.npz (relay_matrix.states_path)
+        made = {p.name.rsplit(".", 3)[1]: p for p in (Path(tmp) / STATES_DIR).glob("*.npz")}
         files = []
         for a in m["agents"]:
             src = made[a["sha256"][:16]]
