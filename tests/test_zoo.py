@@ -91,11 +91,14 @@ def test_zoo_specs_resolve_wherever_policies_are_taken():
     assert sta and set(sta) < set(every)
     assert {checkpoint.load_policy(f).meta["method"] for f in sta} == {"sta"}
     env, agents = relay_matrix.load_agents(["zoo:hopper/sac"], test_only=["zoo:hopper/sta"])
-    assert env.name == "hopper" and len(agents) == len(every)
+    n_sac_sta = len(zoo.policy_files("hopper", "sac")) + len(zoo.policy_files("hopper", "sta"))
+    assert env.name == "hopper" and len(agents) == n_sac_sta
     assert {a.group for a in agents if a.stranger} == {"sac"}
     with pytest.raises(ValueError, match=r"no zoo for env 'walker9'.*hopper"):
         checkpoint.find_policies(["zoo:walker9"])
-    with pytest.raises(ValueError, match=r"no 'td4' agents; methods: sac, sta; agents: sac_s0"):
+    with pytest.raises(
+        ValueError, match=r"no 'td4' agents; methods: sac, sta, td3; agents: sac_s0"
+    ):
         zoo.resolve("zoo:hopper/td4")
     # one agent by its name, where a tool loads a single policy
     one = checkpoint.load_policy("zoo:hopper/sac_s1")
@@ -159,9 +162,10 @@ def test_add_runs_keep_adds_agents_with_their_own_provenance(tmp_path):
     # added to the shipped zoo: the kept agents keep their states, the new have none yet
     z2 = tmp_path / "zoo2"
     shutil.copytree(zoo.ZOO_DIR / "hopper", z2 / "hopper")
-    zoo.add_runs("hopper", [td3], "a GPU", "second", zoo_dir=z2, keep=True)
+    ppo = _fake_run(tmp_path, "hopper", "ppo", [0, 1])
+    zoo.add_runs("hopper", [ppo], "a GPU", "second", zoo_dir=z2, keep=True)
     assert zoo.verify("hopper", z2) == [] and len(zoo.state_files("hopper", "sac", z2)) == 2
-    with pytest.raises(ValueError, match="no state files for td3_s0.policy, td3_s1.policy"):
+    with pytest.raises(ValueError, match="no state files for ppo_s0.policy, ppo_s1.policy"):
         zoo.state_files("hopper", zoo_dir=z2)
 
 
