@@ -159,9 +159,15 @@ def load_agents(
 # Caches
 
 
+def states_file_name(policy_name: str, policy_sha256: str, states_digest: str) -> str:
+    """The cache's name of a stranger's state file (the zoo ships its files by it too)."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in policy_name)
+    return f"{safe}.{policy_sha256[:16]}.{states_digest}.npz"
+
+
 def states_path(out: Path, agent: Agent, env: Env, protocol: Protocol) -> Path:
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in agent.policy.name)
-    return out / "states" / f"{safe}.{agent.key}.{protocol.states_digest(env.name)}.npz"
+    name = states_file_name(agent.policy.name, agent.sha256, protocol.states_digest(env.name))
+    return out / "states" / name
 
 
 def pair_path(out: Path, stranger: Agent, test: Agent, env: Env, protocol: Protocol) -> Path:

@@ -187,7 +187,7 @@ def _intact(path: Path, entry: dict[str, Any], problems: list[str]) -> bool:
 def _verify_states(env: str, m: dict[str, Any], folder: Path) -> list[str]:
     """The state files: listed, intact, and named as relay_matrix looks for them (the agent's
     hash and the protocol's digest: a changed policy or relay cache version shows here)."""
-    from relayjax import relay
+    from relayjax import checkpoint, relay, relay_matrix
 
     states = m.get("states")
     on_disk = {p.relative_to(folder).as_posix() for p in (folder / STATES_DIR).glob("*.npz")}
@@ -204,7 +204,8 @@ def _verify_states(env: str, m: dict[str, Any], folder: Path) -> list[str]:
         if agent_sha is None:
             problems.append(f"{e['file']}: states of {e['agent']}, which is not in the zoo")
             continue
-        want = f"{Path(e['agent']).stem}.{agent_sha[:16]}.{digest}.npz"
+        name = checkpoint.load_policy(folder / e["agent"]).name
+        want = relay_matrix.states_file_name(name, agent_sha, digest)
         if path.name != want:
             problems.append(
                 f"{e['file']}: relay_matrix looks for {STATES_DIR}/{want} (made with another "
@@ -233,7 +234,7 @@ def add_states(
 
     import jax
 
-    from relayjax import relay, relay_matrix  # lazy, as in verify
+    from relayjax import checkpoint, relay, relay_matrix  # lazy, as in verify
 
     protocol = protocol or relay.Protocol(**STATES_PROTOCOL)
     m = manifest(env, zoo_dir)
@@ -244,11 +245,11 @@ def add_states(
         )
         shutil.rmtree(folder / STATES_DIR, ignore_errors=True)
         (folder / STATES_DIR).mkdir()
-        # cache names end in .<policy key>.<protocol digest>.npz (relay_matrix.states_path)
-        made = {p.name.rsplit(".", 3)[1]: p for p in (Path(tmp) / STATES_DIR).glob("*.npz")}
+        digest = protocol.states_digest(env)
         files = []
         for a in m["agents"]:
-            src = made[a["sha256"][:16]]
+            name = checkpoint.load_policy(folder / a["file"]).name
+            src = Path(tmp) / STATES_DIR / relay_matrix.states_file_name(name, a["sha256"], digest)
             s = relay.load_states(src)
             s.meta["policy_file"] = a["file"]  # where it lies beside the states, not in tmp
             dst = relay.save_states(folder / STATES_DIR / src.name, s)
