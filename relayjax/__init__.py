@@ -4,6 +4,11 @@ import contextlib
 import io
 import warnings
 
+from relayjax import xla_cpu
+
+# before mujoco.mjx (or anything) starts jax's backends: XLA reads XLA_FLAGS then
+xla_cpu.apply()
+
 # mujoco.mjx prints a line when its optional warp backend is missing, and brax warns on every model
 # load that its own pipelines are unmaintained (we use MJX, which is). Every relayjax tool imports
 # mujoco.mjx, so silence both once, here, whatever module is imported first.
