@@ -89,9 +89,15 @@ class Agent:
         return self.sha256[:16]
 
 
-def _group_key(group: str) -> tuple:
+def group_sort_key(group: str) -> tuple:
+    """Tables list methods in the paper's order (SAC, naive, STA, TD3, PPO, ...), others after."""
     base = group.split("+")[0].lower()
     return (_ALGO_ORDER.index(base) if base in _ALGO_ORDER else len(_ALGO_ORDER), group)
+
+
+def parse_group_by(text: str) -> tuple[str, ...]:
+    """`--group-by method,seed` -> ("method", "seed"): the meta keys that name an agent's group."""
+    return tuple(k.strip() for k in text.split(",") if k.strip())
 
 
 def load_agents(
@@ -133,7 +139,7 @@ def load_agents(
             f"{e} ({len(v)}: {', '.join(v[:3])}{', ...' if len(v) > 3 else ''})"
             for e, v in envs.items()
         )
-        raise ValueError(f"policies are for different envs: {desc}; a matrix needs one env")
+        raise ValueError(f"policies are for different envs: {desc}; give one env at a time")
     env = make_env(next(iter(envs)))
     for a in agents:
         m = a.policy.meta
@@ -355,8 +361,8 @@ def aggregate(
 ) -> Table:
     """Mean +- std of `metric` over pairs by (stranger group, test group); the Reference column
     from the included strangers' self pairs."""
-    rows = sorted({s["group"] for s in strangers if s["included"]}, key=_group_key)
-    groups = test_groups or sorted({p["test_group"] for p in pairs}, key=_group_key)
+    rows = sorted({s["group"] for s in strangers if s["included"]}, key=group_sort_key)
+    groups = test_groups or sorted({p["test_group"] for p in pairs}, key=group_sort_key)
     cols = ["Reference", *groups]
     vals: dict[tuple[int, int], list[float]] = {}
     for p in pairs:
@@ -676,7 +682,7 @@ def _collect(
             path = pair_path(out, s, t, env, protocol)
             res = _load_pair(path)[1] if path.is_file() else None
             pairs.append(_pair_row(s, t, False, pair_metrics(res, protocol)))
-    groups = sorted({a.group for a in agents}, key=_group_key)
+    groups = sorted({a.group for a in agents}, key=group_sort_key)
     tab = lambda metric, title, scale=1.0: aggregate(  # noqa: E731
         pairs, stranger_rows, metric, title, scale, groups
     )
@@ -886,7 +892,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.out,
             protocol,
             test_only=args.test_only,
-            group_by=tuple(k.strip() for k in args.group_by.split(",") if k.strip()),
+            group_by=parse_group_by(args.group_by),
             keep_bad_strangers=args.keep_bad_strangers,
             max_batch=args.max_batch,
             agents_per_call=args.agents_per_call,

@@ -238,7 +238,26 @@ def evaluate_batched(
 ) -> dict[str, jax.Array]:
     """`evaluate` of S policies at once: keys [S, 2]; `act(obs [S, E, O]) -> [S, E, A]`, policy
     s acting on the rows of its own E episodes (whose starts are those `evaluate` draws from
-    keys[s]). Returns each policy's means, [S] each.
+    keys[s]). Returns each policy's means, [S] each (`play_policies` has the episodes)."""
+    ep = play_policies(env, act, keys, num_episodes, num_steps)
+    f = lambda x: jnp.mean(x.astype(jnp.float32), 1)  # noqa: E731
+    return {
+        "eval_return": f(ep.ret),
+        "eval_failure_rate": f(ep.terminated),
+        "eval_length": f(ep.length),
+    }
+
+
+def play_policies(
+    env: Env,
+    act: Callable[[jax.Array], jax.Array],
+    keys: jax.Array,
+    num_episodes: int,
+    num_steps: int | None = None,
+) -> Episodes:
+    """E episodes from d0 for each of S policies: keys [S, 2] (policy s's starts are those
+    `evaluate` draws from keys[s]); `act(obs [S, E, O]) -> [S, E, A]`. Returns `Episodes` whose
+    ret / length / terminated are [S, E].
 
     All S x E episodes step as one batch of envs, not under a vmap over the policies, so that
     stepping stops when the last of them has ended: a vmapped `lax.cond` runs both branches.
@@ -252,16 +271,13 @@ def evaluate_batched(
         return a.reshape((s * e,) + a.shape[2:])
 
     ep = play_episodes(env, act_flat, flat, num_steps or env.episode_length)
-    per = lambda x: x.reshape(s, e).astype(jnp.float32)  # noqa: E731
-    return {
-        "eval_return": jnp.mean(per(ep.ret), 1),
-        "eval_failure_rate": jnp.mean(per(ep.terminated), 1),
-        "eval_length": jnp.mean(per(ep.length), 1),
-    }
+    per = lambda x: x.reshape(s, e)  # noqa: E731
+    return Episodes(per(ep.ret), per(ep.length), per(ep.terminated), ep.played)
 
 
 class Episodes(NamedTuple):
-    """`play_episodes`' results: `Unroll`'s first three, [N] each, and the steps it played."""
+    """`play_episodes`' results: `Unroll`'s first three, [N] each ([S, E] from
+    `play_policies`), and the steps it played."""
 
     ret: jax.Array
     length: jax.Array
