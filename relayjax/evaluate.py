@@ -62,6 +62,7 @@ class AgentEval:
     label: str
     group: str
     path: str
+    sha256: str  # of the policy file
     meta: dict[str, Any]
     returns: np.ndarray  # [E] float32
     lengths: np.ndarray  # [E] int32
@@ -85,6 +86,7 @@ class AgentEval:
             "train_eval_failure_rate": float(self.meta.get("eval_failure_rate", math.nan)),
             "train_eval_episodes": int(self.meta.get("eval_episodes", 0) or 0),
             "path": self.path,
+            "sha256": self.sha256,
         }
 
 
@@ -227,7 +229,7 @@ def evaluate(
     )
     steps = int(steps or env.episode_length)
     results = [
-        AgentEval(a.label, a.group, str(a.path), a.policy.meta, e.ret, e.length, e.terminated)
+        AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *e[:3])
         for a, e in zip(agents, eps, strict=True)
     ]
     if out is not None:

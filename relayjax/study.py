@@ -26,10 +26,14 @@ continues where it stopped when the same command is run again:
              strangers (`--naive-agents`, default all of them), into runs/naive/; then a second
              relay_matrix call into the same matrix/ (every cached pair is reused) adds it as a
              test-only agent.
+  ordinary   `relayjax.evaluate` of every finished run's policies into ordinary/: E episodes
+             per agent from d0 (`--ordinary-episodes`, default 100; 4 of 200 steps with the tiny
+             preset; 0 skips the stage), the same starts for all.
   tables     Table 1 (matrix/matrix_failure.md, written by relay_matrix); table4.{md,csv}: SAC
-             vs naive vs STA, ordinary return and failure rate (the exported policies' meta
-             eval_return / eval_failure_rate, mean +- std over seeds) and the relay failure rate
-             per stranger algorithm; Q detection of the SAC test agents (paper Table 2,
+             vs naive vs STA, ordinary return and failure rate (mean +- std over seeds of what
+             the ordinary stage measured, or without it the exported policies' own last
+             evaluation, 4-16 episodes) and the relay failure rate per stranger algorithm; Q
+             detection of the SAC test agents (paper Table 2,
              `relayjax.analysis.q_detection.detect_from_matrix`) into q_detection/; t-SNE of the
              best two strangers of each algorithm (Figure 1, `relayjax.analysis.tsne`) into
              tsne/, coloured by agent and by the cached relay outcome of the best SAC and STA
@@ -106,6 +110,7 @@ STUDY_FILE = "study.json"
 # State generation cannot stop inside: relay_matrix gets STATES_S more per stranger without one.
 STAGE_ESTIMATE_S = {"train": 120.0, "matrix": 120.0, "analysis": 60.0}
 STATES_S = 5.0
+ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
 RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
 
 
@@ -319,6 +324,26 @@ def ordinary_stats(run_dir: Path) -> dict[str, tuple[float, float, int]]:
     }
 
 
+def ordinary_from_evaluation(
+    summary: dict[str, Any], runs: dict[str, Path]
+) -> dict[str, dict[str, tuple[float, float, int]]]:
+    """Per run (method) in `runs`: mean, std, n over its agents of the return and failure rate
+    that `relayjax.evaluate` measured (`summary`: its summary.json), agents matched to runs by
+    the sha256 of their policy files."""
+    from relayjax import checkpoint, relay
+
+    by_sha = {a["sha256"]: a for a in summary["agents"]}
+    out = {}
+    for m, d in runs.items():
+        rows = [by_sha.get(relay.file_sha256(p)) for p in checkpoint.find_policies([d])]
+        rows = [r for r in rows if r is not None]
+        out[m] = {
+            "return": _stats([r["return_mean"] for r in rows]),
+            "failure": _stats([r["failure_rate"] for r in rows]),
+        }
+    return out
+
+
 @dataclasses.dataclass
 class Table4:
     """SAC vs naive vs STA: ordinary return / failure rate, relay failure per stranger group."""
@@ -326,6 +351,7 @@ class Table4:
     cols: list[str]  # methods present, of sac / naive / sta
     ordinary: dict[str, dict[str, tuple[float, float, int]]]
     relay: ablations.AblationTable
+    ordinary_note: str = "the training runs' last evaluation"
 
     def relay_cell(self, row: str, col: str) -> tuple[float, float, int]:
         if row not in self.relay.rows or LABELS[col] not in self.relay.cols:
@@ -337,7 +363,8 @@ class Table4:
         head = ["", *(LABELS[c] for c in self.cols)]
         lines = [
             f"**{env}: ordinary evaluation (d0) and relay failure rate (%) of SAC, the naive "
-            "method and STA** (mean ± std over seeds / over (stranger, test agent) pairs)",
+            "method and STA** (mean ± std over seeds / over (stranger, test agent) pairs; "
+            f"ordinary rows: {self.ordinary_note})",
             "",
             "| " + " | ".join(head) + " |",
             "|" + "---|" * len(head),
@@ -371,7 +398,14 @@ class Table4:
         return rows
 
 
-def table4(pairs: list[dict[str, Any]], runs: dict[str, Path], row_order: Sequence[str]) -> Table4:
+def table4(
+    pairs: list[dict[str, Any]],
+    runs: dict[str, Path],
+    row_order: Sequence[str],
+    evaluation: dict[str, Any] | None = None,
+) -> Table4:
+    """Table 4 from the matrix's pairs; the ordinary rows from `evaluation` (a relayjax.evaluate
+    summary.json) where given, else from the exported policies' own last evaluation."""
     cols = [c for c in ("sac", "naive", "sta") if c in runs]
     is_group = lambda g: lambda p: p["test_group"] == g  # noqa: E731
     relay = ablations.table_from_pairs(
@@ -381,7 +415,11 @@ def table4(pairs: list[dict[str, Any]], runs: dict[str, Path], row_order: Sequen
         [(LABELS[c], is_group(c), "failure_rate") for c in cols],
         row_order=row_order,
     )
-    return Table4(cols, {c: ordinary_stats(runs[c]) for c in cols}, relay)
+    if evaluation is None:
+        return Table4(cols, {c: ordinary_stats(runs[c]) for c in cols}, relay)
+    note = f"{evaluation['episodes']} episodes of up to {evaluation['steps']} steps per agent"
+    ordinary = ordinary_from_evaluation(evaluation, {c: runs[c] for c in cols})
+    return Table4(cols, ordinary, relay, note)
 
 
 def _ratio(a: float, b: float) -> float:
@@ -545,6 +583,7 @@ class Study:
         max_batch: int = 8192,
         agents_per_call: int | None = None,
         tsne: bool = True,
+        ordinary_episodes: int | None = None,
         progress: bool = True,
         command: str | None = None,
         log: Callable[[str], None] | None = None,
@@ -564,6 +603,8 @@ class Study:
             raise ValueError(f"--budget-s must be >= 0, got {budget_s}")
         if naive_agents is not None and naive_agents < 1:
             raise ValueError(f"--naive-agents must be >= 1, got {naive_agents}")
+        if ordinary_episodes is not None and ordinary_episodes < 0:
+            raise ValueError(f"--ordinary-episodes must be >= 0, got {ordinary_episodes}")
         if protocol not in (None, "tiny", "paper"):
             raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
         self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
@@ -585,6 +626,12 @@ class Study:
         self.budget_s = budget_s
         self.bundle = Path(bundle) if bundle else None
         self.max_batch, self.tsne, self.progress = max_batch, tsne, progress
+        # Table 4's ordinary rows: E episodes per agent (0: the runs' own last evaluation); tiny
+        # agents play as many steps as their training evaluations did
+        tiny = preset == "tiny"
+        episodes = 4 if tiny else 100
+        self.ordinary_episodes = episodes if ordinary_episodes is None else ordinary_episodes
+        self.ordinary_steps = 200 if tiny else None
         # tiny: one test agent per relay call, so that adding the naive agent to the matrix
         # reuses the compiled relay program (shapes stay [1, chunk]) instead of compiling again
         self.agents_per_call = agents_per_call or (1 if preset == "tiny" else None)
@@ -769,6 +816,33 @@ class Study:
             rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
             self.log(f"tsne skipped: {rec['error']}")
 
+    def _ordinary_summary(self) -> dict[str, Any] | None:
+        p = self.out / ORDINARY_DIR / "summary.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+    def _ordinary_current(self) -> bool:
+        """ordinary/ evaluated exactly the finished runs' policy files (by sha256, so that a
+        bundle unpacked into another --out counts), with this study's episodes."""
+        from relayjax import relay
+
+        s = self._ordinary_summary()
+        if s is None or s.get("episodes") != self.ordinary_episodes:
+            return False
+        files = self._policy_files(list(self.runs()))
+        return {a["sha256"] for a in s["agents"]} == {relay.file_sha256(p) for p in files}
+
+    def _ordinary(self) -> None:
+        from relayjax import evaluate
+
+        evaluate.evaluate(
+            [str(d) for d in self.runs().values()],
+            episodes=self.ordinary_episodes,
+            steps=self.ordinary_steps,
+            max_batch=self.max_batch,
+            out=self.out / ORDINARY_DIR,
+            progress=self.progress,
+        )
+
     def runs(self) -> dict[str, Path]:
         """Finished runs by method."""
         names = [*self.algos, "sta", "naive"]
@@ -855,6 +929,10 @@ class Study:
         both = ["sta", "naive"]
         self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))
 
+        if self.ordinary_episodes:
+            done = self._ordinary_current()
+            self._stage("ordinary", est["analysis"], done, self._ordinary)
+
         for name, fn in (("q_detection", self._q_detection), ("tsne", self._tsne)):
             if name == "tsne" and not self.tsne:
                 continue
@@ -914,7 +992,8 @@ class Study:
             lines.append((self.mdir / "matrix_failure.md").read_text())
             lines += ["", (self.mdir / "matrix_return.md").read_text(), ""]
             fail_rows = [r["stranger"] for r in read_csv(self.mdir / "matrix_failure.csv")]
-            t4 = table4(pairs, self.runs(), fail_rows)
+            evaluation = self._ordinary_summary() if self._ordinary_current() else None
+            t4 = table4(pairs, self.runs(), fail_rows, evaluation)
             (self.out / "table4.md").write_text(t4.markdown(self.env))
             write_csv(self.out / "table4.csv", t4.csv_rows())
             lines += ["## Table 4: SAC vs the naive method vs STA", "", t4.markdown(self.env)]
@@ -1087,6 +1166,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="test agents per relay call (default: all of an architecture; 1 with --preset tiny)",
     )
+    p.add_argument(
+        "--ordinary-episodes",
+        type=int,
+        default=None,
+        help="Table 4's ordinary rows: relayjax.evaluate episodes per agent (100; 4 with --preset "
+        "tiny; 0: the training runs' own last evaluation)",
+    )
     p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     compile_cache.add_argument(p)
@@ -1122,6 +1208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_batch=args.max_batch,
             agents_per_call=args.agents_per_call,
             tsne=not args.no_tsne,
+            ordinary_episodes=args.ordinary_episodes,
             progress=not args.quiet,
             command=command,
         )

@@ -1,13 +1,16 @@
-"""The reproduction study end to end on the tiny preset: every stage's output, study.md with both
-claims, a second call that recomputes nothing, a budget stop, and a bundle that round-trips."""
+"""The reproduction study end to end on the tiny preset: every stage's output (the ordinary
+evaluation too), study.md with both claims, a second call that recomputes nothing, a budget
+stop, and a bundle that round-trips."""
 
+import json
 import re
 import tarfile
 import time
 
+import numpy as np
 import pytest
 
-from relayjax import relay, study, train
+from relayjax import evaluate, relay, study, train
 
 # One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
 # second algorithm (PPO) goes through the same stages and only adds its compiles (about 4 of the
@@ -29,6 +32,7 @@ def _forbid_work(monkeypatch):
         (relay, "reference_replay"),
         (relay, "iter_relay_chunks"),
         (relay, "relay_evaluate"),
+        (evaluate, "evaluate_policies"),
     ):
         monkeypatch.setattr(mod, name, boom)
 
@@ -122,6 +126,16 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     t4 = (out / "table4.md").read_text()
     assert "ordinary return" in t4 and "| SAC | Naive | STA |" in t4
     assert "relay, stranger sac" in t4
+    # the ordinary rows come from relayjax.evaluate of every run's agents (the tiny preset's
+    # 4 episodes of 200 steps), and they are what the table shows
+    ev = json.loads((out / "ordinary" / "summary.json").read_text())
+    assert (ev["episodes"], ev["steps"], len(ev["agents"])) == (4, 200, 6)
+    assert "ordinary rows: 4 episodes of up to 200 steps per agent" in t4
+    sta_returns = [a["return_mean"] for a in ev["agents"] if a["method"] == "sta"]
+    ordinary = study.ordinary_from_evaluation(ev, {"sta": out / "runs" / "sta"})
+    assert ordinary["sta"]["return"][:2] == pytest.approx(
+        (np.mean(sta_returns), np.std(sta_returns))
+    )
     assert (out / "q_detection" / "detection.md").stat().st_size > 0
     assert (out / "tsne" / "tsne_agents.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "tsne" / "tsne_relay_sta.png").is_file()
@@ -130,6 +144,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert re.search(r"\*\*Claim 1\*\*.*\n(.*\n)*Here: relay \d+\.\d% vs reference \d+\.\d%", md)
     assert re.search(r"\*\*Claim 2\*\*.*\n(.*\n)*Here: relay failure SAC \d+\.\d% vs STA", md)
     assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
+    assert "| ordinary | yes |" in md
     assert "python -m relayjax.study --env hopper" in md
 
     # a second call is a no-op: nothing is trained or rolled out again
