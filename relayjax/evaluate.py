@@ -235,8 +235,9 @@ def evaluate(
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
-        tables.write_csv(d / "evaluation.csv", [r.row() for r in results])
-        tables.write_csv(d / "evaluation_by_method.csv", by_method(results))
+        rows, methods = [r.row() for r in results], by_method(results)
+        tables.write_csv(d / "evaluation.csv", rows)
+        tables.write_csv(d / "evaluation_by_method.csv", methods)
         (d / "evaluation.md").write_text(markdown(results, env.name, steps))
         np.savez(
             d / "episodes.npz",
@@ -251,8 +252,8 @@ def evaluate(
             "steps": steps,
             "seed": seed,
             "group_by": list(group_by),
-            "agents": [r.row() for r in results],
-            "methods": by_method(results),
+            "agents": rows,
+            "methods": methods,
         }
         (d / "summary.json").write_text(json.dumps(summary, indent=1))
     return env, results
