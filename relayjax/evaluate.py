@@ -29,7 +29,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -176,7 +176,14 @@ def by_method(results: Sequence[AgentEval]) -> list[dict[str, Any]]:
     return rows
 
 
-def markdown(results: Sequence[AgentEval], env_name: str, steps: int) -> str:
+def markdown(
+    results: Sequence[AgentEval],
+    env_name: str,
+    steps: int,
+    methods: Sequence[dict[str, Any]] | None = None,
+) -> str:
+    """evaluation.md: the per-agent table, then the per-method one (`methods`: `by_method`'s
+    rows, computed here if not given)."""
     e = len(results[0].returns) if results else 0
     lines = [
         f"**{env_name}: ordinary evaluation, {e} episodes of up to {steps} steps from d0 per "
@@ -200,7 +207,7 @@ def markdown(results: Sequence[AgentEval], env_name: str, steps: int) -> str:
         "failure % (episodes pooled, 95% CI) |",
         "|---|---|---|---|---|",
     ]
-    for m in by_method(results):
+    for m in by_method(results) if methods is None else methods:
         lines.append(
             f"| {m['method']} | {m['agents']} | {m['return_mean']:.0f} ± {m['return_std']:.0f} | "
             f"{100 * m['failure_rate_mean']:.1f} ± {100 * m['failure_rate_std']:.1f} | "
@@ -208,6 +215,16 @@ def markdown(results: Sequence[AgentEval], env_name: str, steps: int) -> str:
             f"{100 * m['failure_pooled_hi95']:.1f}) |"
         )
     return "\n".join(lines) + "\n"
+
+
+class Evaluation(NamedTuple):
+    """What `evaluate` measured: the env, each agent's episodes, the step limit they ran under
+    and evaluation.md's text."""
+
+    env: Env
+    results: list[AgentEval]
+    steps: int
+    report: str
 
 
 def evaluate(
@@ -219,26 +236,27 @@ def evaluate(
     max_batch: int = 8192,
     out: str | os.PathLike | None = None,
     progress: bool = True,
-) -> tuple[Env, list[AgentEval]]:
+) -> Evaluation:
     """Load the policies that `paths` name (files, run directories, zoo specs; one env),
     evaluate them and, given `out`, write evaluation.csv (per agent), evaluation_by_method.csv,
     evaluation.md, episodes.npz (every episode's return, length, termination) and summary.json."""
     env, agents = load_agents(paths, group_by=group_by)
+    steps = int(steps or env.episode_length)
     eps = evaluate_policies(
         env, [a.policy for a in agents], episodes, steps, seed, max_batch, progress
     )
-    steps = int(steps or env.episode_length)
     results = [
         AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *e[:3])
         for a, e in zip(agents, eps, strict=True)
     ]
+    rows, methods = [r.row() for r in results], by_method(results)
+    report = markdown(results, env.name, steps, methods)
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
-        rows, methods = [r.row() for r in results], by_method(results)
         tables.write_csv(d / "evaluation.csv", rows)
         tables.write_csv(d / "evaluation_by_method.csv", methods)
-        (d / "evaluation.md").write_text(markdown(results, env.name, steps))
+        (d / "evaluation.md").write_text(report)
         np.savez(
             d / "episodes.npz",
             agents=np.array([r.label for r in results]),
@@ -256,7 +274,7 @@ def evaluate(
             "methods": methods,
         }
         (d / "summary.json").write_text(json.dumps(summary, indent=1))
-    return env, results
+    return Evaluation(env, results, steps, report)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -285,7 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.max_batch < 1:
             raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
-        env, results = evaluate(
+        ev = evaluate(
             args.agents,
             episodes=args.episodes,
             steps=args.steps,
@@ -298,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print(markdown(results, env.name, int(args.steps or env.episode_length)))
+    print(ev.report)
     if args.out:
         print(f"wrote {args.out}/evaluation.csv, evaluation_by_method.csv, evaluation.md")
     return 0

@@ -80,8 +80,11 @@ def test_cli_writes_per_agent_and_per_method_tables(tmp_path, capsys):
     ep = np.load(out / "episodes.npz")
     assert ep["returns"].shape == (2, EPISODES) and ep["terminated"].dtype == bool
     assert ep["returns"][0].mean() == pytest.approx(agents[0]["return_mean"], rel=1e-6)
-    for f in ("evaluation.csv", "evaluation_by_method.csv", "evaluation.md"):
+    for f in ("evaluation.csv", "evaluation_by_method.csv"):
         assert (out / f).is_file()
+    # the tables printed are evaluation.md's, under the step limit given
+    report = (out / "evaluation.md").read_text()
+    assert report in printed and f"up to {STEPS} steps" in report
     # the training run's own last evaluation is shown beside ours
     assert math.isfinite(agents[0]["train_eval_return"]) and agents[0]["train_eval_episodes"] > 0
 
