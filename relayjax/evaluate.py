@@ -177,14 +177,14 @@ def by_method(results: Sequence[AgentEval]) -> list[dict[str, Any]]:
 
 
 def markdown(
-    results: Sequence[AgentEval],
+    rows: Sequence[dict[str, Any]],
+    methods: Sequence[dict[str, Any]],
     env_name: str,
     steps: int,
-    methods: Sequence[dict[str, Any]] | None = None,
 ) -> str:
-    """evaluation.md: the per-agent table, then the per-method one (`methods`: `by_method`'s
-    rows, computed here if not given)."""
-    e = len(results[0].returns) if results else 0
+    """evaluation.md: the per-agent table (`rows`: `AgentEval.row()` of each agent), then the
+    per-method one (`methods`: `by_method`'s rows)."""
+    e = rows[0]["episodes"] if rows else 0
     lines = [
         f"**{env_name}: ordinary evaluation, {e} episodes of up to {steps} steps from d0 per "
         "agent (the same starts for all)**",
@@ -192,8 +192,7 @@ def markdown(
         "| agent | method | return | failure % (95% CI) | mean length | training's last eval |",
         "|---|---|---|---|---|---|",
     ]
-    for r in results:
-        d = r.row()
+    for d in rows:
         te = d["train_eval_return"]
         train = "-" if not math.isfinite(te) else f"{te:.0f} ({d['train_eval_episodes']} ep.)"
         lines.append(
@@ -207,7 +206,7 @@ def markdown(
         "failure % (episodes pooled, 95% CI) |",
         "|---|---|---|---|---|",
     ]
-    for m in by_method(results) if methods is None else methods:
+    for m in methods:
         lines.append(
             f"| {m['method']} | {m['agents']} | {m['return_mean']:.0f} ± {m['return_std']:.0f} | "
             f"{100 * m['failure_rate_mean']:.1f} ± {100 * m['failure_rate_std']:.1f} | "
@@ -250,7 +249,7 @@ def evaluate(
         for a, e in zip(agents, eps, strict=True)
     ]
     rows, methods = [r.row() for r in results], by_method(results)
-    report = markdown(results, env.name, steps, methods)
+    report = markdown(rows, methods, env.name, steps)
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
