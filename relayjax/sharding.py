@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -49,6 +48,8 @@ from typing import Any
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
+
+from relayjax import xla_cpu
 
 SEED_AXIS = "seed"
 STATE_AXIS = "state"
@@ -64,16 +65,14 @@ def use_cpu_cores(count: int | None = None) -> bool:
     changes; on a GPU `jax.devices()` is still the GPUs. Must run before jax starts its backends
     (before any jax operation); after that it changes nothing. Returns whether it was applied.
     """
-    if count is None:  # the cores this process may use (a container's share, say)
-        has = hasattr(os, "sched_getaffinity")
-        count = len(os.sched_getaffinity(0)) if has else (os.cpu_count() or 1)
-    count = int(count)
+    count = xla_cpu.cores() if count is None else int(count)
     if count < 1:
         raise ValueError(f"CPU device count {count}; allowed: an int >= 1")
     try:
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # backends already started: the device count is fixed
         return False
+    xla_cpu.widen_pool(count)  # else `count` devices' Choleskys can deadlock jaxlib 0.10's pool
     return True
 
 

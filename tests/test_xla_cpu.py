@@ -87,3 +87,75 @@ def test_the_program_does_hang_without_the_workaround():
     # catch the workaround going missing (a finished run here means the program no longer
     # reproduces the hang: make it harder, or drop the workaround if jaxlib fixed it)
     assert not _run(f"--{xla_cpu.FLAG}=true", timeout=30)
+
+
+# The same wait across devices: a Cholesky sharded over two CPU devices, on a process pinned to
+# two cores. Each device's share runs on a worker of the one pool, so on a 2-thread pool both
+# workers wait and nothing runs the pieces. use_cpu_cores widens the pool to 3 threads.
+_TWO_DEVICES = textwrap.dedent(
+    """
+    import os
+    os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:2])
+    import relayjax
+    from relayjax import sharding
+    import jax, jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    assert sharding.use_cpu_cores(2)
+    print("PJRT_NPROC", os.environ.get("PJRT_NPROC"))
+    rows = NamedSharding(jax.make_mesh((2,), ("d",)), P("d"))
+
+    @jax.jit
+    def f(a):
+        x = jnp.tanh(a)
+        return jnp.linalg.cholesky(x @ jnp.swapaxes(x, -1, -2) + 9 * jnp.eye(9)).sum((-1, -2))
+
+    a = jax.device_put(jax.random.normal(jax.random.key(0), (8192, 9, 9)), rows)
+    for _ in range(300):
+        jax.block_until_ready(f(a))
+    print("done")
+    """
+)
+
+
+def _run_two_devices(pjrt_nproc: str | None, timeout: float) -> str | None:
+    """The program's output, or None if it hung for `timeout` seconds."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    for k in ("XLA_FLAGS", "PJRT_NPROC"):
+        env.pop(k, None)
+    if pjrt_nproc is not None:
+        env["PJRT_NPROC"] = pjrt_nproc
+    cmd = [sys.executable, "-c", _TWO_DEVICES]
+    try:
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_widen_pool_only_where_devices_fill_it():
+    env: dict[str, str] = {}
+    assert not xla_cpu.widen_pool(1, env) and env == {}
+    mine = {"PJRT_NPROC": "2"}
+    assert not xla_cpu.widen_pool(64, mine) and mine == {"PJRT_NPROC": "2"}
+    many = xla_cpu.cores() + 1  # more devices than cores: no spare thread without the fix
+    assert xla_cpu.widen_pool(many, env) == xla_cpu.needs_workaround()
+    if env:
+        assert env == {"PJRT_NPROC": str(many + 1)}
+
+
+@pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
+def test_two_cpu_devices_do_not_hang():
+    out = _run_two_devices(None, timeout=120)
+    assert out is not None, "a Cholesky sharded over 2 CPU devices hung on a 2-core process"
+    assert "PJRT_NPROC 3" in out and "done" in out
+
+
+@pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
+def test_two_cpu_devices_hang_on_a_two_thread_pool():
+    # the control: the user's PJRT_NPROC=2 is kept, and the program hangs, so the test above
+    # would catch widen_pool going missing
+    assert _run_two_devices("2", timeout=30) is None
