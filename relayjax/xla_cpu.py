@@ -99,7 +99,9 @@ def widen_pool(devices: int, environ: MutableMapping[str, str] | None = None) ->
     one device, where PJRT_NPROC is set already (the user's choice), or on jaxlib versions
     without the hang. Returns whether it set PJRT_NPROC."""
     environ = os.environ if environ is None else environ
-    if devices < 2 or "PJRT_NPROC" in environ or cores() > devices or not needs_workaround():
+    if devices < 2 or "PJRT_NPROC" in environ or not needs_workaround():
+        return False
+    if cores() > devices:
         return False
     environ["PJRT_NPROC"] = str(devices + 1)
     return True

@@ -34,25 +34,24 @@ _TWO_CHOLESKYS = textwrap.dedent(
 )
 
 
-def _output(program: str, env_vars: dict[str, str], timeout: float) -> str | None:
-    """`program`'s stdout, run with `env_vars` and neither XLA_FLAGS nor PJRT_NPROC from ours,
-    or None if it hung for `timeout` seconds."""
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PJRT_NPROC")}
-    env.update(JAX_PLATFORMS="cpu", **env_vars)
-    cmd = [sys.executable, "-c", program]
-    try:
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return None
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
-
-
 def _run(xla_flags: str | None, timeout: float) -> bool:
-    """Whether the two-Cholesky program finished on a 2-thread pool within `timeout` seconds."""
-    flags = {} if xla_flags is None else {"XLA_FLAGS": xla_flags}
-    out = _output(_TWO_CHOLESKYS, {"PJRT_NPROC": "2", **flags}, timeout)
-    return out is not None and "done" in out
+    """Whether the program finished within `timeout` seconds (False: it hung)."""
+    env = {**os.environ, "PJRT_NPROC": "2", "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", _TWO_CHOLESKYS],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
+    except subprocess.TimeoutExpired:
+        return False
+    assert out.returncode == 0, out.stderr[-2000:]
+    return "done" in out.stdout
 
 
 def test_with_flag_respects_the_users_setting():
@@ -119,6 +118,22 @@ _TWO_DEVICES = textwrap.dedent(
 )
 
 
+def _run_two_devices(pjrt_nproc: str | None, timeout: float) -> str | None:
+    """The program's output, or None if it hung for `timeout` seconds."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    for k in ("XLA_FLAGS", "PJRT_NPROC"):
+        env.pop(k, None)
+    if pjrt_nproc is not None:
+        env["PJRT_NPROC"] = pjrt_nproc
+    cmd = [sys.executable, "-c", _TWO_DEVICES]
+    try:
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
 def test_widen_pool_only_where_devices_fill_it():
     env: dict[str, str] = {}
     assert not xla_cpu.widen_pool(1, env) and env == {}
@@ -131,16 +146,16 @@ def test_widen_pool_only_where_devices_fill_it():
 
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
-@pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
 def test_two_cpu_devices_do_not_hang():
-    out = _output(_TWO_DEVICES, {}, timeout=120)
+    out = _run_two_devices(None, timeout=120)
     assert out is not None, "a Cholesky sharded over 2 CPU devices hung on a 2-core process"
     assert "PJRT_NPROC 3" in out and "done" in out
 
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
-@pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
 def test_two_cpu_devices_hang_on_a_two_thread_pool():
     # the control: the user's PJRT_NPROC=2 is kept, and the program hangs, so the test above
     # would catch widen_pool going missing
-    assert _output(_TWO_DEVICES, {"PJRT_NPROC": "2"}, timeout=30) is None
+    assert _run_two_devices("2", timeout=30) is None
