@@ -22,16 +22,16 @@ off, the thunk graph orders them and the hang goes away. Measured on the 2-core 
 - a 20k-step SAC run on Hopper (`--preset cpu`) took 32.1 s with the scheduler off and 32.5 s
   with it on, and reached the same evaluation return to the last digit.
 
-The same wait hangs across devices, which the scheduler cannot order: with the CPU split into D
-jax devices (`relayjax.sharding.use_cpu_cores`, one per core by default), each device's program
-runs on a worker of the one shared pool, and D devices factorising at once fill a D-thread pool
-with waiters. The Walker2d zoo's relay matrix (2 CPU devices, 2 cores) stopped that way at 0% CPU
-for 30 min on 2026-12-18, with both pool workers in `ParallelBatchMap`; a 2-device sharded
-Cholesky (`tests/test_xla_cpu.py`) hangs within seconds on a 2-thread pool and finishes 300 calls
-in 5 s on a 3-thread one. `widen_pool(D)` makes the pool D + 1 threads (PJRT_NPROC) where it
-would have D or fewer, so one worker is always left to run the pieces. The spare thread costs
-a little: the Hopper zoo's relay command (README, 2 CPU devices) took 23.9 and 24.0 s with it and
-22.7 and 20.0 s without, with the same matrix.
+The same wait hangs across devices, which the scheduler cannot order: with the CPU split into D jax
+devices (`relayjax.sharding.use_cpu_cores`, one per core by default), each device's program runs on
+a worker of the one shared pool, and D devices factorising at once fill a D-thread pool with
+waiters. The Walker2d zoo's relay matrix (2 CPU devices, 2 cores) stopped that way at 0% CPU for 30
+min on 2026-12-18, with both pool workers in `ParallelBatchMap`; a 2-device sharded Cholesky
+(`tests/test_xla_cpu.py`) hung within a second on a 2-thread pool (after 42 calls at most, in six
+runs with both cores busy) and made 300 calls in 5 s on a 3-thread one. `widen_pool(D)` makes the
+pool D + 1 threads (PJRT_NPROC) where it would have D or fewer, so one worker is always left to run
+the pieces. The spare thread costs a little: the Hopper zoo's relay command (README, 2 CPU devices)
+took 23.9 and 24.0 s with it and 22.7 and 20.0 s without, with the same matrix.
 
 `apply()` adds `--xla_cpu_enable_concurrency_optimized_scheduler=false` to `XLA_FLAGS`, once, at
 `import relayjax`, before anything starts jax's backends (XLA reads the variable then). It does
@@ -99,9 +99,7 @@ def widen_pool(devices: int, environ: MutableMapping[str, str] | None = None) ->
     one device, where PJRT_NPROC is set already (the user's choice), or on jaxlib versions
     without the hang. Returns whether it set PJRT_NPROC."""
     environ = os.environ if environ is None else environ
-    if devices < 2 or "PJRT_NPROC" in environ or not needs_workaround():
-        return False
-    if cores() > devices:
+    if devices < 2 or "PJRT_NPROC" in environ or cores() > devices or not needs_workaround():
         return False
     environ["PJRT_NPROC"] = str(devices + 1)
     return True

@@ -9,13 +9,22 @@ import pytest
 
 from relayjax import xla_cpu
 
-# Two independent batched Cholesky factorisations in one program, each after a parallel kernel:
-# on a 2-thread intra-op pool (PJRT_NPROC=2) both workers end up waiting in jaxlib's
+# Each hang program below calls its jitted function for SECONDS of wall time and then prints
+# "done". Whether a call hangs is a race (two pool workers must both be waiting in jaxlib's
+# ParallelBatchMap at once), so the programs make many calls rather than a fixed few: on the
+# 2-core VM, with both cores busy with other work (CI runs two test files at once), the
+# four-Cholesky program hung within 41 calls (about 1 s) in six runs out of six, and the
+# two-device one within 42 (0.6 s), where a program of two Choleskys and 200 calls had once
+# finished. A control whose program has not hung after SECONDS has failed.
+SECONDS = 10
+
+# Four independent batched Cholesky factorisations in one program, each after a parallel
+# kernel: on a 2-thread intra-op pool (PJRT_NPROC=2) two workers end up waiting in
 # ParallelBatchMap and the program never returns, unless relayjax.xla_cpu's flag is set.
-# 200 calls take about 2 s when they do not hang.
-_TWO_CHOLESKYS = textwrap.dedent(
-    """
+_FOUR_CHOLESKYS = textwrap.dedent(
+    f"""
     import relayjax  # first: it sets XLA_FLAGS
+    import time
     import jax, jax.numpy as jnp
 
     def spd(x):
@@ -23,35 +32,37 @@ _TWO_CHOLESKYS = textwrap.dedent(
         return x @ jnp.swapaxes(x, -1, -2) + 9 * jnp.eye(x.shape[-1])
 
     @jax.jit
-    def f(a, b):
-        return jnp.linalg.cholesky(spd(a)).sum(), jnp.linalg.cholesky(spd(2 * b)).sum()
+    def f(xs):
+        return [jnp.linalg.cholesky(spd(k * x)).sum() for k, x in enumerate(xs, 1)]
 
-    a, b = (jax.random.normal(jax.random.key(i), (4096, 9, 9)) for i in range(2))
-    for _ in range(200):
-        jax.block_until_ready(f(a, b))
+    xs = [jax.random.normal(jax.random.key(i), (4096, 9, 9)) for i in range(4)]
+    start = time.monotonic()
+    while time.monotonic() - start < {SECONDS}:
+        jax.block_until_ready(f(xs))
     print("done")
     """
 )
 
 
-def _run(xla_flags: str | None, timeout: float) -> bool:
-    """Whether the program finished within `timeout` seconds (False: it hung)."""
-    env = {**os.environ, "PJRT_NPROC": "2", "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
-    if xla_flags is not None:
-        env["XLA_FLAGS"] = xla_flags
+def _output(program: str, env_vars: dict[str, str], timeout: float) -> str | None:
+    """`program`'s stdout, run with `env_vars` and neither XLA_FLAGS nor PJRT_NPROC from ours,
+    or None if it hung for `timeout` seconds."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PJRT_NPROC")}
+    env.update(JAX_PLATFORMS="cpu", **env_vars)
+    cmd = [sys.executable, "-c", program]
     try:
-        out = subprocess.run(
-            [sys.executable, "-c", _TWO_CHOLESKYS],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-        )
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        return False
+        return None
     assert out.returncode == 0, out.stderr[-2000:]
-    return "done" in out.stdout
+    return out.stdout
+
+
+def _finishes(xla_flags: str | None, timeout: float) -> bool:
+    """Whether the four-Cholesky program finished on a 2-thread pool within `timeout` seconds."""
+    flags = {} if xla_flags is None else {"XLA_FLAGS": xla_flags}
+    out = _output(_FOUR_CHOLESKYS, {"PJRT_NPROC": "2", **flags}, timeout)
+    return out is not None and "done" in out
 
 
 def test_with_flag_respects_the_users_setting():
@@ -78,23 +89,24 @@ def test_apply_sets_xla_flags_once():
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 def test_importing_relayjax_avoids_the_hang():
-    assert _run(None, timeout=120), "two concurrent Choleskys hung although relayjax set the flag"
+    assert _finishes(None, timeout=120), "concurrent Choleskys hung although relayjax set the flag"
 
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 def test_the_program_does_hang_without_the_workaround():
     # the control: with the scheduler back on, the same program hangs, so the test above would
     # catch the workaround going missing (a finished run here means the program no longer
-    # reproduces the hang: make it harder, or drop the workaround if jaxlib fixed it)
-    assert not _run(f"--{xla_cpu.FLAG}=true", timeout=30)
+    # reproduces the hang: make it harder, or drop the workaround if jaxlib fixed it). The
+    # timeout leaves 20 s for the interpreter and jax to start on a busy machine.
+    assert not _finishes(f"--{xla_cpu.FLAG}=true", timeout=SECONDS + 20)
 
 
 # The same wait across devices: a Cholesky sharded over two CPU devices, on a process pinned to
 # two cores. Each device's share runs on a worker of the one pool, so on a 2-thread pool both
 # workers wait and nothing runs the pieces. use_cpu_cores widens the pool to 3 threads.
 _TWO_DEVICES = textwrap.dedent(
-    """
-    import os
+    f"""
+    import os, time
     os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:2])
     import relayjax
     from relayjax import sharding
@@ -111,27 +123,12 @@ _TWO_DEVICES = textwrap.dedent(
         return jnp.linalg.cholesky(x @ jnp.swapaxes(x, -1, -2) + 9 * jnp.eye(9)).sum((-1, -2))
 
     a = jax.device_put(jax.random.normal(jax.random.key(0), (8192, 9, 9)), rows)
-    for _ in range(300):
+    start = time.monotonic()
+    while time.monotonic() - start < {SECONDS}:
         jax.block_until_ready(f(a))
     print("done")
     """
 )
-
-
-def _run_two_devices(pjrt_nproc: str | None, timeout: float) -> str | None:
-    """The program's output, or None if it hung for `timeout` seconds."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    for k in ("XLA_FLAGS", "PJRT_NPROC"):
-        env.pop(k, None)
-    if pjrt_nproc is not None:
-        env["PJRT_NPROC"] = pjrt_nproc
-    cmd = [sys.executable, "-c", _TWO_DEVICES]
-    try:
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return None
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
 
 
 def test_widen_pool_only_where_devices_fill_it():
@@ -146,16 +143,16 @@ def test_widen_pool_only_where_devices_fill_it():
 
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
+@pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
 def test_two_cpu_devices_do_not_hang():
-    out = _run_two_devices(None, timeout=120)
+    out = _output(_TWO_DEVICES, {}, timeout=120)
     assert out is not None, "a Cholesky sharded over 2 CPU devices hung on a 2-core process"
     assert "PJRT_NPROC 3" in out and "done" in out
 
 
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
+@pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
 def test_two_cpu_devices_hang_on_a_two_thread_pool():
     # the control: the user's PJRT_NPROC=2 is kept, and the program hangs, so the test above
     # would catch widen_pool going missing
-    assert _run_two_devices("2", timeout=30) is None
+    assert _output(_TWO_DEVICES, {"PJRT_NPROC": "2"}, timeout=SECONDS + 20) is None
