@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from relayjax import xla_cpu
+
 # compile-bound: see conftest.cheap_compiles
 pytestmark = pytest.mark.cheap_compile
 
@@ -40,6 +42,8 @@ def _child(what: str) -> tuple[dict, str]:
             int(jax.config.values["jax_disable_most_optimizations"])
         ),
     )
+    # NDEV devices on fewer cores: the spare pool thread that use_cpu_cores gives them
+    xla_cpu.widen_pool(NDEV, env)
     proc = subprocess.run(
         [sys.executable, __file__, what], env=env, cwd=ROOT, capture_output=True, text=True
     )
