@@ -2,7 +2,7 @@
 and bools exactly, floats up to rounding: ROUNDING below).
 
 XLA's device count is fixed when jax starts, so the multi-device checks run in a child process
-(this file run as a script) with `--xla_force_host_platform_device_count=4`: 4 CPU devices. The
+(this file run as a script) that splits the CPU into 4 devices with `sharding.use_cpu_cores`. The
 child computes each result sharded over the 4 devices and again on one device, and prints a json
 summary that the tests check. Sizes are the smallest that exercise the code (inverted_pendulum,
 tiny networks), since compiling dominates on a CPU.
@@ -18,8 +18,6 @@ from pathlib import Path
 
 import pytest
 
-from relayjax import xla_cpu
-
 # compile-bound: see conftest.cheap_compiles
 pytestmark = pytest.mark.cheap_compile
 
@@ -33,7 +31,6 @@ def _child(what: str) -> tuple[dict, str]:
 
     env = dict(os.environ)
     env.update(
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
         RELAYJAX_JAX_CACHE=CACHE,
         JAX_PLATFORMS="cpu",
         XLA_PYTHON_CLIENT_PREALLOCATE="false",
@@ -42,8 +39,7 @@ def _child(what: str) -> tuple[dict, str]:
             int(jax.config.values["jax_disable_most_optimizations"])
         ),
     )
-    # NDEV devices on fewer cores: the spare pool thread that use_cpu_cores gives them
-    xla_cpu.widen_pool(NDEV, env)
+    env.pop("XLA_FLAGS", None)  # ours (cheap compiles, say) are not the child's
     proc = subprocess.run(
         [sys.executable, __file__, what], env=env, cwd=ROOT, capture_output=True, text=True
     )
@@ -357,5 +353,9 @@ def _run_train() -> dict:
 
 
 if __name__ == "__main__":
+    from relayjax import sharding
+
+    # as the CLIs do it, PJRT_NPROC (the pool's spare thread) included
+    assert sharding.use_cpu_cores(NDEV), "jax's backends started before the child split the CPU"
     result = {"relay": _run_relay, "train": _run_train}[sys.argv[1]]()
     print("RESULT " + json.dumps(result), flush=True)
