@@ -85,8 +85,11 @@ def test_atla_learns_inverted_pendulum(pendulum, trained, evaluate):
             evaluate(parts.params, parts.normalizer, st.adversary.params["policy"], 0.0, 0.0)
         )
     print(f"ATLA pendulum clean eval returns {rets}")
-    # both phases ran: agent-phase and adversary-phase episodes were counted
-    assert np.all(history[-1]["episodes"] > 0) and np.all(history[-1]["adv_episodes"] > 0)
+    # both phases ran: each seed finished episodes in agent and in adversary phases. Summed over
+    # the run, not read off the last chunk: once the pole stays up for the whole 1,000-step
+    # episode, a chunk can end no episode of a phase (the first seed in a 2026-12-20 CI run: none).
+    for k in ("episodes", "adv_episodes"):
+        assert np.all(sum(h[k] for h in history) > 0), k
     random_return = 10.0  # a uniform random policy: ~4-7 (tests/test_ppo.py measures it)
     for r in rets:
         assert r > 10 * random_return
