@@ -223,8 +223,16 @@ def test_learns_inverted_pendulum(pendulum, setup, trained, evaluate):
     rets = [
         evaluate(agent.export(cfg, pendulum, _seed(state, i)))["eval_return"] for i in range(SEEDS)
     ]
-    ep = lambda m: m["return_sum"] / np.maximum(m["episodes"], 1)  # noqa: E731
-    first, last = ep(history[0]), ep(history[-1])
+    # The late training return is read over enough trailing chunks that every env ended an
+    # episode in them (one episode is at most episode_length steps): once the pole stays up, the
+    # envs truncate in step at every 1,000th step and a single chunk (160 steps) may end none.
+    tail = -(-pendulum.episode_length * cfg.num_envs // cfg.steps_per_chunk)
+
+    def ep(ms):  # mean training return over the episodes that ended in chunks `ms`
+        return sum(m["return_sum"] for m in ms) / np.maximum(sum(m["episodes"] for m in ms), 1)
+
+    first, last = ep(history[:1]), ep(history[-tail:])
+    assert np.all(sum(m["episodes"] for m in history[-tail:]) >= cfg.num_envs)
     print(f"random {rand_ret:.1f}; trained {rets}; training return {first} -> {last}")
     assert rand_ret < 20
     for r in rets:  # every seed clearly above random, and on average near the maximum
