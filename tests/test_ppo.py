@@ -231,8 +231,9 @@ def test_learns_inverted_pendulum(pendulum, setup, trained, evaluate):
     def ep(ms):  # mean training return over the episodes that ended in chunks `ms`
         return sum(m["return_sum"] for m in ms) / np.maximum(sum(m["episodes"] for m in ms), 1)
 
-    first, last = ep(history[:1]), ep(history[-tail:])
-    assert np.all(sum(m["episodes"] for m in history[-tail:]) >= cfg.num_envs)
+    late = history[-tail:]
+    first, last = ep(history[:1]), ep(late)
+    assert np.all(sum(m["episodes"] for m in late) >= cfg.num_envs)
     print(f"random {rand_ret:.1f}; trained {rets}; training return {first} -> {last}")
     assert rand_ret < 20
     for r in rets:  # every seed clearly above random, and on average near the maximum
