@@ -6,7 +6,8 @@
     python benchmarks/bench_sac.py --quick --out /tmp/sac_quick.json            # CPU smoke test
 
 Each call adds its results to the JSON file at --out (so the parts can run as separate commands
-under a per-command time limit) and prints a compact table.
+under a per-command time limit) and prints a compact table. Parts that ran in separate calls
+(each with its own --out) are put together with `--merge A.json B.json --parts '' --out C.json`.
 
 Parts (per env):
   brax     brax's SAC on the MJX env: 128 envs, batch 512, 64 gradient updates per vectorised step
@@ -16,9 +17,14 @@ Parts (per env):
   ours     relayjax SAC through relayjax.train's jitted population programs, same settings (lr,
            discount, reward scale, tau = 1 - polyak, replay 2^20, min replay 8192 filled by the
            policy itself, learned temperature with brax's target entropy -A/2).
-  pop      our steps/s per seed with --pop-seeds seeds in one program vs one seed.
+  pop      our steps/s per seed with --pop-seeds seeds in one program vs one seed, and the
+           population again with 1 update per vectorised step, which splits the population's
+           extra time between the physics of more envs and the seeds' updates.
   profile  where our time goes: a chunk with 64 updates per vectorised step vs one with 1
            (env step + collection + 1 update), giving the cost of one gradient update.
+  brax_profile  the same split for brax: a short `sac.train` run with 1 update per vectorised
+           step (--profile-steps env steps); with the brax part's steps/s it gives brax's cost
+           of one update, to set against ours.
 
 Timing: steady-state env steps/s after compilation (block_until_ready around whole chunks /
 epochs); compile time separately; "train wall" excludes evaluation for both. The return
@@ -232,6 +238,20 @@ def steady_sps(env_name, s, seeds, chunk_iters, repeats) -> dict[str, float]:
     }
 
 
+def split_update_cost(
+    full_s: float, lean_s: float, chunk_iters: int, updates: int
+) -> dict[str, float]:
+    """Per vectorised step: the time with `updates` updates and with 1, split into the cost of
+    one update and the rest (env step, collection, replay insert, one update)."""
+    it_full, it_lean = full_s / chunk_iters, lean_s / chunk_iters
+    return {
+        "iteration_s": it_full,
+        "env_and_one_update_s": it_lean,
+        "per_update_s": (it_full - it_lean) / max(updates - 1, 1),
+        "update_share": 1.0 - it_lean / it_full,
+    }
+
+
 def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:
     before = [r["return"] for r in curve if r["wall_s"] <= wall + 1e-9]
     return before[-1] if before else None
@@ -256,7 +276,13 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated unroll factors of our update loop to try in 'ours' (the first is "
         "the one compared with brax and used by pop / profile), e.g. 1,4",
     )
+    p.add_argument(
+        "--profile-steps", type=float, default=2e5, help="env steps of the brax_profile run"
+    )
     p.add_argument("--out", default=None, help="JSON file to add results to")
+    p.add_argument(
+        "--merge", nargs="*", default=[], help="JSON files of earlier calls whose runs to add"
+    )
     p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
     args = p.parse_args(argv)
 
@@ -270,9 +296,13 @@ def main(argv: list[str] | None = None) -> None:
     repeats = 2 if args.quick else args.repeats
     envs = ["hopper"] if args.quick else [e.strip() for e in args.envs.split(",") if e.strip()]
     parts = [x.strip() for x in args.parts.split(",") if x.strip()]
-    bad = sorted(set(parts) - {"brax", "ours", "pop", "profile"})
+    allowed = ("brax", "ours", "pop", "profile", "brax_profile")
+    bad = sorted(set(parts) - set(allowed))
     if bad:
-        raise SystemExit(f"error: unknown parts {bad}; choose from brax, ours, pop, profile")
+        raise SystemExit(f"error: unknown parts {bad}; choose from {', '.join(allowed)}")
+    missing = [m for m in args.merge if not Path(m).is_file()]
+    if missing:
+        raise SystemExit(f"error: --merge files not found: {', '.join(missing)}")
     for e in envs:
         make_env(e)  # a bad name fails here, before any work
 
@@ -280,16 +310,42 @@ def main(argv: list[str] | None = None) -> None:
     if args.out and Path(args.out).exists():
         results = json.loads(Path(args.out).read_text())
     results.setdefault("runs", {})
-    results["device"] = device_info()
-    results["settings"] = {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()}
+    others = [json.loads(Path(m).read_text()) for m in args.merge]
+    here = device_info() if parts else None
+    cards = {r["device"].get("device") for r in [results, *others] if r.get("device")}
+    cards |= {here.get("device")} if here else set()
+    if len(cards) > 1:
+        raise SystemExit(
+            f"error: results from different cards ({', '.join(sorted(map(str, cards)))}) do not "
+            "compare; write them to separate files"
+        )
+    for other in others:
+        for env_name, parts_of in other.get("runs", {}).items():
+            results["runs"].setdefault(env_name, {}).update(parts_of)
+        for key in ("device", "settings"):
+            results.setdefault(key, other.get(key))
+    if here:  # the parts run here, with these settings
+        results["device"] = here
+        results["settings"] = {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()}
 
     def save() -> None:
         if args.out:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(json.dumps(results, indent=1, default=float))
 
-    for env_name in envs:
+    timed: dict[tuple[str, int, int], dict[str, float]] = {}
+
+    def timed_sps(env_name: str, updates: int, seeds: int) -> dict[str, float]:
+        # pop and profile share their 1-seed program: time it once per call
+        key = (env_name, updates, seeds)
+        if key not in timed:
+            settings = {**s, "updates_per_step": updates}
+            timed[key] = steady_sps(env_name, settings, seeds, chunk_iters, repeats)
+        return timed[key]
+
+    for env_name in envs if parts else []:
         r = results["runs"].setdefault(env_name, {})
+        ups = s["updates_per_step"]
         if "brax" in parts:
             print(f"[{env_name}] brax SAC, {steps} steps", flush=True)
             r["brax"] = run_brax(env_name, s, steps, evals, 128 if not args.quick else 4)
@@ -305,28 +361,29 @@ def main(argv: list[str] | None = None) -> None:
                 save()
         if "pop" in parts:
             print(f"[{env_name}] population: {pop_seeds} seeds vs 1", flush=True)
-            one = steady_sps(env_name, s, 1, chunk_iters, repeats)
-            many = steady_sps(env_name, s, pop_seeds, chunk_iters, repeats)
+            one = timed_sps(env_name, ups, 1)
+            many = timed_sps(env_name, ups, pop_seeds)
+            many_lean = timed_sps(env_name, 1, pop_seeds)
             r["pop"] = {
                 "one": one,
                 "many": many,
+                "many_lean": many_lean,
                 "per_seed_ratio": many["sps_per_seed"] / one["sps_per_seed"],
+                "many_split": split_update_cost(
+                    many["chunk_s"], many_lean["chunk_s"], chunk_iters, ups
+                ),
             }
             save()
         if "profile" in parts:
-            u = s["updates_per_step"]
-            print(f"[{env_name}] profile: {u} updates per vectorised step vs 1", flush=True)
-            full = steady_sps(env_name, s, 1, chunk_iters, repeats)
-            lean = steady_sps(env_name, {**s, "updates_per_step": 1}, 1, chunk_iters, repeats)
-            it_full = full["chunk_s"] / chunk_iters
-            it_lean = lean["chunk_s"] / chunk_iters
-            per_update = (it_full - it_lean) / max(s["updates_per_step"] - 1, 1)
-            r["profile"] = {
-                "iteration_s": it_full,
-                "env_and_one_update_s": it_lean,
-                "per_update_s": per_update,
-                "update_share": 1.0 - it_lean / it_full,
-            }
+            print(f"[{env_name}] profile: {ups} updates per vectorised step vs 1", flush=True)
+            full, lean = timed_sps(env_name, ups, 1), timed_sps(env_name, 1, 1)
+            r["profile"] = split_update_cost(full["chunk_s"], lean["chunk_s"], chunk_iters, ups)
+            save()
+        if "brax_profile" in parts:
+            print(f"[{env_name}] brax SAC with 1 update per vectorised step", flush=True)
+            psteps = int(2_000 if args.quick else args.profile_steps)
+            lean_run = run_brax(env_name, {**s, "updates_per_step": 1}, psteps, 2, 4)
+            r["brax_lean"] = {"steps": psteps, "steps_per_s": lean_run["steps_per_s"]}
             save()
 
     rows = []
@@ -351,6 +408,15 @@ def main(argv: list[str] | None = None) -> None:
             row["pop/seed ratio"] = r["pop"]["per_seed_ratio"]
         if "profile" in r:
             row["update share"] = r["profile"]["update_share"]
+            row["ours ms/update"] = 1e3 * r["profile"]["per_update_s"]
+        if "pop" in r and "many_split" in r["pop"]:
+            row["pop ms/update"] = 1e3 * r["pop"]["many_split"]["per_update_s"]
+            row["pop env ms"] = 1e3 * r["pop"]["many_split"]["env_and_one_update_s"]
+        if b and "brax_lean" in r:
+            n, u = s["num_envs"], s["updates_per_step"]
+            it_full, it_lean = n / b["steps_per_s"], n / r["brax_lean"]["steps_per_s"]
+            r["brax_split"] = split_update_cost(it_full, it_lean, 1, u)
+            row["brax ms/update"] = 1e3 * r["brax_split"]["per_update_s"]
         rows.append(row)
         for key in sorted(k for k in r if k.startswith("ours_unroll")):
             v = r[key]
@@ -360,7 +426,7 @@ def main(argv: list[str] | None = None) -> None:
     save()
     cols = ["env", "brax sps", "ours sps", "speedup", "ours compile s", "same wall s"]
     cols += ["brax ret@wall", "ours ret@wall", "brax ret", "ours ret", "pop/seed ratio"]
-    cols += ["update share"]
+    cols += ["update share", "ours ms/update", "brax ms/update", "pop ms/update", "pop env ms"]
     print(f"device: {results['device'].get('device')}  steps: {steps}")
     print_table(rows, [c for c in cols if any(c in x for x in rows)])
 
