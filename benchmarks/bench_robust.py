@@ -4,9 +4,10 @@
     python benchmarks/bench_robust.py --quick                        # CPU smoke test
 
 Each algorithm trains a population of `--seeds` agents (vmapped, as `relayjax.train` does) with
-its `default` preset for the env and the same agent budget (`--steps` agent env steps; ATLA's
-adversary phase collects as many steps again, reported as total_steps). Every agent is then
-evaluated with its deterministic policy on `--eval-episodes` episodes from d0:
+its `default` preset for the env (fields changed by `--set`, the same for every algorithm) and the
+same agent budget (`--steps` agent env steps; ATLA's adversary phase collects as many steps
+again, reported as total_steps). Every agent is then evaluated with its deterministic policy on
+`--eval-episodes` episodes from d0:
 
   clean     no perturbation
   random    uniform noise in the l_inf ball of radius eps (normalised-observation units)
@@ -40,6 +41,7 @@ from relayjax import rollout  # noqa: E402
 from relayjax.agents import atla, attacks, get_agent, ppo  # noqa: E402
 from relayjax.agents.base import replace_config  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
+from relayjax.train import add_overrides_flag, parse_overrides  # noqa: E402
 
 ALGOS = ("ppo", "sappo", "atla")
 
@@ -138,6 +140,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=32)
+    add_overrides_flag(
+        p,
+        "change a config field of every algorithm's preset (and so of the learned attacker's), "
+        "e.g. --set batch_size=64 (repeatable; --steps sets total_steps)",
+    )
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
@@ -146,6 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     preset = "tiny" if args.quick else "default"
     eps = args.eps if args.eps is not None else atla.ATLA_EPS.get(args.env, 0.1)
     results: dict[str, Any] = {"device": device_info(), "env": args.env, "eps": eps, "runs": []}
+    results["overrides"] = list(args.overrides)
     rows = []
     for algo in args.algos:
         agent = get_agent(algo)
@@ -154,7 +162,8 @@ def main(argv: list[str] | None = None) -> None:
             args.steps or (4096 if args.quick else ppo.default_config(args.env).total_steps)
         )
         total = agent_steps * (2 if algo == "atla" else 1)
-        cfg = agent.check(replace_config(cfg, {"total_steps": total}))
+        overrides = {**parse_overrides(cfg, args.overrides), "total_steps": total}
+        cfg = agent.check(replace_config(cfg, overrides))
         print(f"{algo} on {args.env}: {agent_steps:,d} agent steps ({total:,d} env steps)")
         state, wall, curve = train_population(algo, env, cfg, args.seeds, args.seed)
         learner = agent_learner(algo, state)

@@ -126,6 +126,14 @@ def config_from_dict(agent: Any, d: dict[str, Any]) -> Any:
     return agent.config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
+def add_overrides_flag(parser: argparse.ArgumentParser, help: str) -> None:
+    """The repeatable `--set KEY=VALUE` flag, collected in `args.overrides` for
+    `parse_overrides`."""
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
+    )
+
+
 def parse_overrides(cfg: Any, items: Sequence[str]) -> dict[str, Any]:
     """`KEY=VALUE` strings to typed config overrides, e.g. hidden=64,64 lr=3e-4 learn_alpha=false.
 
@@ -872,13 +880,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"hyperparameter preset: {', '.join(PRESETS)}. default: sized for a GPU (the "
         "default); paper: Spinning Up's setting; cpu: a few minutes on a 2-core CPU; tiny: tests",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="change a config field, e.g. --set hidden=64,64 --set learn_alpha=false (repeatable)",
+    add_overrides_flag(
+        p, "change a config field, e.g. --set hidden=64,64 --set learn_alpha=false (repeatable)"
     )
     p.add_argument("--list-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--out", default=None, help="run directory (default: runs/ENV/ALGO-TIME)")
