@@ -303,7 +303,7 @@ def main(argv: list[str] | None = None) -> None:
     missing = [m for m in args.merge if not Path(m).is_file()]
     if missing:
         raise SystemExit(f"error: --merge files not found: {', '.join(missing)}")
-    for e in envs:
+    for e in envs if parts else []:
         make_env(e)  # a bad name fails here, before any work
 
     results: dict[str, Any] = {}
@@ -343,9 +343,9 @@ def main(argv: list[str] | None = None) -> None:
             timed[key] = steady_sps(env_name, settings, seeds, chunk_iters, repeats)
         return timed[key]
 
+    ups = s["updates_per_step"]
     for env_name in envs if parts else []:
         r = results["runs"].setdefault(env_name, {})
-        ups = s["updates_per_step"]
         if "brax" in parts:
             print(f"[{env_name}] brax SAC, {steps} steps", flush=True)
             r["brax"] = run_brax(env_name, s, steps, evals, 128 if not args.quick else 4)
@@ -413,7 +413,9 @@ def main(argv: list[str] | None = None) -> None:
             row["pop ms/update"] = 1e3 * r["pop"]["many_split"]["per_update_s"]
             row["pop env ms"] = 1e3 * r["pop"]["many_split"]["env_and_one_update_s"]
         if b and "brax_lean" in r:
-            n, u = s["num_envs"], s["updates_per_step"]
+            # the settings the runs were made with (a merge-only call has not run any itself)
+            ran = {**s, **(results.get("settings") or {})}
+            n, u = ran["num_envs"], ran["updates_per_step"]
             it_full, it_lean = n / b["steps_per_s"], n / r["brax_lean"]["steps_per_s"]
             r["brax_split"] = split_update_cost(it_full, it_lean, 1, u)
             row["brax ms/update"] = 1e3 * r["brax_split"]["per_update_s"]

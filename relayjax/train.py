@@ -126,11 +126,11 @@ def config_from_dict(agent: Any, d: dict[str, Any]) -> Any:
     return agent.config_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def add_overrides_flag(parser: argparse.ArgumentParser, help: str) -> None:
+def add_overrides_flag(parser: argparse.ArgumentParser, help_text: str) -> None:
     """The repeatable `--set KEY=VALUE` flag, collected in `args.overrides` for
     `parse_overrides`."""
     parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
     )
 
 
