@@ -21,6 +21,11 @@
    `--no-overlap` measures the serial order, in a fresh process for a cold figure.
 4. --paper: the same at 40 x 40 agents (400M env steps). Goal: < 15 min.
 
+`--generate-option KEY=VALUE` (repeatable) compiles the generation program with these XLA
+options on top of `relay._GENERATE_COMPILER_OPTIONS`, to try cheaper compiles of that program
+(its compile, not its few seconds of stepping, is on a cold matrix's critical path) without
+touching the relay program's, e.g. `xla_backend_optimization_level=0`.
+
 Throughput figures are only comparable on the same card: the script prints the device.
 """
 
@@ -123,6 +128,32 @@ def bench_relay(env, policies: list[Policy], batch: int, steps: int, key: jax.Ar
     }
 
 
+def parse_option(text: str) -> tuple[str, bool | int | str]:
+    """'KEY=VALUE' -> (KEY, VALUE as bool for true/false, int where it parses, else str)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    if value.lower() in ("true", "false"):
+        return key, value.lower() == "true"
+    try:
+        return key, int(value)
+    except ValueError:
+        return key, value
+
+
+def use_generate_options(options: dict) -> dict:
+    """Recompile `relay._generate_kernel` with `options` over its own compiler options, for
+    this process (`relay.sample_states` looks the kernel up at call time). Returns the options
+    the generation program now compiles with."""
+    merged = {**relay._GENERATE_COMPILER_OPTIONS, **options}
+    relay._generate_kernel = jax.jit(
+        relay._generate_kernel.__wrapped__,
+        static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh"),
+        compiler_options=merged,
+    )
+    return merged
+
+
 def bench_matrix(
     env,
     n_agents: int,
@@ -162,6 +193,19 @@ def bench_matrix(
             "cold_replay_s": res.timings.get("replay_s", 0.0),
             # waiting, after the generation, for the relay program compiled alongside it
             "cold_compile_wait_s": res.timings.get("compile_wait_s", 0.0),
+            # the generation's timeline, seconds from its start: its program lowered (Python,
+            # on the caller's thread), compiled (XLA, on a thread), first called (after the d0
+            # starts too); and the relay program compiled (on a thread, from the lowering on)
+            **{
+                f"cold_{k}": res.timings[k]
+                for k in (
+                    "generate_lowered_s",
+                    "generate_compiled_s",
+                    "generate_started_s",
+                    "relay_compiled_s",
+                )
+                if k in res.timings
+            },
             "overlap_compile": overlap,
             "cold_eval_s": res.timings["eval_s"],
             "cold_eval_steps_per_s": res.timings["env_steps"] / res.timings["eval_s"],
@@ -197,6 +241,14 @@ def main(argv=None) -> int:
         action="store_true",
         help="matrix runs compile the relay program on first use, not during the generation",
     )
+    ap.add_argument(
+        "--generate-option",
+        type=parse_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an XLA compiler option for the generation program only (repeatable)",
+    )
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny sizes, Hopper")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
@@ -226,8 +278,13 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "date": time.strftime("%Y-%m-%d"),
         "quick": args.quick,
+        "max_batch": args.max_batch,
     }
+    if args.generate_option:
+        info["generate_compiler_options"] = use_generate_options(dict(args.generate_option))
     print(f"# bench_relay: {args.env} on {info['device']} (jax {jax.__version__})", flush=True)
+    if args.generate_option:
+        print(f"# generation compiled with {info['generate_compiler_options']}", flush=True)
     key = jax.random.PRNGKey(0)
     pols = random_policies(env, args.agents, hidden, key)
     rows = []
@@ -271,6 +328,14 @@ def main(argv=None) -> int:
             f"{m['cold_eval_steps_per_s'] / 1e6:.3f} M steps/s){warm}",
             flush=True,
         )
+        if "cold_generate_compiled_s" in m:
+            print(
+                f"  generation timeline: lowered {m['cold_generate_lowered_s']:.1f} s, "
+                f"compiled {m['cold_generate_compiled_s']:.1f} s, "
+                f"started {m['cold_generate_started_s']:.1f} s; relay program compiled "
+                f"{m.get('cold_relay_compiled_s', float('nan')):.1f} s",
+                flush=True,
+            )
     info["matrices"] = matrices
     if args.out:
         Path(args.out).write_text(json.dumps(info, indent=1))

@@ -69,7 +69,9 @@ background thread while other work runs (`precompile_relay`): relay_matrix compi
 program while the device plays the strangers' episodes. Generation itself is two programs: the
 episodes' d0 starts (brax resets, each a forward pass) as snapshots, and the episodes played from
 those restored starts; the second, larger one compiles on a thread while the first compiles and
-runs, and neither carries a second copy of the physics.
+runs, and neither carries a second copy of the physics. Tracing is Python and holds the GIL, so
+programs traced on several threads take turns: the generation program, on a cold matrix's
+critical path, is traced and lowered first, and the other two are traced during its compile.
 
 On several devices (`jax.devices()`, every host's after `jax.distributed.initialize()`), each
 relay chunk's state axis and each generation call's episode axis are split over them
@@ -93,6 +95,7 @@ import json
 import math
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
 from pathlib import Path
@@ -572,16 +575,29 @@ def _done() -> Future:
     return fut
 
 
-def _compile_in_background(name: str, jitted: Any, *args: Any, **statics: Any) -> Future:
+def _compile_in_background(
+    name: str, jitted: Any, *args: Any, lower_here: bool = False, **statics: Any
+) -> Future:
     """XLA-compile `jitted` at these (abstract or concrete) arguments on a daemon thread; the
     program lands in jax's in-memory cache, so a later call with the same signature runs at once.
-    The compile releases the GIL, so it overlaps the caller's own compiles and device work."""
+    The XLA compile releases the GIL, so it overlaps the caller's own compiles and device work;
+    the trace and lowering before it are Python and hold the GIL, so programs traced on several
+    threads at once take turns. `lower_here` traces and lowers on the calling thread before the
+    thread starts: a program on the critical path then reaches its XLA compile first. The
+    Future's result is the `time.perf_counter()` at which the compile finished."""
     fut: Future = Future()
+    lowered = None
+    if lower_here:
+        try:
+            lowered = jitted.lower(*args, **statics)
+        except BaseException as e:  # reported through the Future, as from the thread
+            fut.set_exception(e)
+            return fut
 
     def work() -> None:
         try:
-            jitted.lower(*args, **statics).compile()
-            fut.set_result(None)
+            (lowered or jitted.lower(*args, **statics)).compile()
+            fut.set_result(time.perf_counter())
         except BaseException as e:  # handed to the waiting caller
             fut.set_exception(e)
 
@@ -935,6 +951,8 @@ def sample_states(
     protocol: Protocol = Protocol(),
     max_batch: int = 8192,
     devices: Sequence[Any] | None = None,
+    on_lowered: Callable[[], Any] | None = None,
+    timings: dict[str, float] | None = None,
 ) -> list[StateSet]:
     """Steps 1-3 of the protocol for every stranger of a stack (keys [S], one per stranger).
 
@@ -942,6 +960,14 @@ def sample_states(
     one compiled shape). Returns one StateSet per stranger, without a reference replay yet; its
     meta holds the protocol and the episode statistics. On several `devices` (default: all of
     them) each stranger's episodes are split over the devices.
+
+    The generation program is traced and lowered first, on this thread, and XLA-compiled on a
+    background thread while the d0 program is traced, compiled and run here. `on_lowered` is
+    called once both are lowered: relay_matrix starts the relay program's compile there, so
+    that its tracing (Python, holding the GIL) does not delay theirs, which are on a cold
+    matrix's critical path. `timings`, if given, gets the seconds from entry until the
+    generation program was lowered (`generate_lowered_s`), compiled (`generate_compiled_s`)
+    and first called (`generate_started_s`: after the d0 starts and the compile).
     """
     mesh = sharding.state_mesh(devices)
     _check_fits(env, stack.meta, ", ".join(stack.names))
@@ -959,8 +985,9 @@ def sample_states(
         length=protocol.length,
         mesh=mesh,
     )
-    # compiled on a thread while this one compiles and runs _d0_kernel; on a mesh every input
-    # is replicated (the program splits the episodes itself)
+    # lowered here, then compiled on a thread while this one compiles and runs the d0 program;
+    # on a mesh every input is replicated (the program splits the episodes itself)
+    t0 = time.perf_counter()
     placed = None if mesh is None else _replicated(mesh)
     abstract = (
         _abstract(stack.params, (per_call,), 1, placed),
@@ -969,18 +996,31 @@ def sample_states(
         _abstract(keys, (per_call, m), 1, placed),  # the episodes' keys: one stranger key each
     )
     compiling = _compile_in_background(
-        "generate-precompile", _generate_kernel, *abstract, **statics
+        "generate-precompile", _generate_kernel, *abstract, lower_here=True, **statics
     )
+    lowered_at = time.perf_counter()
+    # the d0 program is traced next, still before whatever `on_lowered` starts, then compiled
+    # here while the generation program compiles on its thread
+    d0 = _d0_kernel.lower(
+        jax.ShapeDtypeStruct((per_call,) + keys.shape[1:], keys.dtype), env=env, episodes=m
+    )
+    if on_lowered is not None:
+        on_lowered()
+    d0 = d0.compile()
     out: list[StateSet] = []
     for lo in range(0, s_total, per_call):
         idx = np.arange(lo, min(lo + per_call, s_total))
         pad = np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
         take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
-        starts, time_keys = _d0_kernel(keys[pad], env=env, episodes=m)
+        starts, time_keys = d0(keys[pad])
         inputs = (take(stack.params), take(stack.normalizer), starts, time_keys)
         if mesh is not None:  # replicated on every device (from wherever they were)
             inputs = jax.device_put(inputs, _replicated(mesh))
-        compiling.result()  # before the first call, or it would compile the program again
+        compiled_at = compiling.result()  # before the first call, or it compiles again
+        if timings is not None and lo == 0:
+            timings["generate_lowered_s"] = lowered_at - t0
+            timings["generate_compiled_s"] = compiled_at - t0
+            timings["generate_started_s"] = time.perf_counter() - t0
         res = _generate_kernel(*inputs, **statics)
         res = jax.tree.map(sharding.to_host, res)
         for j in range(len(idx)):

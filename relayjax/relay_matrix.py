@@ -42,6 +42,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -224,9 +225,12 @@ def _ensure_states(
     """State files of every stranger: loaded from the cache, or generated (grouped by
     architecture, padded to the matrix's stack size so the reference replay reuses the relay
     kernel's compiled shape) and saved. With `overlap_compile` the relay program compiles on a
-    background thread during the generation. Adds to `timings` the seconds spent in the
+    background thread during the generation, started once the generation program is lowered
+    (`relay.sample_states(on_lowered=...)`). Adds to `timings` the seconds spent in the
     episodes' generation, waiting for that compile after it, and in the reference replay
-    (compile included where not overlapped; each ends on the host)."""
+    (compile included where not overlapped; each ends on the host); and, for the first
+    generation, when its program was lowered / compiled / started and when the relay program
+    was compiled (`generate_lowered_s`, ..., `relay_compiled_s`: seconds from its start)."""
     sets: dict[str, StateSet] = {}
     by_arch: dict[tuple, list[Agent]] = {}
     for a in strangers:
@@ -254,22 +258,34 @@ def _ensure_states(
             # states): the same compiled program as the test runs of this architecture, whose
             # compile runs on a background thread while the device plays the episodes
             padded = checkpoint.stack_policies(_pad_list([a.policy for a in part], size))
-            compiling = (
-                relay.precompile_relay(
-                    env, padded, chunk_of[arch], protocol.length, protocol.checkpoints
+            compiling: list[Future] = []  # started once the generation program is lowered
+
+            def precompile(padded=padded, arch=arch, into=compiling) -> None:
+                into.append(
+                    relay.precompile_relay(
+                        env, padded, chunk_of[arch], protocol.length, protocol.checkpoints
+                    )
                 )
-                if compile_ahead
-                else None
+
+            t = time.perf_counter()
+            sampled = relay.sample_states(
+                env,
+                stack,
+                keys,
+                protocol,
+                max_batch,
+                on_lowered=precompile if compile_ahead else None,
+                # the first generation's compile timeline (the cold critical path)
+                timings=None if "generate_lowered_s" in timings else timings,
             )
             compile_ahead = False
-            t = time.perf_counter()
-            sampled = relay.sample_states(env, stack, keys, protocol, max_batch)
             timings["generate_s"] = timings.get("generate_s", 0.0) + time.perf_counter() - t
-            if compiling is not None:
-                t = time.perf_counter()
-                compiling.result()
-                wait = time.perf_counter() - t
+            if compiling:
+                wait_from = time.perf_counter()
+                compiled_at = compiling[0].result()
+                wait = time.perf_counter() - wait_from
                 timings["compile_wait_s"] = timings.get("compile_wait_s", 0.0) + wait
+                timings["relay_compiled_s"] = compiled_at - t
             sets_in = sampled + [_empty_set(sampled[0])] * (size - len(part))
             t = time.perf_counter()
             replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])

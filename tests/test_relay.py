@@ -6,6 +6,8 @@ both files compile each MJX program once.
 """
 
 import dataclasses
+import threading
+import types
 
 import jax
 import jax.numpy as jnp
@@ -245,3 +247,64 @@ def test_precompiled_relay_program_is_the_one_that_runs(pendulum):
         assert len(compiles) == 1  # the first chunk found the program compiled
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+@pytest.mark.cheap_compile
+def test_generation_program_is_lowered_first_and_compiled_once(pendulum, monkeypatch):
+    # a cold matrix waits on the generation program's compile; its trace and lowering (Python,
+    # holding the GIL) must not take turns with the d0 or relay programs', so they run on the
+    # calling thread before anything else is traced, then the d0 program's, and only then does
+    # the caller start the relay compile
+    proto = Protocol(episodes=3, horizon=13, eta=1.0, states_per_episode=1, length=4, lengths=(4,))
+    proto = dataclasses.replace(proto, require_survival=False)
+    net = networks.policy_network("deterministic", pendulum.action_size, (3,), "relu")
+    obs = relay.env_obs_size(pendulum)
+    info = H.meta("sac", 0, "p", (3,), pendulum.name, obs, pendulum.action_size)
+    stack = checkpoint.stack_policies(
+        [Policy(info, net.init(jax.random.PRNGKey(0), jnp.ones(obs)))]
+    )
+    events: list[str] = []
+    generate, d0 = relay._generate_kernel, relay._d0_kernel
+
+    def gen_spy(*args, **kwargs):
+        return generate(*args, **kwargs)
+
+    def lower_spy(*args, **kwargs):
+        lowered = generate.lower(*args, **kwargs)
+        events.append(f"generate lowered on {threading.current_thread().name}")
+        return lowered
+
+    def d0_spy(*args, **kwargs):
+        events.append("d0 lowered")
+        return d0.lower(*args, **kwargs)
+
+    gen_spy.lower = lower_spy
+    monkeypatch.setattr(relay, "_generate_kernel", gen_spy)
+    monkeypatch.setattr(relay, "_d0_kernel", types.SimpleNamespace(lower=d0_spy))
+    compiles = []
+
+    def listen(event, secs, fun_name="", **kw):
+        if event == "/jax/core/compile/backend_compile_duration" and "_generate_kernel" in fun_name:
+            compiles.append(secs)
+
+    timings: dict[str, float] = {}
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        (states,) = relay.sample_states(
+            pendulum,
+            stack,
+            jax.random.PRNGKey(5)[None],
+            proto,
+            on_lowered=lambda: events.append("on_lowered"),
+            timings=timings,
+        )
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    me = threading.current_thread().name
+    assert events == [f"generate lowered on {me}", "d0 lowered", "on_lowered"], events
+    assert len(compiles) == 1, compiles  # the call ran the program compiled on the thread
+    assert len(states) == 3
+    lowered, compiled, started = (
+        timings[f"generate_{k}_s"] for k in ("lowered", "compiled", "started")
+    )
+    assert 0 < lowered <= compiled <= started, timings
