@@ -530,8 +530,9 @@ def precompile_relay(
     `iter_relay_chunks(env, stack, ..., length, checkpoints, chunk=rows)` will run, so that its
     XLA compile (tens of seconds for Humanoid) overlaps other work, such as the strangers'
     episodes running on the device. The compiled program lands in jax's in-memory cache and the
-    first chunk then starts at once. Returns a Future: `.result()` waits and re-raises any error;
-    wait for it before the first chunk, or that call compiles the same program a second time.
+    first chunk then starts at once. Returns a Future: `.result()` waits, re-raises any error
+    and gives the `time.perf_counter()` at which the compile finished; wait for it before the
+    first chunk, or that call compiles the same program a second time.
 
     On several `devices` (default: `jax.devices()`) it is the sharded program, at the layout
     iter_relay_chunks gives its inputs: params replicated, states split along their rows.
@@ -567,12 +568,6 @@ def _relay_placements(mesh: jax.sharding.Mesh) -> tuple[Any, Any]:
     """The relay program's input layout on a mesh, for the host loop and the compile ahead
     alike: (params / normalizer replicated, states [P, B, ...] split along B)."""
     return _replicated(mesh), sharding.leading_axis_sharding(mesh, ndim_before=1)
-
-
-def _done() -> Future:
-    fut: Future = Future()
-    fut.set_result(None)
-    return fut
 
 
 def _compile_in_background(
@@ -1001,16 +996,14 @@ def sample_states(
     lowered_at = time.perf_counter()
     # the d0 program is traced next, still before whatever `on_lowered` starts, then compiled
     # here while the generation program compiles on its thread
-    d0 = _d0_kernel.lower(
-        jax.ShapeDtypeStruct((per_call,) + keys.shape[1:], keys.dtype), env=env, episodes=m
-    )
+    d0 = _d0_kernel.lower(keys[_part_rows(0, per_call, s_total)], env=env, episodes=m)
     if on_lowered is not None:
         on_lowered()
     d0 = d0.compile()
     out: list[StateSet] = []
     for lo in range(0, s_total, per_call):
         idx = np.arange(lo, min(lo + per_call, s_total))
-        pad = np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
+        pad = _part_rows(lo, per_call, s_total)
         take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
         starts, time_keys = d0(keys[pad])
         inputs = (take(stack.params), take(stack.normalizer), starts, time_keys)
@@ -1027,6 +1020,12 @@ def sample_states(
             one = jax.tree.map(lambda x, j=j: x[j], res)
             out.append(_select_states(one, protocol, stack.names[idx[j]]))
     return out
+
+
+def _part_rows(lo: int, per_call: int, total: int) -> np.ndarray:
+    """The strangers of the call starting at `lo`, padded with its first to `per_call` rows."""
+    idx = np.arange(lo, min(lo + per_call, total))
+    return np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
 
 
 def _select_states(res: dict[str, Any], protocol: Protocol, name: str) -> StateSet:
