@@ -148,7 +148,7 @@ def use_generate_options(options: dict) -> dict:
     merged = {**relay._GENERATE_COMPILER_OPTIONS, **options}
     relay._generate_kernel = jax.jit(
         relay._generate_kernel.__wrapped__,
-        static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh"),
+        static_argnames=relay._GENERATE_STATICS,
         compiler_options=merged,
     )
     return merged

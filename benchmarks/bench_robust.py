@@ -152,8 +152,13 @@ def main(argv: list[str] | None = None) -> None:
     env = make_env(args.env)
     preset = "tiny" if args.quick else "default"
     eps = args.eps if args.eps is not None else atla.ATLA_EPS.get(args.env, 0.1)
-    results: dict[str, Any] = {"device": device_info(), "env": args.env, "eps": eps, "runs": []}
-    results["overrides"] = list(args.overrides)
+    results: dict[str, Any] = {
+        "device": device_info(),
+        "env": args.env,
+        "eps": eps,
+        "overrides": list(args.overrides),
+        "runs": [],
+    }
     rows = []
     for algo in args.algos:
         agent = get_agent(algo)

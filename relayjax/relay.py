@@ -682,12 +682,11 @@ def _generate_rows(
 # the relay evaluation ran 4% slower. So only the generation goes without it; the relay
 # program, which runs for most of a matrix's time, keeps it. (Ignored on the CPU.)
 _GENERATE_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
+_GENERATE_STATICS = ("env", "arch", "horizon", "candidates", "length", "mesh")
 
 
 @functools.partial(
-    jax.jit,
-    static_argnames=("env", "arch", "horizon", "candidates", "length", "mesh"),
-    compiler_options=_GENERATE_COMPILER_OPTIONS,
+    jax.jit, static_argnames=_GENERATE_STATICS, compiler_options=_GENERATE_COMPILER_OPTIONS
 )
 def _generate_kernel(
     params: Any,
@@ -996,14 +995,14 @@ def sample_states(
     lowered_at = time.perf_counter()
     # the d0 program is traced next, still before whatever `on_lowered` starts, then compiled
     # here while the generation program compiles on its thread
-    d0 = _d0_kernel.lower(keys[_part_rows(0, per_call, s_total)], env=env, episodes=m)
+    d0_lowered = _d0_kernel.lower(keys[_part_rows(0, per_call, s_total)], env=env, episodes=m)
     if on_lowered is not None:
         on_lowered()
-    d0 = d0.compile()
+    d0 = d0_lowered.compile()
     out: list[StateSet] = []
     for lo in range(0, s_total, per_call):
-        idx = np.arange(lo, min(lo + per_call, s_total))
         pad = _part_rows(lo, per_call, s_total)
+        idx = pad[: min(per_call, s_total - lo)]  # the part's own strangers
         take = lambda t, pad=pad: jax.tree.map(lambda x: x[pad], t)  # noqa: E731
         starts, time_keys = d0(keys[pad])
         inputs = (take(stack.params), take(stack.normalizer), starts, time_keys)

@@ -255,8 +255,15 @@ def test_generation_program_is_lowered_first_and_compiled_once(pendulum, monkeyp
     # holding the GIL) must not take turns with the d0 or relay programs', so they run on the
     # calling thread before anything else is traced, then the d0 program's, and only then does
     # the caller start the relay compile
-    proto = Protocol(episodes=3, horizon=13, eta=1.0, states_per_episode=1, length=4, lengths=(4,))
-    proto = dataclasses.replace(proto, require_survival=False)
+    proto = Protocol(
+        episodes=3,
+        horizon=13,
+        eta=1.0,
+        states_per_episode=1,
+        length=4,
+        lengths=(4,),
+        require_survival=False,
+    )
     net = networks.policy_network("deterministic", pendulum.action_size, (3,), "relu")
     obs = relay.env_obs_size(pendulum)
     info = H.meta("sac", 0, "p", (3,), pendulum.name, obs, pendulum.action_size)
