@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from relayjax import rollout
-from relayjax.agents import atla, attacks, get_agent, ppo
+from relayjax.agents import atla, attacks, get_agent, ppo, sappo
 from relayjax.agents.base import replace_config
 
 # Two running stds. Measured on the 2-core CPU against seed 0 of `trained`: an adversary's
@@ -33,6 +33,20 @@ def test_perturbation_stays_in_the_ball(hopper):
         assert float(jnp.max(jnp.abs(delta))) > 0.5 * cfg.atla_eps
     with pytest.raises(ValueError, match="agent_iters"):
         atla.validate(replace_config(cfg, {"agent_iters": 0, "adv_iters": 0}))
+
+
+def test_default_preset_trains_atla_with_the_sa_regulariser():
+    """`default` is ATLA + SA at SA-PPO's per-env weight (plain ATLA was not robust on Hopper);
+    the CPU presets stay plain, and `sa_kappa=0` turns it off."""
+    for env_name in atla.ATLA_EPS:
+        cfg = atla.default_config(env_name)
+        assert cfg.sa_kappa == sappo.SA_DEFAULTS[env_name]["sa_kappa"] > 0, env_name
+        assert atla.default_config(env_name, "paper").sa_kappa == 0.0
+    assert atla.default_config("hopper", "cpu").sa_kappa == 0.0
+    assert atla.default_config("hopper", "tiny").sa_kappa == 0.0
+    assert atla.default_config("inverted_pendulum").sa_kappa == 0.0
+    plain = replace_config(atla.default_config("hopper"), {"sa_kappa": 0.0})
+    assert plain.sa_kappa == 0.0 and isinstance(plain, atla.ATLAConfig)
 
 
 @pytest.fixture(scope="module")

@@ -40,6 +40,11 @@ from relayjax.rollout import ResetSource, RolloutState, ValueFn, episode_stats
 
 # Per-env eps from the authors' ATLA configs (Humanoid from their SA-PPO one).
 ATLA_EPS = {"humanoid": 0.075, "hopper": 0.075, "walker2d": 0.05, "ant": 0.15}
+# The `default` preset trains ATLA + SA (the authors' `atla_*_sappo` mode, their strongest
+# agents) with SA-PPO's per-env regulariser weight. On Hopper at 8M steps (benchmarks/RESULTS.md,
+# 2026-12-21) plain ATLA lost 54-59% of its return to SGLD and a learned adversary, as plain PPO
+# did; with the regulariser at 0.1 it lost at most 1%. `--set sa_kappa=0` gives plain ATLA.
+DEFAULT_SA_KAPPA = {e: sappo.SA_DEFAULTS[e]["sa_kappa"] for e in ATLA_EPS}
 # The authors' 'paper' learning rates and entropy costs: (agent lr, agent value lr, agent entropy,
 # adversary lr, adversary value lr, adversary entropy).
 _PAPER = {
@@ -62,7 +67,7 @@ class ATLAConfig(ppo.PPOConfig):
     adv_clip_eps: float = 0.2
     adv_hidden: tuple[int, ...] | None = None  # None: the agent's
     adv_activation: str | None = None  # None: the agent's
-    sa_kappa: float = 0.0  # > 0 adds SA-PPO's regulariser to the agent (the ATLA + SA variant)
+    sa_kappa: float = 0.0  # > 0 adds SA-PPO's regulariser (ATLA + SA; DEFAULT_SA_KAPPA's preset)
     sgld_steps: int = 10
 
     @property
@@ -111,6 +116,9 @@ def default_config(env_name: str, preset: str = "default") -> ATLAConfig:
         # the same budget for the agent as plain PPO gets: both phases count
         base["total_steps"] = 2 * base["total_steps"]
         base["adv_learning_rate"] = base.get("learning_rate", ppo.PPOConfig.learning_rate)
+        if preset == "default":
+            # not the cpu / tiny presets: their SGLD steps would slow the CPU smoke runs
+            base["sa_kappa"] = DEFAULT_SA_KAPPA.get(env_name, 0.0)
     return validate(ATLAConfig(**base))
 
 
