@@ -591,7 +591,7 @@ def _compile_in_background(
 
     def work() -> None:
         try:
-            (lowered or jitted.lower(*args, **statics)).compile()
+            (lowered if lowered is not None else jitted.lower(*args, **statics)).compile()
             fut.set_result(time.perf_counter())
         except BaseException as e:  # handed to the waiting caller
             fut.set_exception(e)
