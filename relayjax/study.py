@@ -14,6 +14,9 @@ continues where it stopped when the same command is run again:
              `total_steps`, on-policy = PPO's; Hopper: default 1M / 20M, cpu 50k / 1M, tiny
              800 / 2000). STA uses the paper's constants, or ablations.SMALL_STA_ARGS with the
              tiny / cpu presets (a short run would otherwise never restart from its pool).
+             `--set-off-policy` / `--set-on-policy KEY=VALUE` change a family's configs (e.g.
+             the on-policy iteration shape), the same for every run of the family, so the
+             comparison within it stays fair; they are checked before anything trains.
   matrix     `relayjax.relay_matrix.relay_matrix` into matrix/: every population is a stranger
              and a test agent, STA is test-only (paper sec. 3.3). Relay protocol: the paper's
              (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (ablations'
@@ -83,7 +86,7 @@ import shlex
 import sys
 import tarfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +101,7 @@ PRESETS = ("default", "cpu", "tiny")
 OFF_POLICY = ("sac", "td3")
 ON_POLICY = ("ppo", "sappo", "atla")
 ALGOS = OFF_POLICY + ON_POLICY
+FAMILY_NAMES = {"off": "off-policy (SAC, TD3, STA, naive)", "on": "on-policy (PPO, SA-PPO, ATLA)"}
 # first seed of each method: seeds differ across methods, so no STA agent is a SAC agent's twin
 SEED_BASE = {"sac": 0, "td3": 100, "ppo": 200, "sappo": 300, "atla": 400, "sta": 500, "naive": 600}
 LABELS = {"sac": "SAC", "naive": "Naive", "sta": "STA"}
@@ -128,8 +132,62 @@ class Method:
 
 def methods_of(algos: Sequence[str]) -> list[Method]:
     """The populations (strangers and test agents) and STA (test-only); naive comes later."""
-    out = [Method(a, a, "off" if a in OFF_POLICY else "on") for a in algos]
+    out = [Method(a, a, family_of(a)) for a in algos]
     return out + [Method("sta", "sac", "off", True)]
+
+
+def family_overrides(
+    env: str,
+    preset: str,
+    algos: Sequence[str],
+    overrides: Mapping[str, Mapping[str, Any]] | None,
+) -> dict[str, dict[str, Any]]:
+    """Config overrides per family ('off': SAC, TD3, STA, naive; 'on': PPO, SA-PPO, ATLA),
+    checked now against every algorithm of the family in `algos`, so that a typo fails before
+    hours of training rather than at the first run that has the field."""
+    from relayjax import train
+
+    overrides = dict(overrides or {})
+    bad = sorted(set(overrides) - set(FAMILY_NAMES))
+    if bad:
+        raise ValueError(f"unknown override family {bad}; choose from {', '.join(FAMILY_NAMES)}")
+    out: dict[str, dict[str, Any]] = {}
+    for family in FAMILY_NAMES:
+        o = dict(overrides.get(family) or {})
+        for algo in (a for a in algos if family_of(a) == family):
+            try:
+                train.make_spec(env, algo, 1, None, preset, o)
+            except ValueError as e:
+                raise ValueError(f"--set-{family}-policy for {algo}: {e}") from None
+        out[family] = o
+    return out
+
+
+def parse_family_overrides(
+    env: str, preset: str, algos: Sequence[str], items: Mapping[str, Sequence[str]]
+) -> dict[str, dict[str, Any]]:
+    """`--set-off-policy` / `--set-on-policy` KEY=VALUE strings to typed overrides, each
+    typed by the config of the family's first algorithm in `algos` (SAC for off-policy)."""
+    from relayjax import train
+    from relayjax.agents import get_agent
+
+    out: dict[str, dict[str, Any]] = {}
+    for family, texts in items.items():
+        if not texts:
+            continue
+        first = next((a for a in algos if family_of(a) == family), None)
+        if first is None:
+            raise ValueError(f"--set-{family}-policy given, but no {family}-policy algorithm")
+        cfg = get_agent(first).default_config(env, preset)
+        try:
+            out[family] = train.parse_overrides(cfg, texts)
+        except ValueError as e:
+            raise ValueError(f"--set-{family}-policy for {first}: {e}") from None
+    return out
+
+
+def family_of(algo: str) -> str:
+    return "off" if algo in OFF_POLICY else "on"
 
 
 def default_steps(env: str, preset: str) -> tuple[int, int]:
@@ -584,6 +642,7 @@ class Study:
         agents_per_call: int | None = None,
         tsne: bool = True,
         ordinary_episodes: int | None = None,
+        overrides: Mapping[str, Mapping[str, Any]] | None = None,
         progress: bool = True,
         command: str | None = None,
         log: Callable[[str], None] | None = None,
@@ -621,6 +680,7 @@ class Study:
         }
         if min(self.steps.values()) < 1:
             raise ValueError(f"step budgets must be >= 1, got {self.steps}")
+        self.overrides = family_overrides(env, preset, self.algos, overrides)
         self.protocol, self.keep_bad = study_protocol(preset, protocol)
         self.naive_agents = naive_agents
         self.budget_s = budget_s
@@ -689,10 +749,13 @@ class Study:
 
         d = self.run_dir(m.name)
         steps = self.steps[m.family]
+        overrides = self.overrides[m.family]
         if (d / train.RUN_FILE).is_file():
-            had = train.load_spec(d).steps
-            if had != steps:
-                self.log(f"note: {d} was started with {had} steps; it keeps them")
+            had = train.load_spec(d)
+            if had.steps != steps:
+                self.log(f"note: {d} was started with {had.steps} steps; it keeps them")
+            if had.overrides != jsonable(overrides):
+                self.log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
         return ablations._train_once(
             train.train,
             d,
@@ -701,6 +764,7 @@ class Study:
             seeds=self.seeds,
             steps=steps,
             preset=self.preset,
+            overrides=dict(overrides),
             source_args=source_args,
             seed=SEED_BASE[m.name],
             eval_steps=200 if self.preset == "tiny" else None,
@@ -868,6 +932,7 @@ class Study:
             "seeds": self.seeds,
             "algos": list(self.algos),
             "steps": self.steps,
+            "overrides": self.overrides,
             "protocol": self.protocol.to_dict(),
             "keep_bad_strangers": self.keep_bad,
         }
@@ -961,6 +1026,11 @@ class Study:
             f"{', '.join(self.algos)} + STA + naive",
             f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {self.steps['off']:,}, "
             f"on-policy (PPO, SA-PPO, ATLA-PPO) {self.steps['on']:,}",
+            *(
+                f"- {FAMILY_NAMES[f]} config overrides: `{json.dumps(jsonable(o))}`"
+                for f, o in self.overrides.items()
+                if o
+            ),
             f"- relay protocol: {json.dumps(s.get('protocol', self.protocol.to_dict()))}; "
             f"keep_bad_strangers={self.keep_bad}",
             "",
@@ -1139,6 +1209,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="env steps per PPO / SA-PPO / ATLA-PPO agent (default: the preset's PPO run length)",
     )
+    for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
+        p.add_argument(
+            f"--set-{family}-policy",
+            dest=f"set_{family}",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"config override for every {who} run (repeatable), as train.py's --set",
+        )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
     g.add_argument(
@@ -1193,12 +1272,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     compile_cache.enable(args.compile_cache)
     command = "python -m relayjax.study " + shlex.join(argv)
     try:
+        algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+        texts = {"off": args.set_off, "on": args.set_on}
         study = Study(
             args.env,
             args.out,
             preset=args.preset,
             seeds=args.seeds,
-            algos=[a.strip() for a in args.algos.split(",") if a.strip()],
+            algos=algos,
             steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
             steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
             protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
@@ -1209,6 +1290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             agents_per_call=args.agents_per_call,
             tsne=not args.no_tsne,
             ordinary_episodes=args.ordinary_episodes,
+            overrides=parse_family_overrides(args.env, args.preset, ["sac", *algos], texts),
             progress=not args.quiet,
             command=command,
         )

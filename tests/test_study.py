@@ -61,6 +61,37 @@ def test_bad_input_is_one_line(capsys):
     assert "unknown algorithm(s) ['dqn']" in capsys.readouterr().err
 
 
+def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
+    tmp_path, monkeypatch, capsys
+):
+    seen = {}
+
+    def fake_train(**kw):  # records what the study asks for; stops the study at PPO
+        seen[kw["algo"]] = kw["overrides"]
+        if kw["algo"] == "ppo":
+            raise study.BudgetReached("stop")
+        return kw["out"]
+
+    monkeypatch.setattr(train, "train", fake_train)
+    sets = ["--set-off-policy", "hidden=32,32", "--set-on-policy", "num_updates_per_batch=3"]
+    args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(tmp_path / "s"), *sets]
+    assert study.main(args) == 3
+    assert seen == {"sac": {"hidden": (32, 32)}, "ppo": {"num_updates_per_batch": 3}}
+    settings = json.loads((tmp_path / "s" / "study.json").read_text())["settings"]
+    assert settings["overrides"] == {
+        "off": {"hidden": [32, 32]},
+        "on": {"num_updates_per_batch": 3},
+    }
+    capsys.readouterr()
+    seen.clear()
+    bad = [*ARGS, "--out", str(tmp_path / "t"), "--set-on-policy", "num_minibatches=3"]
+    assert study.main(bad) == 2  # sac only: no on-policy run to apply it to
+    assert "no on-policy algorithm" in capsys.readouterr().err
+    bad = [*args[:-4], "--set-off-policy", "hiden=32"]
+    assert study.main(bad) == 2 and not seen
+    assert "--set-off-policy for sac: unknown config field 'hiden'" in capsys.readouterr().err
+
+
 def test_training_stops_just_after_a_checkpoint_when_the_budget_is_close(tmp_path):
     clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0)
     cb = clock.train_callback(tmp_path)
