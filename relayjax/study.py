@@ -51,6 +51,8 @@ study stops if the time used plus a conservative estimate of the stage's minimum
 first checkpoint) would pass S; inside a training run it stops just after an orbax checkpoint
 (train.py's `callback`, checkpoints every few minutes), inside relay_matrix after a pair (its
 cache). It then exits with code 3 ("budget reached; rerun the same command to continue").
+With --bundle an off-policy run loses its replay buffer when it is split between calls, so it
+starts only where the longest finished off-policy run of the study would still fit.
 
 Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everything a later call
 needs and that is small goes into ONE tar.gz: run.json, summary.json, metrics, learning curves and
@@ -78,6 +80,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -95,12 +98,13 @@ import numpy as np
 from relayjax import compile_cache
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
-from relayjax.train import is_finished, jsonable
+from relayjax.train import RUN_FILE, is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
 OFF_POLICY = ("sac", "td3")
 ON_POLICY = ("ppo", "sappo", "atla")
 ALGOS = OFF_POLICY + ON_POLICY
+OFF_POLICY_METHODS = (*OFF_POLICY, "sta", "naive")
 FAMILY_NAMES = {"off": "off-policy (SAC, TD3, STA, naive)", "on": "on-policy (PPO, SA-PPO, ATLA)"}
 # first seed of each method: seeds differ across methods, so no STA agent is a SAC agent's twin
 SEED_BASE = {"sac": 0, "td3": 100, "ppo": 200, "sappo": 300, "atla": 400, "sta": 500, "naive": 600}
@@ -775,6 +779,24 @@ class Study:
             callback=self.clock.train_callback(d),
         )
 
+    def _train_estimate(self, m: Method) -> float:
+        """Seconds a training stage should have left before it starts. An off-policy run that
+        cannot carry its replay buffer into the next call (with --bundle) is worth starting
+        only where it can finish in this one, so it is estimated by the longest finished
+        off-policy run of this study (the same steps and preset); `Clock.check` caps that at
+        most of a call, so a run too long for any call still starts and is split."""
+        base = STAGE_ESTIMATE_S["train"]
+        if m.family != "off" or self.checkpoint_replay != "never":
+            return base
+        if (self.run_dir(m.name) / RUN_FILE).is_file():  # started already: its buffer is gone
+            return base
+        walls = [
+            float(rec.get("wall_s", 0.0))
+            for name, rec in self.state["stages"].items()
+            if rec.get("done") and name.removeprefix("train:") in OFF_POLICY_METHODS
+        ]
+        return max([base, *walls])
+
     def _sta_args(self) -> dict[str, Any]:
         small = self.preset in ("tiny", "cpu")
         return {"sta": True, **(ablations.SMALL_STA_ARGS if small else {})}
@@ -971,7 +993,8 @@ class Study:
         for m in [*pops, sta]:
             src = self._sta_args() if m.name == "sta" else {}
             done = is_finished(self.run_dir(m.name))
-            self._stage(f"train:{m.name}", est["train"], done, lambda m=m, s=src: self._train(m, s))
+            run = functools.partial(self._train, m, src)
+            self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
 
         strangers = [m.name for m in pops]
         done = self._matrix_current(strangers, ["sta"])
@@ -989,7 +1012,7 @@ class Study:
             self.log(f"naive method: N_a = {len(files)} SAC strangers' state files")
             return self._train(naive, {"init_states": [str(f) for f in files]})
 
-        self._stage("train:naive", est["train"], done, train_naive)
+        self._stage("train:naive", self._train_estimate(naive), done, train_naive)
         done = self._matrix_current(strangers, ["sta", "naive"])
         both = ["sta", "naive"]
         self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))

@@ -92,6 +92,34 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
     assert "--set-off-policy for sac: unknown config field 'hiden'" in capsys.readouterr().err
 
 
+def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
+    def estimate(method, bundle=True, started=False):
+        s = study.Study("hopper", tmp_path, preset="tiny", bundle="b.tar.gz" if bundle else None)
+        s.state["stages"] = {
+            "train:sac": {"wall_s": 300.0, "done": True},
+            "train:ppo": {"wall_s": 900.0, "done": True},  # not off-policy: not a guide
+            "train:sta": {"wall_s": 500.0, "done": False},  # unfinished: not a guide
+        }
+        m = {m.name: m for m in study.methods_of(["sac", "td3", "ppo"])}[method]
+        if started:
+            (s.run_dir(method) / train.RUN_FILE).parent.mkdir(parents=True, exist_ok=True)
+            (s.run_dir(method) / train.RUN_FILE).write_text("{}")
+        return s._train_estimate(m)
+
+    base = study.STAGE_ESTIMATE_S["train"]
+    assert estimate("td3") == 300.0  # as long as the SAC run took
+    assert estimate("sta") == 300.0
+    assert estimate("ppo") == base  # its checkpoints carry all it needs
+    assert estimate("td3", bundle=False) == base  # buffers stay in the checkpoints
+    assert estimate("td3", started=True) == base  # its buffer is lost already
+    clock = study.Clock(budget_s=540.0, checkpoint_s=60.0)
+    clock.t0 -= 200.0
+    with pytest.raises(study.BudgetReached):
+        clock.check("train:td3", 1e6)  # capped at 0.8 of the call, 432 s: 200 + 432 > 540
+    clock.t0 += 200.0
+    clock.check("train:td3", 1e6)  # a run too long for any call still starts in a fresh one
+
+
 def test_training_stops_just_after_a_checkpoint_when_the_budget_is_close(tmp_path):
     clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0)
     cb = clock.train_callback(tmp_path)
