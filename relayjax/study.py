@@ -43,7 +43,8 @@ continues where it stopped when the same command is run again:
              agents. Q detection and t-SNE are optional: a missing dependency or too few states
              is reported in study.md, not raised.
   report     study.md: every table, the device, date, commands, wall time per stage (summed
-             over calls), and the paper's two claims with this run's numbers beside them.
+             over calls), the paper's two claims with this run's numbers beside them, and
+             the paper's Table 1 and Table 4 cell by cell beside ours (`relayjax.paper`).
              study.json keeps the stage times and the calls.
 
 Budget (`--budget-s S`): before each stage (each training run, each relay_matrix call) the
@@ -595,6 +596,71 @@ def claims_markdown(c: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _pair(ours: float, theirs: float | None, digits: int) -> str:
+    a = f"{ours:.{digits}f}" if math.isfinite(ours) else "-"
+    return f"{a} / {'-' if theirs is None else f'{theirs:.{digits}f}'}"
+
+
+def beside_paper_markdown(env: str, failure_rows: list[dict[str, str]], t4: Table4 | None) -> str:
+    """The paper's Table 1 and Table 4 cell by cell, as 'ours / the paper's' means.
+
+    failure_rows: matrix_failure.csv (rows by stranger group, % with _n counts); the paper's
+    figures come from `relayjax.paper`, its rows and columns only (SA-PPO on Humanoid, ATLA-PPO
+    elsewhere, as in the paper)."""
+    from relayjax import paper
+
+    p1, p4 = paper.table1(env), paper.table4(env)
+    if not p1:
+        return f"The paper has no tables for {env}.\n"
+    ours = {r["stranger"]: r for r in failure_rows}
+
+    def mine(stranger: str, col: str) -> float:
+        row = ours.get(stranger, {})
+        n = float(row.get(f"{col}_n", 0) or 0)
+        return float(row.get(col, "nan")) if n > 0 else math.nan
+
+    cols = list(next(iter(p1.values())))
+    lines = [
+        "**Table 1, relay failure rate (%): ours / the paper's** (means over pairs; the paper: "
+        "gym MuJoCo, SAC and TD3 at 3M env steps, PPO at 1M)",
+        "",
+        "| stranger | " + " | ".join(cols) + " |",
+        "|" + "---|" * (len(cols) + 1),
+    ]
+    for s, row in p1.items():
+        cells = [_pair(mine(s, c), row[c][0], 1) for c in cols]
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines.append("")
+    if t4 is not None and p4:
+        methods = list(paper.TABLE4_COLS)
+        lines += [
+            "**Table 4: ours / the paper's** (means; the paper's naive method had 16 pretrained "
+            "agents)",
+            "",
+            "| | " + " | ".join(LABELS[m] for m in methods) + " |",
+            "|" + "---|" * (len(methods) + 1),
+        ]
+
+        def ordinary(m: str, key: str) -> float:
+            if m not in t4.cols:
+                return math.nan
+            return (100.0 if key == "failure" else 1.0) * t4.ordinary[m][key][0]
+
+        for key, label, digits in (
+            ("return", "ordinary return", 0),
+            ("failure", "ordinary failure (%)", 1),
+        ):
+            cells = [_pair(ordinary(m, key), p4["ordinary"][m][key][0], digits) for m in methods]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        for r in (r for r in p4 if r != "ordinary"):
+            cells = [
+                _pair(100.0 * t4.relay_cell(r, m)[0], p4[r][m]["failure"][0], 1) for m in methods
+            ]
+            lines.append(f"| relay, stranger {r} (%) | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def claims_text(c: dict[str, Any]) -> str:
     """One line per claim, for the terminal."""
     c1, c2 = c["claim1"], c["claim2"]
@@ -1100,6 +1166,8 @@ class Study:
                 lines.append("")
             claims = claim_numbers(pairs, t4, self.algos)
             lines.append(claims_markdown(claims))
+            failure_rows = read_csv(self.mdir / "matrix_failure.csv")
+            lines += ["## Beside the paper", "", beside_paper_markdown(self.env, failure_rows, t4)]
         else:
             lines += ["No relay matrix yet.", ""]
 

@@ -205,6 +205,8 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
     assert "| ordinary | yes |" in md
     assert "python -m relayjax.study --env hopper" in md
+    # the paper's Table 1 beside ours: Reference and SAC -> SAC measured, the rest the paper's only
+    assert re.search(r"\| sac \| \d+\.\d / 0\.4 \| \d+\.\d / 32\.6 \| - / 44\.1 \|", md)
 
     # a second call is a no-op: nothing is trained or rolled out again
     _forbid_work(monkeypatch)
