@@ -191,8 +191,9 @@ def parse_family_overrides(
     return out
 
 
-def family_of(algo: str) -> str:
-    return "off" if algo in OFF_POLICY else "on"
+def family_of(method: str) -> str:
+    """'off' or 'on': which step budget and overrides an algorithm or method (sta, naive) takes."""
+    return "off" if method in OFF_POLICY_METHODS else "on"
 
 
 def default_steps(env: str, preset: str) -> tuple[int, int]:
@@ -859,7 +860,9 @@ class Study:
         walls = [
             float(rec.get("wall_s", 0.0))
             for name, rec in self.state["stages"].items()
-            if rec.get("done") and name.removeprefix("train:") in OFF_POLICY_METHODS
+            if rec.get("done")
+            and name.startswith("train:")
+            and family_of(name.removeprefix("train:")) == "off"
         ]
         return max([base, *walls])
 
@@ -1150,7 +1153,8 @@ class Study:
             lines += ["## Table 1: relay failure rate", ""]
             lines.append((self.mdir / "matrix_failure.md").read_text())
             lines += ["", (self.mdir / "matrix_return.md").read_text(), ""]
-            fail_rows = [r["stranger"] for r in read_csv(self.mdir / "matrix_failure.csv")]
+            failure_rows = read_csv(self.mdir / "matrix_failure.csv")
+            fail_rows = [r["stranger"] for r in failure_rows]
             evaluation = self._ordinary_summary() if self._ordinary_current() else None
             t4 = table4(pairs, self.runs(), fail_rows, evaluation)
             (self.out / "table4.md").write_text(t4.markdown(self.env))
@@ -1166,7 +1170,6 @@ class Study:
                 lines.append("")
             claims = claim_numbers(pairs, t4, self.algos)
             lines.append(claims_markdown(claims))
-            failure_rows = read_csv(self.mdir / "matrix_failure.csv")
             lines += ["## Beside the paper", "", beside_paper_markdown(self.env, failure_rows, t4)]
         else:
             lines += ["No relay matrix yet.", ""]
