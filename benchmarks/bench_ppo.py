@@ -29,7 +29,6 @@ it back for this script only (one device: the value stacked on a leading axis of
 from __future__ import annotations
 
 import argparse
-import ast
 import statistics
 import sys
 import time
@@ -47,6 +46,7 @@ from relayjax import checkpoint, rollout  # noqa: E402
 from relayjax.agents import ppo  # noqa: E402
 from relayjax.agents.base import replace_config  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
+from relayjax.train import parse_overrides  # noqa: E402
 
 TARGETS = {"humanoid": 6000.0, "ant": 4000.0, "hopper": 2500.0, "walker2d": 3000.0}
 STEPS = {"humanoid": 50_000_000, "ant": 50_000_000, "hopper": 20_000_000, "walker2d": 30_000_000}
@@ -69,18 +69,6 @@ def _shim_device_put_replicated() -> None:
         return jax.tree.map(rep, x)
 
     jax.device_put_replicated = device_put_replicated
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """KEY=VALUE strings (Python literals; 64,64 is a tuple) to config overrides."""
-    out = {}
-    for item in items:
-        key, _, text = item.partition("=")
-        try:
-            out[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            out[key] = text
-    return out
 
 
 def first_hit(curve: list[dict[str, float]], target: float) -> dict[str, float] | None:
@@ -310,7 +298,7 @@ def main(argv: list[str] | None = None) -> None:
         cfg = ppo.default_config(env_name, preset)
         if args.quick:
             cfg = replace_config(cfg, {"num_envs": 16, "batch_size": 16, "num_minibatches": 4})
-        overrides = parse_overrides(args.overrides)
+        overrides = parse_overrides(cfg, args.overrides)
         cfg = ppo.validate(replace_config(cfg, overrides))
         steps = int(args.steps or (20_000 if args.quick else STEPS.get(env_name, 20_000_000)))
         evals = 2 if args.quick else args.evals
