@@ -15,8 +15,9 @@ continues where it stopped when the same command is run again:
              800 / 2000). STA uses the paper's constants, or ablations.SMALL_STA_ARGS with the
              tiny / cpu presets (a short run would otherwise never restart from its pool).
              `--set-off-policy` / `--set-on-policy KEY=VALUE` change a family's configs (e.g.
-             the on-policy iteration shape), the same for every run of the family, so the
-             comparison within it stays fair; they are checked before anything trains.
+             the on-policy iteration shape), the same for every run of the family that has
+             the field, so the comparison within it stays fair (`sa_kappa` reaches SA-PPO
+             only); they are checked before anything trains.
   matrix     `relayjax.relay_matrix.relay_matrix` into matrix/: every population is a stranger
              and a test agent, STA is test-only (paper sec. 3.3). Relay protocol: the paper's
              (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (ablations'
@@ -90,7 +91,7 @@ import shlex
 import sys
 import tarfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -141,6 +142,47 @@ def methods_of(algos: Sequence[str]) -> list[Method]:
     return out + [Method("sta", "sac", "off", True)]
 
 
+def default_config(env: str, preset: str, algo: str) -> Any:
+    """`algo`'s default config (sta and naive: SAC's)."""
+    from relayjax.agents import get_agent
+
+    return get_agent("sac" if algo in ("sta", "naive") else algo).default_config(env, preset)
+
+
+def config_fields(env: str, preset: str, algo: str) -> set[str]:
+    """The config field names of `algo` (sta and naive: SAC's)."""
+    return {f.name for f in dataclasses.fields(default_config(env, preset, algo))}
+
+
+def algo_overrides(
+    env: str, preset: str, algo: str, overrides: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The part of a family's overrides that `algo`'s config has: SA-PPO's `sa_kappa` goes to
+    SA-PPO only, a field every algorithm of the family has goes to all of them."""
+    names = config_fields(env, preset, algo)
+    return {k: v for k, v in overrides.items() if k in names}
+
+
+def _family_members(family: str, algos: Sequence[str], given: bool) -> list[str]:
+    members = [a for a in algos if family_of(a) == family]
+    if given and not members:
+        raise ValueError(f"--set-{family}-policy given, but no {family}-policy algorithm")
+    return members
+
+
+def _unknown_fields(
+    env: str, preset: str, family: str, members: Sequence[str], keys: Iterable[str]
+) -> ValueError | None:
+    known = set().union(*(config_fields(env, preset, a) for a in members))
+    unknown = sorted(set(keys) - known)
+    if not unknown:
+        return None
+    return ValueError(
+        f"--set-{family}-policy: unknown config field(s) {unknown} for {', '.join(members)}; "
+        f"allowed: {', '.join(sorted(known))}"
+    )
+
+
 def family_overrides(
     env: str,
     preset: str,
@@ -148,8 +190,10 @@ def family_overrides(
     overrides: Mapping[str, Mapping[str, Any]] | None,
 ) -> dict[str, dict[str, Any]]:
     """Config overrides per family ('off': SAC, TD3, STA, naive; 'on': PPO, SA-PPO, ATLA),
-    checked now against every algorithm of the family in `algos`, so that a typo fails before
-    hours of training rather than at the first run that has the field."""
+    checked now, so that a typo fails before hours of training rather than at the first run
+    that has the field. Each field must belong to at least one algorithm of the family in
+    `algos`; each algorithm takes the fields its config has (`algo_overrides`) and is checked
+    with them."""
     from relayjax import train
 
     overrides = dict(overrides or {})
@@ -159,9 +203,12 @@ def family_overrides(
     out: dict[str, dict[str, Any]] = {}
     for family in FAMILY_NAMES:
         o = dict(overrides.get(family) or {})
-        for algo in (a for a in algos if family_of(a) == family):
+        members = _family_members(family, algos, bool(o))
+        if err := _unknown_fields(env, preset, family, members, o):
+            raise err
+        for algo in members:
             try:
-                train.make_spec(env, algo, 1, None, preset, o)
+                train.make_spec(env, algo, 1, None, preset, algo_overrides(env, preset, algo, o))
             except ValueError as e:
                 raise ValueError(f"--set-{family}-policy for {algo}: {e}") from None
         out[family] = o
@@ -171,23 +218,27 @@ def family_overrides(
 def parse_family_overrides(
     env: str, preset: str, algos: Sequence[str], items: Mapping[str, Sequence[str]]
 ) -> dict[str, dict[str, Any]]:
-    """`--set-off-policy` / `--set-on-policy` KEY=VALUE strings to typed overrides, each
-    typed by the config of the family's first algorithm in `algos` (SAC for off-policy)."""
+    """`--set-off-policy` / `--set-on-policy` KEY=VALUE strings to typed overrides, each value
+    typed by the config of the family's first algorithm in `algos` that has the field."""
     from relayjax import train
-    from relayjax.agents import get_agent
 
     out: dict[str, dict[str, Any]] = {}
     for family, texts in items.items():
         if not texts:
             continue
-        first = next((a for a in algos if family_of(a) == family), None)
-        if first is None:
-            raise ValueError(f"--set-{family}-policy given, but no {family}-policy algorithm")
-        cfg = get_agent(first).default_config(env, preset)
-        try:
-            out[family] = train.parse_overrides(cfg, texts)
-        except ValueError as e:
-            raise ValueError(f"--set-{family}-policy for {first}: {e}") from None
+        members = _family_members(family, algos, True)
+        parsed: dict[str, Any] = {}
+        for text in texts:
+            key = text.partition("=")[0].strip()
+            if err := _unknown_fields(env, preset, family, members, [key] if key else []):
+                raise err
+            owner = next((a for a in members if key in config_fields(env, preset, a)), members[0])
+            try:
+                cfg = default_config(env, preset, owner)
+                parsed.update(train.parse_overrides(cfg, [text]))
+            except ValueError as e:
+                raise ValueError(f"--set-{family}-policy for {owner}: {e}") from None
+        out[family] = parsed
     return out
 
 
@@ -820,7 +871,7 @@ class Study:
 
         d = self.run_dir(m.name)
         steps = self.steps[m.family]
-        overrides = self.overrides[m.family]
+        overrides = algo_overrides(self.env, self.preset, m.algo, self.overrides[m.family])
         if (d / train.RUN_FILE).is_file():
             had = train.load_spec(d)
             if had.steps != steps:
@@ -1310,7 +1361,8 @@ def build_parser() -> argparse.ArgumentParser:
             action="append",
             default=[],
             metavar="KEY=VALUE",
-            help=f"config override for every {who} run (repeatable), as train.py's --set",
+            help=f"config override for every {who} run whose config has the field "
+            "(repeatable), as train.py's --set",
         )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")

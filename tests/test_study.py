@@ -66,30 +66,42 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
 ):
     seen = {}
 
-    def fake_train(**kw):  # records what the study asks for; stops the study at PPO
+    def fake_train(**kw):  # records what the study asks for; stops the study at SA-PPO
         seen[kw["algo"]] = kw["overrides"]
-        if kw["algo"] == "ppo":
+        if kw["algo"] == "sappo":
             raise study.BudgetReached("stop")
         return kw["out"]
 
     monkeypatch.setattr(train, "train", fake_train)
     sets = ["--set-off-policy", "hidden=32,32", "--set-on-policy", "num_updates_per_batch=3"]
-    args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(tmp_path / "s"), *sets]
+    sets += ["--set-on-policy", "sa_kappa=1"]  # SA-PPO's own field: typed as its float
+    args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(tmp_path / "s"), *sets]
     assert study.main(args) == 3
-    assert seen == {"sac": {"hidden": (32, 32)}, "ppo": {"num_updates_per_batch": 3}}
+    assert seen == {
+        "sac": {"hidden": (32, 32)},
+        "ppo": {"num_updates_per_batch": 3},
+        "sappo": {"num_updates_per_batch": 3, "sa_kappa": 1.0},
+    }
+    assert isinstance(seen["sappo"]["sa_kappa"], float)
     settings = json.loads((tmp_path / "s" / "study.json").read_text())["settings"]
     assert settings["overrides"] == {
         "off": {"hidden": [32, 32]},
-        "on": {"num_updates_per_batch": 3},
+        "on": {"num_updates_per_batch": 3, "sa_kappa": 1.0},
     }
     capsys.readouterr()
     seen.clear()
     bad = [*ARGS, "--out", str(tmp_path / "t"), "--set-on-policy", "num_minibatches=3"]
     assert study.main(bad) == 2  # sac only: no on-policy run to apply it to
     assert "no on-policy algorithm" in capsys.readouterr().err
-    bad = [*args[:-4], "--set-off-policy", "hiden=32"]
+    bad = [*args[:-6], "--set-off-policy", "hiden=32"]
     assert study.main(bad) == 2 and not seen
-    assert "--set-off-policy for sac: unknown config field 'hiden'" in capsys.readouterr().err
+    assert "--set-off-policy: unknown config field(s) ['hiden'] for sac" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"unknown config field\(s\) \['sa_kappa'\] for ppo"):
+        study.family_overrides("hopper", "tiny", ["sac", "ppo"], {"on": {"sa_kappa": 1.0}})
+    with pytest.raises(ValueError, match="--set-on-policy for sappo: sa_kappa must be >= 0"):
+        study.family_overrides(
+            "hopper", "tiny", ["sac", "ppo", "sappo"], {"on": {"sa_kappa": -1.0}}
+        )
 
 
 def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
