@@ -136,6 +136,13 @@ class Method:
     test_only: bool = False
 
 
+def study_algos(algos: Sequence[str]) -> list[str]:
+    """`algos` without repeats, with SAC first where it is missing: STA and the naive method
+    are measured against SAC."""
+    out = list(dict.fromkeys(algos))
+    return out if "sac" in out else ["sac", *out]
+
+
 def methods_of(algos: Sequence[str]) -> list[Method]:
     """The populations (strangers and test agents) and STA (test-only); naive comes later."""
     out = [Method(a, a, family_of(a)) for a in algos]
@@ -789,10 +796,9 @@ class Study:
         if protocol not in (None, "tiny", "paper"):
             raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
         self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
-        algos = list(dict.fromkeys(algos))
-        if "sac" not in algos:  # STA and the naive method are measured against SAC
+        if "sac" not in algos:
             self.log("adding sac to --algos: STA and the naive method are compared with SAC")
-            algos.insert(0, "sac")
+        algos = study_algos(algos)
         self.env, self.out, self.preset, self.seeds = env, Path(out), preset, int(seeds)
         self.algos = tuple(algos)
         off, on = default_steps(env, preset)
@@ -1436,7 +1442,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             agents_per_call=args.agents_per_call,
             tsne=not args.no_tsne,
             ordinary_episodes=args.ordinary_episodes,
-            overrides=parse_family_overrides(args.env, args.preset, ["sac", *algos], texts),
+            overrides=parse_family_overrides(args.env, args.preset, study_algos(algos), texts),
             progress=not args.quiet,
             command=command,
         )
