@@ -61,6 +61,14 @@ def test_bad_input_is_one_line(capsys):
     assert "unknown algorithm(s) ['dqn']" in capsys.readouterr().err
 
 
+def test_sac_joins_every_study_once(tmp_path):
+    assert study.study_algos(["td3", "ppo", "td3"]) == ["sac", "td3", "ppo"]
+    assert study.study_algos(["ppo", "sac"]) == ["ppo", "sac"]
+    notes = []
+    s = study.Study("hopper", tmp_path, preset="tiny", algos=["td3"], log=notes.append)
+    assert s.algos == ("sac", "td3") and "adding sac" in notes[0]
+
+
 def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
     tmp_path, monkeypatch, capsys
 ):
