@@ -14,6 +14,12 @@ continues where it stopped when the same command is run again:
              `total_steps`, on-policy = PPO's; Hopper: default 1M / 20M, cpu 50k / 1M, tiny
              800 / 2000). STA uses the paper's constants, or ablations.SMALL_STA_ARGS with the
              tiny / cpu presets (a short run would otherwise never restart from its pool).
+             `--preset-off-policy` / `--preset-on-policy` give a family another preset than
+             `--preset` (e.g. `--preset-on-policy paper`: the paper's PPO shape, 16 envs, which
+             learns Hopper in 1M steps where the GPU-sized shape stalls; its run lengths
+             become the family's default budget). `--train-only off|on` trains one family and
+             stops (exit 0, study.md partial): the paper's PPO runs faster on a CPU than on a
+             GPU, so its runs can be trained there and carried to the GPU calls in a bundle.
              `--set-off-policy` / `--set-on-policy KEY=VALUE` change a family's configs (e.g.
              the on-policy iteration shape), the same for every run of the family that has
              the field, so the comparison within it stays fair (`sa_kappa` reaches SA-PPO
@@ -103,6 +109,9 @@ from relayjax.relay import Protocol
 from relayjax.train import RUN_FILE, is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
+# a family's own preset may also be the paper's (its SAC, one env and one update a step for 3M
+# steps, is too slow for the study as a whole; its PPO, 16 envs, is what learns Hopper)
+FAMILY_PRESETS = (*PRESETS, "paper")
 OFF_POLICY = ("sac", "td3")
 ON_POLICY = ("ppo", "sappo", "atla")
 ALGOS = OFF_POLICY + ON_POLICY
@@ -149,6 +158,22 @@ def methods_of(algos: Sequence[str]) -> list[Method]:
     return out + [Method("sta", "sac", "off", True)]
 
 
+def family_presets(
+    preset: str | Mapping[str, str], off: str | None = None, on: str | None = None
+) -> dict[str, str]:
+    """The training preset of each family ('off', 'on'): `off` / `on` where given, else
+    `preset` (a mapping is taken as it is, then `off` / `on` replace its entries)."""
+    out = dict(preset) if isinstance(preset, Mapping) else dict.fromkeys(FAMILY_NAMES, preset)
+    out.update({f: p for f, p in (("off", off), ("on", on)) if p is not None})
+    for family in FAMILY_NAMES:
+        if out.get(family) not in FAMILY_PRESETS:
+            raise ValueError(
+                f"unknown {family}-policy preset {out.get(family)!r}; "
+                f"choose one of {', '.join(FAMILY_PRESETS)}"
+            )
+    return {f: out[f] for f in FAMILY_NAMES}
+
+
 def default_config(env: str, preset: str, algo: str) -> Any:
     """`algo`'s default config (sta and naive: SAC's)."""
     from relayjax.agents import get_agent
@@ -192,7 +217,7 @@ def _unknown_fields(
 
 def family_overrides(
     env: str,
-    preset: str,
+    preset: str | Mapping[str, str],
     algos: Sequence[str],
     overrides: Mapping[str, Mapping[str, Any]] | None,
 ) -> dict[str, dict[str, Any]]:
@@ -200,9 +225,10 @@ def family_overrides(
     checked now, so that a typo fails before hours of training rather than at the first run
     that has the field. Each field must belong to at least one algorithm of the family in
     `algos`; each algorithm takes the fields its config has (`algo_overrides`) and is checked
-    with them."""
+    with them. `preset`: one for both families, or one per family (`family_presets`)."""
     from relayjax import train
 
+    presets = family_presets(preset)
     overrides = dict(overrides or {})
     bad = sorted(set(overrides) - set(FAMILY_NAMES))
     if bad:
@@ -211,11 +237,12 @@ def family_overrides(
     for family in FAMILY_NAMES:
         o = dict(overrides.get(family) or {})
         members = _family_members(family, algos, bool(o))
-        if err := _unknown_fields(env, preset, family, members, o):
+        p = presets[family]
+        if err := _unknown_fields(env, p, family, members, o):
             raise err
         for algo in members:
             try:
-                train.make_spec(env, algo, 1, None, preset, algo_overrides(env, preset, algo, o))
+                train.make_spec(env, algo, 1, None, p, algo_overrides(env, p, algo, o))
             except ValueError as e:
                 raise ValueError(f"--set-{family}-policy for {algo}: {e}") from None
         out[family] = o
@@ -223,16 +250,22 @@ def family_overrides(
 
 
 def parse_family_overrides(
-    env: str, preset: str, algos: Sequence[str], items: Mapping[str, Sequence[str]]
+    env: str,
+    preset: str | Mapping[str, str],
+    algos: Sequence[str],
+    items: Mapping[str, Sequence[str]],
 ) -> dict[str, dict[str, Any]]:
     """`--set-off-policy` / `--set-on-policy` KEY=VALUE strings to typed overrides, each value
-    typed by the config of the family's first algorithm in `algos` that has the field."""
+    typed by the config (in the family's preset) of the family's first algorithm in `algos`
+    that has the field."""
     from relayjax import train
 
+    presets = family_presets(preset)
     out: dict[str, dict[str, Any]] = {}
     for family, texts in items.items():
         if not texts:
             continue
+        preset = presets[family]
         members = _family_members(family, algos, True)
         parsed: dict[str, Any] = {}
         for text in texts:
@@ -763,6 +796,8 @@ class Study:
         algos: Sequence[str] = ALGOS,
         steps_off_policy: int | None = None,
         steps_on_policy: int | None = None,
+        preset_off_policy: str | None = None,
+        preset_on_policy: str | None = None,
         protocol: str | None = None,
         naive_agents: int | None = None,
         budget_s: float | None = None,
@@ -771,6 +806,7 @@ class Study:
         agents_per_call: int | None = None,
         tsne: bool = True,
         ordinary_episodes: int | None = None,
+        train_only: str | None = None,
         overrides: Mapping[str, Mapping[str, Any]] | None = None,
         progress: bool = True,
         command: str | None = None,
@@ -795,23 +831,29 @@ class Study:
             raise ValueError(f"--ordinary-episodes must be >= 0, got {ordinary_episodes}")
         if protocol not in (None, "tiny", "paper"):
             raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
+        if train_only not in (None, *FAMILY_NAMES):
+            raise ValueError(f"unknown --train-only family {train_only!r}; choose off or on")
         self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
         if "sac" not in algos:
             self.log("adding sac to --algos: STA and the naive method are compared with SAC")
         algos = study_algos(algos)
         self.env, self.out, self.preset, self.seeds = env, Path(out), preset, int(seeds)
         self.algos = tuple(algos)
-        off, on = default_steps(env, preset)
+        # the training preset per family; `preset` alone decides the rest (protocol, episodes)
+        self.presets = family_presets(preset, preset_off_policy, preset_on_policy)
         self.steps = {
-            "off": int(steps_off_policy or off),
-            "on": int(steps_on_policy or on),
+            "off": int(steps_off_policy or default_steps(env, self.presets["off"])[0]),
+            "on": int(steps_on_policy or default_steps(env, self.presets["on"])[1]),
         }
         if min(self.steps.values()) < 1:
             raise ValueError(f"step budgets must be >= 1, got {self.steps}")
-        self.overrides = family_overrides(env, preset, self.algos, overrides)
+        self.overrides = family_overrides(env, self.presets, self.algos, overrides)
         self.protocol, self.keep_bad = study_protocol(preset, protocol)
         self.naive_agents = naive_agents
         self.budget_s = budget_s
+        # one family's runs only (e.g. the 16-env paper PPO on a CPU, SAC on a GPU); the
+        # relay stages wait for a call without it
+        self.train_only = train_only
         self.bundle = Path(bundle) if bundle else None
         self.max_batch, self.tsne, self.progress = max_batch, tsne, progress
         # Table 4's ordinary rows: E episodes per agent (0: the runs' own last evaluation); tiny
@@ -877,11 +919,14 @@ class Study:
 
         d = self.run_dir(m.name)
         steps = self.steps[m.family]
-        overrides = algo_overrides(self.env, self.preset, m.algo, self.overrides[m.family])
+        preset = self.presets[m.family]
+        overrides = algo_overrides(self.env, preset, m.algo, self.overrides[m.family])
         if (d / train.RUN_FILE).is_file():
             had = train.load_spec(d)
             if had.steps != steps:
                 self.log(f"note: {d} was started with {had.steps} steps; it keeps them")
+            if had.preset != preset:
+                self.log(f"note: {d} was started with preset {had.preset}; it keeps it")
             if had.overrides != jsonable(overrides):
                 self.log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
         return ablations._train_once(
@@ -891,11 +936,11 @@ class Study:
             algo=m.algo,
             seeds=self.seeds,
             steps=steps,
-            preset=self.preset,
+            preset=preset,
             overrides=dict(overrides),
             source_args=source_args,
             seed=SEED_BASE[m.name],
-            eval_steps=200 if self.preset == "tiny" else None,
+            eval_steps=200 if preset == "tiny" else None,
             checkpoint_minutes=self.checkpoint_minutes,
             checkpoint_replay=self.checkpoint_replay,
             progress=self.progress,
@@ -924,7 +969,7 @@ class Study:
         return max([base, *walls])
 
     def _sta_args(self) -> dict[str, Any]:
-        small = self.preset in ("tiny", "cpu")
+        small = self.presets["off"] in ("tiny", "cpu")
         return {"sta": True, **(ablations.SMALL_STA_ARGS if small else {})}
 
     def _policy_files(self, methods: Sequence[str]) -> list[Path]:
@@ -1077,6 +1122,7 @@ class Study:
         self.state["settings"] = {
             "env": self.env,
             "preset": self.preset,
+            "presets": self.presets,
             "seeds": self.seeds,
             "algos": list(self.algos),
             "steps": self.steps,
@@ -1102,10 +1148,11 @@ class Study:
         call["exit_code"] = code
         self._save_state()
         report, claims = None, None
+        final = code == 0 and self.train_only is None
         try:
-            report, claims = self.report(final=code == 0)
+            report, claims = self.report(final=final)
         except Exception as e:  # the report of a partial study must not hide the stop itself
-            if code == 0:
+            if final:
                 raise
             self.log(f"note: no study.md yet ({type(e).__name__}: {e})")
         if self.bundle is not None:
@@ -1117,10 +1164,15 @@ class Study:
         pops = [m for m in methods_of(self.algos) if not m.test_only]
         sta = methods_of(self.algos)[-1]
         for m in [*pops, sta]:
+            if self.train_only not in (None, m.family):
+                continue
             src = self._sta_args() if m.name == "sta" else {}
             done = is_finished(self.run_dir(m.name))
             run = functools.partial(self._train, m, src)
             self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
+        if self.train_only is not None:
+            self.log(f"--train-only {self.train_only}: its runs are trained; rerun without it")
+            return
 
         strangers = [m.name for m in pops]
         done = self._matrix_current(strangers, ["sta"])
@@ -1166,12 +1218,22 @@ class Study:
         s = self.state.get("settings", {})
         lines += [
             "- status: **"
-            + ("complete" if final else "partial (budget reached; rerun the command)")
+            + (
+                "complete"
+                if final
+                else f"partial (--train-only {self.train_only})"
+                if self.train_only
+                else "partial (budget reached; rerun the command)"
+            )
             + "**",
             f"- device: {last.get('device', '?')} ({last.get('backend', '?')}); "
             f"date: {last.get('started', '?')}",
             f"- command: `{self.command}`",
-            f"- preset `{self.preset}`, {self.seeds} seed(s) per algorithm, algorithms "
+            f"- preset `{self.preset}`"
+            + "".join(
+                f", {FAMILY_NAMES[f]} `{p}`" for f, p in self.presets.items() if p != self.preset
+            )
+            + f"; {self.seeds} seed(s) per algorithm, algorithms "
             f"{', '.join(self.algos)} + STA + naive",
             f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {self.steps['off']:,}, "
             f"on-policy (PPO, SA-PPO, ATLA-PPO) {self.steps['on']:,}",
@@ -1329,7 +1391,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The paper's reproduction study for one env, resumable: train every "
         "algorithm, STA and the naive method, relay-evaluate them, write the tables and study.md. "
         "Rerun the same command to continue a stopped study.",
-        epilog="exit codes: 0 done, 2 bad input, 3 budget reached (rerun to continue). "
+        epilog="exit codes: 0 done (with --train-only: that family's runs), 2 bad input, "
+        "3 budget reached (rerun to continue). "
         "See the module docstring (python -c 'import relayjax.study; help(relayjax.study)') for "
         "running it in 10-minute GPU calls with --budget-s and --bundle.",
     )
@@ -1341,6 +1404,16 @@ def build_parser() -> argparse.ArgumentParser:
         choices=PRESETS,
         help="training preset: default (GPU-sized), cpu (a 2-core CPU), tiny (tests)",
     )
+    paper_of = {"off": "one env, 3M steps", "on": "16 envs: the PPO that learns Hopper in 1M steps"}
+    for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
+        p.add_argument(
+            f"--preset-{family}-policy",
+            dest=f"preset_{family}",
+            default=None,
+            choices=FAMILY_PRESETS,
+            help=f"training preset of the {who} runs instead of --preset; also paper "
+            f"({paper_of[family]})",
+        )
     p.add_argument("--seeds", type=int, default=5, help="agents per algorithm (default 5)")
     p.add_argument(
         "--algos",
@@ -1404,6 +1477,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="Table 4's ordinary rows: relayjax.evaluate episodes per agent (100; 4 with --preset "
         "tiny; 0: the training runs' own last evaluation)",
     )
+    p.add_argument(
+        "--train-only",
+        default=None,
+        choices=tuple(FAMILY_NAMES),
+        help="train only this family's runs (off: SAC, TD3, STA; on: PPO, SA-PPO, ATLA), e.g. "
+        "the paper's 16-env PPO on a CPU, then stop; a later call without it does the rest",
+    )
     p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     compile_cache.add_argument(p)
@@ -1434,6 +1514,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             algos=algos,
             steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
             steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
+            preset_off_policy=args.preset_off,
+            preset_on_policy=args.preset_on,
             protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
             naive_agents=args.naive_agents,
             budget_s=args.budget_s,
@@ -1442,7 +1524,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             agents_per_call=args.agents_per_call,
             tsne=not args.no_tsne,
             ordinary_episodes=args.ordinary_episodes,
-            overrides=parse_family_overrides(args.env, args.preset, study_algos(algos), texts),
+            train_only=args.train_only,
+            overrides=parse_family_overrides(
+                args.env,
+                family_presets(args.preset, args.preset_off, args.preset_on),
+                study_algos(algos),
+                texts,
+            ),
             progress=not args.quiet,
             command=command,
         )

@@ -112,6 +112,55 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
         )
 
 
+def test_a_family_preset_gives_its_runs_their_preset_and_budget(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_train(**kw):  # records what the study asks for; stops the study at SA-PPO
+        seen[kw["algo"]] = (kw["preset"], kw["steps"], kw["overrides"])
+        if kw["algo"] == "sappo":
+            raise study.BudgetReached("stop")
+        return kw["out"]
+
+    monkeypatch.setattr(train, "train", fake_train)
+    out = tmp_path / "s"
+    sets = ["--preset-on-policy", "paper", "--set-on-policy", "num_updates_per_batch=3"]
+    args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(out), *sets]
+    assert study.main(args) == 3
+    off_steps = study.default_config("hopper", "tiny", "sac").total_steps
+    on_steps = study.default_config("hopper", "paper", "ppo").total_steps  # SA-PPO's: 2M
+    on = ("paper", on_steps, {"num_updates_per_batch": 3})
+    assert seen == {"sac": ("tiny", off_steps, {}), "ppo": on, "sappo": on}
+    settings = json.loads((out / "study.json").read_text())["settings"]
+    assert settings["presets"] == {"off": "tiny", "on": "paper"}
+    assert settings["steps"] == {"off": off_steps, "on": on_steps}
+    assert study.family_presets("tiny", on="paper") == {"off": "tiny", "on": "paper"}
+    with pytest.raises(ValueError, match="unknown on-policy preset 'fast'; choose one of"):
+        study.family_presets("tiny", on="fast")
+
+
+def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_train(**kw):  # a finished run: the later call skips it
+        seen.append(kw["algo"] + ("+sta" if kw["source_args"].get("sta") else ""))
+        (kw["out"] / "policies").mkdir(parents=True)
+        (kw["out"] / "summary.json").write_text("{}")
+        return kw["out"]
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(study, "is_finished", lambda d: (d / "summary.json").is_file())
+    out = tmp_path / "s"
+    args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(out)]
+    assert study.main([*args, "--train-only", "on"]) == 0 and seen == ["ppo"]
+    assert "partial (--train-only on)" in (out / "study.md").read_text()
+    stages = json.loads((out / "study.json").read_text())["stages"]
+    assert set(stages) == {"train:ppo", "report"} and not stages["report"]["done"]
+    seen.clear()
+    assert study.main([*args, "--train-only", "off"]) == 0 and seen == ["sac", "sac+sta"]
+    with pytest.raises(ValueError, match="unknown --train-only family 'both'"):
+        study.Study("hopper", tmp_path, preset="tiny", train_only="both")
+
+
 def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
     def estimate(method, bundle=True, started=False):
         s = study.Study("hopper", tmp_path, preset="tiny", bundle="b.tar.gz" if bundle else None)
