@@ -162,10 +162,16 @@ def test_add_runs_keep_adds_agents_with_their_own_provenance(tmp_path):
     # added to the shipped zoo: the kept agents keep their states, the new have none yet
     z2 = tmp_path / "zoo2"
     shutil.copytree(zoo.ZOO_DIR / "hopper", z2 / "hopper")
-    ppo = _fake_run(tmp_path, "hopper", "ppo", [0, 1])
-    zoo.add_runs("hopper", [ppo], "a GPU", "second", zoo_dir=z2, keep=True)
+    ppo = _fake_run(tmp_path, "hopper", "ppo", [0, 1, 2])
+    with pytest.raises(ValueError, match=r"ppo has no policy of seed 3, 5; its seeds: 0, 1, 2"):
+        zoo.add_runs("hopper", [ppo], "a GPU", "", zoo_dir=z2, keep=True, seeds=[0, 3, 5])
+    zoo.add_runs("hopper", [ppo], "a GPU", "second", zoo_dir=z2, keep=True, seeds=[0, 2])
     assert zoo.verify("hopper", z2) == [] and len(zoo.state_files("hopper", "sac", z2)) == 2
-    with pytest.raises(ValueError, match="no state files for ppo_s0.policy, ppo_s1.policy"):
+    assert [p.name for p in zoo.policy_files("hopper", "ppo", z2)] == [
+        "ppo_s0.policy",
+        "ppo_s2.policy",
+    ]
+    with pytest.raises(ValueError, match="no state files for ppo_s0.policy, ppo_s2.policy"):
         zoo.state_files("hopper", zoo_dir=z2)
 
 

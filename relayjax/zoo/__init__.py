@@ -278,9 +278,12 @@ def add_runs(
     notes: str = "",
     zoo_dir: str | os.PathLike = ZOO_DIR,
     keep: bool = False,
+    seeds: Sequence[int] | None = None,
 ) -> Path:
     """Replace the env's zoo by the policies of training runs (relayjax.train run directories of
-    that env), or with `keep` add them to it. Each policy is copied as `<method>_s<seed>.policy`;
+    that env), or with `keep` add them to it; with `seeds`, only those seeds' policies (each run
+    must have them: a study's 5-seed runs give the zoo 2 agents per method, say). Each policy is
+    copied as `<method>_s<seed>.policy`;
     its entry takes the run's steps, preset and final evaluation (summary.json). Added agents
     carry their own trained_on / command / date / notes; the kept agents keep their state files
     (`add_states` then makes only the new agents'). Returns the manifest's path."""
@@ -297,8 +300,19 @@ def add_runs(
         summary = {
             Path(r["policy"]).name: r for r in json.loads((run / "summary.json").read_text())
         }
-        for src in checkpoint.find_policies([run / "policies"]):
-            meta = checkpoint.load_policy(src).meta
+        policies = [
+            (src, checkpoint.load_policy(src).meta)
+            for src in checkpoint.find_policies([run / "policies"])
+        ]
+        if seeds is not None:
+            have = sorted(meta["seed"] for _, meta in policies)
+            if missing := sorted(set(seeds) - set(have)):
+                raise ValueError(
+                    f"{run} has no policy of seed {', '.join(map(str, missing))}; "
+                    f"its seeds: {', '.join(map(str, have))}"
+                )
+            policies = [(src, meta) for src, meta in policies if meta["seed"] in seeds]
+        for src, meta in policies:
             name = f"{meta.get('method') or meta['algo']}_s{meta['seed']}{checkpoint.POLICY_SUFFIX}"
             if name in {e["file"] for e in entries} | taken:
                 raise ValueError(f"two agents would both be {name} (from {run})")

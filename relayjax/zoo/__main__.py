@@ -37,6 +37,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     add.add_argument(
         "--keep", action="store_true", help="add the runs' agents to the env's zoo, not replace it"
     )
+    add.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="only these seeds' policies of each run (default: all)",
+    )
     st = sub.add_parser(
         "states",
         help="make the env's agents' controllable states for a protocol and ship them",
@@ -64,7 +72,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cmd == "add":
         try:
             path = zoo.add_runs(
-                args.env, args.runs, args.trained_on, args.command, args.notes, keep=args.keep
+                args.env,
+                args.runs,
+                args.trained_on,
+                args.command,
+                args.notes,
+                keep=args.keep,
+                seeds=args.seeds,
             )
         except (ValueError, FileNotFoundError) as e:
             raise SystemExit(f"relayjax.zoo add: {e}") from None
