@@ -1,8 +1,10 @@
 """The workaround for jaxlib 0.10's CPU deadlock in batched LAPACK calls (relayjax.xla_cpu)."""
 
 import os
+import select
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import pytest
@@ -15,8 +17,14 @@ from relayjax import xla_cpu
 # 2-core VM, with both cores busy with other work (CI runs two test files at once), the
 # four-Cholesky program hung within 41 calls (about 1 s) in six runs out of six, and the
 # two-device one within 42 (0.6 s), where a program of two Choleskys and 200 calls had once
-# finished. A control whose program has not hung after SECONDS has failed.
+# finished. The controls look for a call that does not return (`_hangs`), and give the race
+# CONTROL_SECONDS of calls: with a training run beside the suite, the four-Cholesky program
+# once made its 10 s of calls without hanging, and alone beside a training run the two-device
+# one took 71 s, its start included, to hang.
 SECONDS = 10
+CONTROL_SECONDS = 120
+STARTUP_S = 90  # for the first call: interpreter, jax and the compile, on a busy machine
+STALL_S = 10  # for each later call (milliseconds when it returns): none back by then is a hang
 
 # Four independent batched Cholesky factorisations in one program, each after a parallel
 # kernel: on a 2-thread intra-op pool (PJRT_NPROC=2) two workers end up waiting in
@@ -24,7 +32,7 @@ SECONDS = 10
 _FOUR_CHOLESKYS = textwrap.dedent(
     f"""
     import relayjax  # first: it sets XLA_FLAGS
-    import time
+    import os, time
     import jax, jax.numpy as jnp
 
     def spd(x):
@@ -37,18 +45,24 @@ _FOUR_CHOLESKYS = textwrap.dedent(
 
     xs = [jax.random.normal(jax.random.key(i), (4096, 9, 9)) for i in range(4)]
     start = time.monotonic()
-    while time.monotonic() - start < {SECONDS}:
+    while time.monotonic() - start < float(os.environ.get("HANG_SECONDS", {SECONDS})):
         jax.block_until_ready(f(xs))
+        print("call", flush=True)
     print("done")
     """
 )
 
 
-def _output(program: str, env_vars: dict[str, str], timeout: float) -> str | None:
-    """`program`'s stdout, run with `env_vars` and neither XLA_FLAGS nor PJRT_NPROC from ours,
-    or None if it hung for `timeout` seconds."""
+def _env(env_vars: dict[str, str]) -> dict[str, str]:
+    """Our environment without XLA_FLAGS and PJRT_NPROC, with `env_vars`."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PJRT_NPROC")}
     env.update(JAX_PLATFORMS="cpu", **env_vars)
+    return env
+
+
+def _output(program: str, env_vars: dict[str, str], timeout: float) -> str | None:
+    """`program`'s stdout, run with `_env(env_vars)`, or None if it hung for `timeout` s."""
+    env = _env(env_vars)
     cmd = [sys.executable, "-c", program]
     try:
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
@@ -56,6 +70,32 @@ def _output(program: str, env_vars: dict[str, str], timeout: float) -> str | Non
         return None
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout
+
+
+def _hangs(program: str, env_vars: dict[str, str]) -> bool:
+    """Whether a call of `program` (one of the hang programs, calling for CONTROL_SECONDS) did
+    not return: no line within STARTUP_S of the start, or within STALL_S of the last line,
+    before "done". Where it hangs at once this takes STALL_S after the start; where the machine
+    is busy it gives the race longer than a fixed timeout would."""
+    env = _env({**env_vars, "HANG_SECONDS": str(CONTROL_SECONDS)})
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", program], env=env, stdout=subprocess.PIPE, stderr=err
+        )
+        out, wait = b"", STARTUP_S
+        try:
+            while b"done" not in out:
+                if not select.select([proc.stdout], [], [], wait)[0]:
+                    return True
+                chunk = os.read(proc.stdout.fileno(), 1 << 16)
+                if not chunk:  # it exited before "done": an error, not a hang
+                    err.seek(0)
+                    raise AssertionError(f"exit {proc.wait()}: {err.read()[-2000:].decode()}")
+                out, wait = out + chunk, STALL_S
+            return False
+        finally:
+            proc.kill()
+            proc.wait()
 
 
 def _finishes(xla_flags: str | None, timeout: float) -> bool:
@@ -96,9 +136,9 @@ def test_importing_relayjax_avoids_the_hang():
 def test_the_program_does_hang_without_the_workaround():
     # the control: with the scheduler back on, the same program hangs, so the test above would
     # catch the workaround going missing (a finished run here means the program no longer
-    # reproduces the hang: make it harder, or drop the workaround if jaxlib fixed it). The
-    # timeout leaves 20 s for the interpreter and jax to start on a busy machine.
-    assert not _finishes(f"--{xla_cpu.FLAG}=true", timeout=SECONDS + 20)
+    # reproduces the hang: make it harder, or drop the workaround if jaxlib fixed it)
+    flags = {"PJRT_NPROC": "2", "XLA_FLAGS": f"--{xla_cpu.FLAG}=true"}
+    assert _hangs(_FOUR_CHOLESKYS, flags), f"{CONTROL_SECONDS} s of calls and no hang"
 
 
 # The same wait across devices: a Cholesky sharded over two CPU devices, on a process pinned to
@@ -124,8 +164,9 @@ _TWO_DEVICES = textwrap.dedent(
 
     a = jax.device_put(jax.random.normal(jax.random.key(0), (8192, 9, 9)), rows)
     start = time.monotonic()
-    while time.monotonic() - start < {SECONDS}:
+    while time.monotonic() - start < float(os.environ.get("HANG_SECONDS", {SECONDS})):
         jax.block_until_ready(f(a))
+        print("call", flush=True)
     print("done")
     """
 )
@@ -155,4 +196,4 @@ def test_two_cpu_devices_do_not_hang():
 def test_two_cpu_devices_hang_on_a_two_thread_pool():
     # the control: the user's PJRT_NPROC=2 is kept, and the program hangs, so the test above
     # would catch widen_pool going missing
-    assert _output(_TWO_DEVICES, {"PJRT_NPROC": "2"}, timeout=SECONDS + 20) is None
+    assert _hangs(_TWO_DEVICES, {"PJRT_NPROC": "2"}), f"{CONTROL_SECONDS} s of calls and no hang"
