@@ -97,7 +97,8 @@ def test_zoo_specs_resolve_wherever_policies_are_taken():
     with pytest.raises(ValueError, match=r"no zoo for env 'walker9'.*hopper"):
         checkpoint.find_policies(["zoo:walker9"])
     with pytest.raises(
-        ValueError, match=r"no 'td4' agents; methods: sac, sta, td3; agents: sac_s0"
+        ValueError,
+        match=r"no 'td4' agents; methods: atla, ppo, sac, sappo, sta, td3; agents: sac_s0",
     ):
         zoo.resolve("zoo:hopper/td4")
     # one agent by its name, where a tool loads a single policy
@@ -162,16 +163,16 @@ def test_add_runs_keep_adds_agents_with_their_own_provenance(tmp_path):
     # added to the shipped zoo: the kept agents keep their states, the new have none yet
     z2 = tmp_path / "zoo2"
     shutil.copytree(zoo.ZOO_DIR / "hopper", z2 / "hopper")
-    ppo = _fake_run(tmp_path, "hopper", "ppo", [0, 1, 2])
-    with pytest.raises(ValueError, match=r"ppo has no policy of seed 3, 5; its seeds: 0, 1, 2"):
-        zoo.add_runs("hopper", [ppo], "a GPU", "", zoo_dir=z2, keep=True, seeds=[0, 3, 5])
-    zoo.add_runs("hopper", [ppo], "a GPU", "second", zoo_dir=z2, keep=True, seeds=[0, 2])
+    naive = _fake_run(tmp_path, "hopper", "naive", [0, 1, 2])
+    with pytest.raises(ValueError, match=r"naive has no policy of seed 3, 5; its seeds: 0, 1, 2"):
+        zoo.add_runs("hopper", [naive], "a GPU", "", zoo_dir=z2, keep=True, seeds=[0, 3, 5])
+    zoo.add_runs("hopper", [naive], "a GPU", "second", zoo_dir=z2, keep=True, seeds=[0, 2])
     assert zoo.verify("hopper", z2) == [] and len(zoo.state_files("hopper", "sac", z2)) == 2
-    assert [p.name for p in zoo.policy_files("hopper", "ppo", z2)] == [
-        "ppo_s0.policy",
-        "ppo_s2.policy",
+    assert [p.name for p in zoo.policy_files("hopper", "naive", z2)] == [
+        "naive_s0.policy",
+        "naive_s2.policy",
     ]
-    with pytest.raises(ValueError, match="no state files for ppo_s0.policy, ppo_s2.policy"):
+    with pytest.raises(ValueError, match="no state files for naive_s0.policy, naive_s2.policy"):
         zoo.state_files("hopper", zoo_dir=z2)
 
 
