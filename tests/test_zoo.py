@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 import relay_helpers as H
 
@@ -235,6 +236,7 @@ def test_add_states_ships_states_that_relay_matrix_then_takes(tmp_path, capsys):
     assert "generating controllable states for 2 stranger(s)" in capsys.readouterr().err
     entries = zoo.manifest("hopper", z)["states"]["files"]
     assert [e["n_states"] for e in entries] == [2, 2]
+    assert [e["devices"] for e in entries] == [jax.device_count()] * 2
     assert all(e["file"].startswith("states/") for e in entries)
 
     again = relay_matrix.relay_matrix(

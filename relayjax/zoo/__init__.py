@@ -239,6 +239,10 @@ def add_states(
     protocol = protocol or relay.Protocol(**STATES_PROTOCOL)
     m = manifest(env, zoo_dir)
     folder = Path(zoo_dir) / env
+    # the device count each state file was made with (each device's batch compiles apart,
+    # which chaotic envs amplify): a kept file (same name: same agent and protocol) keeps its own
+    old = m.get("states", {})
+    made_with = {f["file"]: f.get("devices", old.get("devices")) for f in old.get("files", [])}
     with tempfile.TemporaryDirectory() as tmp:
         result = relay_matrix.relay_matrix(
             [folder], tmp, protocol, max_batch=max_batch, progress=progress, write=False
@@ -264,8 +268,8 @@ def add_states(
                     "flagged": bool(s.flagged),
                 }
             )
-    # the device count too: each device's batch compiles apart, which chaotic envs amplify
-    m["states"] = {"protocol": protocol.to_dict(), "devices": jax.device_count(), "files": files}
+            files[-1]["devices"] = made_with.get(files[-1]["file"]) or jax.device_count()
+    m["states"] = {"protocol": protocol.to_dict(), "files": files}
     (folder / MANIFEST).write_text(json.dumps(m, indent=1) + "\n")
     return result
 
