@@ -265,16 +265,16 @@ def parse_family_overrides(
     for family, texts in items.items():
         if not texts:
             continue
-        preset = presets[family]
+        fpre = presets[family]
         members = _family_members(family, algos, True)
         parsed: dict[str, Any] = {}
         for text in texts:
             key = text.partition("=")[0].strip()
-            if err := _unknown_fields(env, preset, family, members, [key] if key else []):
+            if err := _unknown_fields(env, fpre, family, members, [key] if key else []):
                 raise err
-            owner = next((a for a in members if key in config_fields(env, preset, a)), members[0])
+            owner = next((a for a in members if key in config_fields(env, fpre, a)), members[0])
             try:
-                cfg = default_config(env, preset, owner)
+                cfg = default_config(env, fpre, owner)
                 parsed.update(train.parse_overrides(cfg, [text]))
             except ValueError as e:
                 raise ValueError(f"--set-{family}-policy for {owner}: {e}") from None
