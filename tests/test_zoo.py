@@ -247,3 +247,14 @@ def test_add_states_ships_states_that_relay_matrix_then_takes(tmp_path, capsys):
     # the same states, so the same matrix as the run that made them
     assert again.failure.markdown() == made.failure.markdown()
     assert again.pairs == made.pairs
+
+    # a rerun keeps each state file and the device count it was made with, not this run's
+    m = zoo.manifest("hopper", z)
+    for e in m["states"]["files"]:
+        e["devices"] = 7
+    (z / "hopper" / "zoo.json").write_text(json.dumps(m))
+    zoo.add_states("hopper", proto, zoo_dir=z, max_batch=64, progress=False)
+    kept = zoo.manifest("hopper", z)["states"]["files"]
+    assert [(e["file"], e["sha256"]) for e in kept] == [(e["file"], e["sha256"]) for e in entries]
+    assert [e["devices"] for e in kept] == [7, 7]
+    assert zoo.verify("hopper", z) == []
