@@ -63,14 +63,17 @@ With --bundle an off-policy run loses its replay buffer when it is split between
 starts only where the longest finished off-policy run of the study would still fit.
 
 Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everything a later call
-needs and that is small goes into ONE tar.gz: run.json, summary.json, metrics, learning curves and
+needs and that is small goes into FILE: run.json, summary.json, metrics, learning curves and
 exported policies of every run; the latest orbax checkpoint of an unfinished run only (finished
 runs need none); matrix/ (state files, cached pairs, tables); the tables, figures, study.md and
 study.json. With `--bundle` the training checkpoints leave out the replay buffers (they could
 not travel anyway), so an off-policy run resumed on a fresh machine refills its buffer before
-updating again. A bundle over 16 MiB is written, with a warning. `--from-bundle FILE.tar.gz`
-unpacks FILE into --out first (files already there are kept; a missing FILE only gets a note, so
-the first call and every later one can be the same command).
+updating again. Past 14 MiB compressed the bundle goes on in further parts beside FILE, e.g.
+hopper.1.tar.gz, hopper.2.tar.gz (a GPU sandbox returns files of at most 16 MiB), each part
+marked as one bundle's; over 7 parts or 48 MiB it warns. `--from-bundle FILE.tar.gz` unpacks
+FILE and its parts into --out first (files already there are kept; a missing FILE only gets a
+note, so the first call and every later one can be the same command; a missing or foreign part
+is an error).
 
 Running the study on a GPU that allows only 10-minute commands on a machine wiped between
 calls: run, in a loop, the same command
@@ -78,10 +81,11 @@ calls: run, in a loop, the same command
     python -m relayjax.study --env hopper --out study/hopper --budget-s 540 \\
         --from-bundle bundle/hopper.tar.gz --bundle $OUT/hopper.tar.gz
 
-and, between calls, put the returned $OUT/hopper.tar.gz at bundle/hopper.tar.gz in the working
-tree that the next call gets (untracked, not git-ignored). Exit code 3: call again; 0: done
-(study/hopper/study.md is also inside the bundle). Keep --budget-s a minute under the limit:
-packing the bundle and JAX's exit take some seconds.
+and, between calls, put every returned $OUT/hopper*.tar.gz into bundle/ in the working tree
+that the next call gets (untracked and not git-ignored, or committed), deleting parts that the
+call did not return. Exit code 3: call again; 0: done (study/hopper/study.md is also inside the
+bundle). Keep --budget-s a minute under the limit: packing the bundle and JAX's exit take some
+seconds. `benchmarks/slim_wheels.py` makes the wheels that travel with each call smaller.
 """
 
 from __future__ import annotations
@@ -89,7 +93,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import gzip
 import hashlib
+import io
 import json
 import math
 import os
@@ -123,6 +129,10 @@ LABELS = {"sac": "SAC", "naive": "Naive", "sta": "STA"}
 EXIT_BUDGET = 3
 BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
 BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
+BUNDLE_PART_BYTES = 14 << 20  # a part stops short of that: the next member may be big
+BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
+BUNDLE_TOTAL_BYTES = 48 << 20  # what can travel there beside the code and wheels
+BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
 STUDY_FILE = "study.json"
 # Conservative minimum seconds a stage needs to be worth starting (compile plus some progress);
 # training and relay evaluation stop inside when time is up, so this is not their full length.
@@ -405,35 +415,113 @@ def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
     return files
 
 
-def write_bundle(out: Path, path: Path, log: Callable[[str], None]) -> int:
-    """Pack `bundle_members(out)` into the tar.gz `path` (atomically); returns its size."""
+def bundle_part(path: Path, k: int) -> Path:
+    """Part k of the bundle `path`: the path itself for k = 0, `NAME.K.tar.gz` after it."""
+    if k == 0:
+        return path
+    name = path.name
+    if name.endswith(".tar.gz"):
+        return path.with_name(f"{name[: -len('.tar.gz')]}.{k}.tar.gz")
+    return path.with_name(f"{name}.{k}")
+
+
+def _bundle_id(members: Sequence[Path]) -> str:
+    h = hashlib.sha256()
+    for f in members:
+        st = f.stat()
+        h.update(f"{f}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+class _PartWriter:
+    """One part of a bundle: a tar inside a gzip stream whose compressed size is known as
+    members go in (zlib holds back at most some KiB), so the next member can go elsewhere."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.raw = open(tmp, "wb")  # noqa: SIM115 (closed in close())
+        self.gz = gzip.GzipFile(fileobj=self.raw, mode="wb", compresslevel=6, mtime=0)
+        self.tar = tarfile.open(fileobj=self.gz, mode="w")  # noqa: SIM115
+        self.n = 0
+
+    def size(self) -> int:
+        return self.raw.tell()
+
+    def add(self, f: Path, arcname: str) -> None:
+        self.tar.add(f, arcname=arcname, recursive=False)
+        self.n += 1
+
+    def close(self, index: dict[str, Any]) -> None:
+        data = json.dumps(index, sort_keys=True).encode()
+        info = tarfile.TarInfo(BUNDLE_INDEX)
+        info.size, info.mtime = len(data), int(time.time())
+        self.tar.addfile(info, io.BytesIO(data))
+        self.tar.close()
+        self.gz.close()
+        self.raw.close()
+
+
+def write_bundle(
+    out: Path, path: Path, log: Callable[[str], None], part_bytes: int = BUNDLE_PART_BYTES
+) -> list[Path]:
+    """Pack `bundle_members(out)` into the tar.gz `path`, going on in `bundle_part(path, k)`
+    for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (a GPU sandbox returns
+    files of at most 16 MiB each). Each part ends with a `BUNDLE_INDEX` member, {id, part,
+    last}, the same id in every part, so `unpack_bundle` takes exactly this bundle's parts.
+    Parts are written to temporary names and renamed at the end, and the parts of an older,
+    longer bundle at the same place are deleted. Returns the parts' paths."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with tarfile.open(tmp, "w:gz", compresslevel=6) as tar:
-        for f in bundle_members(out, exclude=(path, tmp)):
-            tar.add(f, arcname=str(f.relative_to(out)), recursive=False)
-    os.replace(tmp, path)
-    size = path.stat().st_size
-    log(f"bundle {path}: {size / 2**20:.1f} MiB")
-    if size > BUNDLE_LIMIT:
+    old = _existing_parts(path)
+    skip = [p.with_name(p.name + s) for p in [path, *old] for s in ("", ".tmp")]
+    members = bundle_members(out, exclude=skip)
+    bundle_id = _bundle_id(members)
+    parts = [_PartWriter(bundle_part(path, 0).with_name(path.name + ".tmp"))]
+    for f in members:
+        if parts[-1].n and parts[-1].size() + f.stat().st_size > part_bytes:
+            parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
+            nxt = bundle_part(path, len(parts))
+            parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
+        parts[-1].add(f, str(f.relative_to(out)))
+    parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": True})
+    written = [bundle_part(path, k) for k in range(len(parts))]
+    for w, dst in zip(parts, written, strict=True):
+        os.replace(w.tmp, dst)
+    for p in old[len(written) - 1 :]:
+        p.unlink(missing_ok=True)
+    sizes = [p.stat().st_size for p in written]
+    names = ", ".join(p.name for p in written[1:])
+    more = f" in {len(written)} parts (also {names})" if len(written) > 1 else ""
+    log(f"bundle {path}: {sum(sizes) / 2**20:.1f} MiB{more}")
+    if len(written) > BUNDLE_MAX_PARTS or sum(sizes) > BUNDLE_TOTAL_BYTES:
         log(
-            f"warning: the bundle is {size / 2**20:.1f} MiB, over {BUNDLE_LIMIT >> 20} MiB (what a "
-            "GPU sandbox returns per file); fewer --seeds, or a budget that lets runs finish "
-            "within one call (their checkpoints are then left out), make it smaller"
+            f"warning: the bundle is {sum(sizes) / 2**20:.1f} MiB in {len(written)} parts; a GPU "
+            f"sandbox returns at most 8 files and 64 MiB, and the working tree that travels to it "
+            f"(the bundle included) is limited too; fewer --seeds, or a budget that lets runs "
+            f"finish within one call (their checkpoints are then left out), make it smaller"
         )
-    return size
+    return written
 
 
-def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
-    """Unpack the bundle into `out`, keeping files already there; returns the files written."""
-    if not path.is_file():
-        log(f"note: no bundle at {path} yet; starting from what {out} holds")
-        return 0
-    out.mkdir(parents=True, exist_ok=True)
-    root = out.resolve()
-    n = 0
+def _existing_parts(path: Path) -> list[Path]:
+    """Parts 1, 2, ... found beside `path` (whichever bundle they belong to)."""
+    found, k = [], 1
+    while bundle_part(path, k).is_file():
+        found.append(bundle_part(path, k))
+        k += 1
+    return found
+
+
+def _read_part(path: Path, out: Path, root: Path) -> tuple[dict[str, Any] | None, int]:
+    """Unpack one part into `out` (keeping files already there); returns its index (None for
+    a bundle written before bundles had parts) and the files written."""
+    index, n = None, 0
     with tarfile.open(path, "r:gz") as tar:
         for m in tar.getmembers():
+            if m.name == BUNDLE_INDEX:
+                src = tar.extractfile(m)
+                assert src is not None
+                index = json.loads(src.read())
+                continue
             target = (out / m.name).resolve()
             if root not in target.parents or not m.isfile():
                 raise ValueError(f"{path}: member {m.name!r} is not a file inside the bundle root")
@@ -447,7 +535,38 @@ def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
             os.utime(tmp, (m.mtime, m.mtime))
             os.replace(tmp, target)
             n += 1
-    log(f"unpacked {n} file(s) from {path} into {out}")
+    return index, n
+
+
+def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
+    """Unpack the bundle `path` and its further parts into `out`, keeping files already
+    there; returns the files written. A missing or foreign part is an error naming it (copy
+    every part a call returned)."""
+    if not path.is_file():
+        log(f"note: no bundle at {path} yet; starting from what {out} holds")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    root = out.resolve()
+    index, n = _read_part(path, out, root)
+    k = 0
+    while index is not None and not index.get("last", True):
+        k += 1
+        part = bundle_part(path, k)
+        if not part.is_file():
+            raise FileNotFoundError(
+                f"{path} is part 0 of a bundle of more parts, but {part} is missing; "
+                "copy every part the call returned"
+            )
+        first_id = index["id"]
+        index, m = _read_part(part, out, root)
+        if index is None or index.get("id") != first_id or index.get("part") != k:
+            raise ValueError(
+                f"{part} is not part {k} of the bundle {path} (another call's?); "
+                "copy every part of one call"
+            )
+        n += m
+    parts = f" ({k + 1} parts)" if k else ""
+    log(f"unpacked {n} file(s) from {path}{parts} into {out}")
     return n
 
 
@@ -1458,10 +1577,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop cleanly (exit 3) before this many seconds of wall time",
     )
     p.add_argument(
-        "--bundle", default=None, metavar="FILE.tar.gz", help="pack the study at the end"
+        "--bundle",
+        default=None,
+        metavar="FILE.tar.gz",
+        help="pack the study at the end (FILE, then FILE.1.tar.gz, ... past 14 MiB)",
     )
     p.add_argument(
-        "--from-bundle", default=None, metavar="FILE.tar.gz", help="unpack into --out first"
+        "--from-bundle",
+        default=None,
+        metavar="FILE.tar.gz",
+        help="unpack FILE and its further parts into --out first",
     )
     p.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
     p.add_argument(

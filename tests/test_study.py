@@ -237,6 +237,39 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
     assert (fresh / "runs/b/checkpoints/4/state").read_text() == "x"
 
 
+def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_path):
+    tree, rng = tmp_path / "tree", np.random.default_rng(0)
+    files = {f"matrix/pairs/p{i}.npz": rng.bytes(100_000) for i in range(7)}  # incompressible
+    for rel, data in files.items():
+        (tree / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tree / rel).write_bytes(data)
+    out = tmp_path / "out"
+    parts = study.write_bundle(tree, out / "b.tar.gz", print, part_bytes=250_000)
+    assert [p.name for p in parts] == ["b.tar.gz", "b.1.tar.gz", "b.2.tar.gz", "b.3.tar.gz"]
+    assert all(p.stat().st_size < 250_000 + 110_000 for p in parts)
+    fresh = tmp_path / "fresh"
+    assert study.unpack_bundle(out / "b.tar.gz", fresh, print) == len(files)
+    assert {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()} == set(files)
+    assert all((fresh / rel).read_bytes() == data for rel, data in files.items())
+
+    # a part missing, or one of another call's bundle, is an error naming it
+    (out / "b.2.tar.gz").rename(tmp_path / "b.2.tar.gz")
+    with pytest.raises(FileNotFoundError, match="b.2.tar.gz is missing"):
+        study.unpack_bundle(out / "b.tar.gz", tmp_path / "f2", print)
+    (tree / "matrix/pairs/p0.npz").write_bytes(rng.bytes(100_000))  # a later call's bundle
+    other = study.write_bundle(tree, tmp_path / "o" / "b.tar.gz", print, part_bytes=250_000)
+    other[2].replace(out / "b.2.tar.gz")
+    with pytest.raises(ValueError, match="b.2.tar.gz is not part 2 of the bundle"):
+        study.unpack_bundle(out / "b.tar.gz", tmp_path / "f3", print)
+
+    # a smaller bundle at the same place deletes the longer one's extra parts
+    for rel in list(files)[2:]:
+        (tree / rel).unlink()
+    assert len(study.write_bundle(tree, out / "b.tar.gz", print, part_bytes=250_000)) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["b.tar.gz"]
+    assert study.unpack_bundle(out / "b.tar.gz", tmp_path / "f4", print) == 2
+
+
 @pytest.mark.slow
 def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     out, bundle = done
