@@ -109,6 +109,17 @@ def save_policy(path: str | os.PathLike, policy: Policy) -> Path:
     return path
 
 
+def drop_critic(path: str | os.PathLike) -> bool:
+    """Rewrite the policy file at `path` without its critic (atomically, the rest unchanged);
+    returns False, writing nothing, where it has none. Its file hash changes, its
+    `params_sha256` does not."""
+    policy = load_policy(path)
+    if policy.critic is None:
+        return False
+    save_policy(path, dataclasses.replace(policy, critic=None))
+    return True
+
+
 def load_policy(path: str | os.PathLike) -> Policy:
     """The policy in a .policy file, or the one zoo agent a spec names (`zoo:hopper/sac_s1`)."""
     if zoo.is_spec(path):

@@ -23,7 +23,9 @@ continues where it stopped when the same command is run again:
              `--set-off-policy` / `--set-on-policy KEY=VALUE` change a family's configs (e.g.
              the on-policy iteration shape), the same for every run of the family that has
              the field, so the comparison within it stays fair (`sa_kappa` reaches SA-PPO
-             only); they are checked before anything trains.
+             only); they are checked before anything trains. Once a TD3, STA or naive run
+             is trained its exported policies lose their critics (`CRITICS_UNREAD`: the
+             study reads SAC's only, in Q detection), which keeps bundles small.
   matrix     `relayjax.relay_matrix.relay_matrix` into matrix/: every population is a stranger
              and a test agent, STA is test-only (paper sec. 3.3). Relay protocol: the paper's
              (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (ablations'
@@ -137,6 +139,10 @@ STUDY_FILE = "study.json"
 # Conservative minimum seconds a stage needs to be worth starting (compile plus some progress);
 # training and relay evaluation stop inside when time is up, so this is not their full length.
 # State generation cannot stop inside: relay_matrix gets STATES_S more per stranger without one.
+# Methods whose critics the study never reads (Q detection takes SAC's, as the paper's Table 2):
+# their exported policies lose the critic once trained, before a relay cache names their files,
+# which keeps bundles small (a twin-Q critic is 2/3 of a (256, 256) policy file).
+CRITICS_UNREAD = ("td3", "sta", "naive")
 STAGE_ESTIMATE_S = {"train": 120.0, "matrix": 120.0, "analysis": 60.0}
 STATES_S = 5.0
 ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
@@ -1140,6 +1146,30 @@ class Study:
             log=self.log,
         )
 
+    def _drop_unread_critics(self, method: str) -> None:
+        """Drop the critics of a finished run of a CRITICS_UNREAD method from its exported
+        policies, except where a state or pair file in matrix/ already names a policy's file
+        hash (rewriting it would orphan that cache)."""
+        from relayjax import checkpoint, relay
+
+        run = self.run_dir(method)
+        if method not in CRITICS_UNREAD or not is_finished(run):
+            return
+        cached = [p.name for d in ("states", "pairs") for p in (self.mdir / d).glob("*.npz")]
+        n = saved = 0
+        for f in sorted((run / "policies").glob("*.policy")):
+            key = relay.file_sha256(f)[:16]
+            if any(key in name for name in cached):
+                continue
+            size = f.stat().st_size
+            if checkpoint.drop_critic(f):
+                n, saved = n + 1, saved + size - f.stat().st_size
+        if n:
+            self.log(
+                f"{method}: dropped the critics of {n} exported policies ({saved / 2**20:.1f} "
+                "MiB; the study reads SAC's only)"
+            )
+
     def naive_state_files(self) -> list[Path]:
         """The state files matrix/ holds for the SAC strangers (not flagged ones first), N_a of
         them: the naive method's pretrained agents."""
@@ -1289,6 +1319,7 @@ class Study:
             done = is_finished(self.run_dir(m.name))
             run = functools.partial(self._train, m, src)
             self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
+            self._drop_unread_critics(m.name)
         if self.train_only is not None:
             self.log(f"--train-only {self.train_only}: its runs are trained; rerun without it")
             return
@@ -1310,6 +1341,7 @@ class Study:
             return self._train(naive, {"init_states": [str(f) for f in files]})
 
         self._stage("train:naive", self._train_estimate(naive), done, train_naive)
+        self._drop_unread_critics("naive")
         done = self._matrix_current(strangers, ["sta", "naive"])
         both = ["sta", "naive"]
         self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from relayjax import evaluate, relay, study, train
+from relayjax import checkpoint, evaluate, relay, study, train
 
 # One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
 # second algorithm (PPO) goes through the same stages and only adds its compiles (about 4 of the
@@ -237,6 +237,40 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
     assert (fresh / "runs/b/checkpoints/4/state").read_text() == "x"
 
 
+def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_path):
+    import shutil
+
+    from relayjax import zoo
+
+    notes: list[str] = []
+    s = study.Study("hopper", tmp_path, preset="tiny", log=notes.append)
+    for m in ("td3", "sac"):
+        (s.run_dir(m) / "policies").mkdir(parents=True)
+        for f in zoo.policy_files("hopper", m):
+            shutil.copyfile(f, s.run_dir(m) / "policies" / f.name)
+        (s.run_dir(m) / "summary.json").write_text("[]")
+    td3 = sorted((s.run_dir("td3") / "policies").glob("*.policy"))
+    digests = [checkpoint.params_sha256(checkpoint.load_policy(f)) for f in td3]
+    cached = f"td3_s1.{relay.file_sha256(td3[1])[:16]}.abc.npz"  # a state file names td3_s1
+    (s.mdir / "states").mkdir(parents=True)
+    (s.mdir / "states" / cached).write_bytes(b"")
+    size = td3[0].stat().st_size
+
+    for m in ("td3", "sac"):
+        s._drop_unread_critics(m)
+    got = [checkpoint.load_policy(f) for f in td3]
+    assert [p.critic is None for p in got] == [True, False]
+    assert [checkpoint.params_sha256(p) for p in got] == digests  # the same agents
+    assert td3[0].stat().st_size < size / 2
+    assert all(
+        checkpoint.load_policy(f).critic is not None
+        for f in (s.run_dir("sac") / "policies").glob("*.policy")
+    )
+    assert notes == [notes[0]] and "td3: dropped the critics of 1 exported policies" in notes[0]
+    s._drop_unread_critics("td3")  # nothing left to drop: no second note
+    assert len(notes) == 1
+
+
 def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_path):
     tree, rng = tmp_path / "tree", np.random.default_rng(0)
     files = {f"matrix/pairs/p{i}.npz": rng.bytes(100_000) for i in range(7)}  # incompressible
@@ -276,6 +310,10 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     # a) populations, STA and the naive method, each with an exported policy
     for m in ("sac", "sta", "naive"):
         assert len(list((out / "runs" / m / "policies").glob("*.policy"))) == 2, m
+    # only SAC's critics, the ones Q detection reads, stay in the exported policies
+    for m, kept in (("sac", True), ("sta", False), ("naive", False)):
+        for f in (out / "runs" / m / "policies").glob("*.policy"):
+            assert (checkpoint.load_policy(f).critic is not None) == kept, f
     naive = train.load_spec(out / "runs" / "naive").source_args["init_states"]
     assert naive and all("matrix/states" in f for f in naive)
     # b) / c) one matrix with every test group; the naive pairs were added to the same caches
