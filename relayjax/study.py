@@ -131,7 +131,7 @@ LABELS = {"sac": "SAC", "naive": "Naive", "sta": "STA"}
 EXIT_BUDGET = 3
 BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
 BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
-BUNDLE_PART_BYTES = 14 << 20  # a part stops short of that: the next member may be big
+BUNDLE_PART_BYTES = BUNDLE_LIMIT - (2 << 20)  # stops short of it: a member may be big
 BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
 BUNDLE_TOTAL_BYTES = 48 << 20  # what can travel there beside the code and wheels
 BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
@@ -554,6 +554,7 @@ def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     root = out.resolve()
     index, n = _read_part(path, out, root)
+    first_id = index["id"] if index is not None else None
     k = 0
     while index is not None and not index.get("last", True):
         k += 1
@@ -563,7 +564,6 @@ def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
                 f"{path} is part 0 of a bundle of more parts, but {part} is missing; "
                 "copy every part the call returned"
             )
-        first_id = index["id"]
         index, m = _read_part(part, out, root)
         if index is None or index.get("id") != first_id or index.get("part") != k:
             raise ValueError(

@@ -4,13 +4,14 @@ stop, and a bundle that round-trips."""
 
 import json
 import re
+import shutil
 import tarfile
 import time
 
 import numpy as np
 import pytest
 
-from relayjax import checkpoint, evaluate, relay, study, train
+from relayjax import checkpoint, evaluate, relay, study, train, zoo
 
 # One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
 # second algorithm (PPO) goes through the same stages and only adds its compiles (about 4 of the
@@ -238,10 +239,6 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
 
 
 def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_path):
-    import shutil
-
-    from relayjax import zoo
-
     notes: list[str] = []
     s = study.Study("hopper", tmp_path, preset="tiny", log=notes.append)
     for m in ("td3", "sac"):
