@@ -75,7 +75,8 @@ hopper.1.tar.gz, hopper.2.tar.gz (a GPU sandbox returns files of at most 16 MiB)
 marked as one bundle's; over 7 parts or 48 MiB it warns. `--from-bundle FILE.tar.gz` unpacks
 FILE and its parts into --out first (files already there are kept; a missing FILE only gets a
 note, so the first call and every later one can be the same command; a missing or foreign part
-is an error).
+is an error). FILE's parts may follow it on the command line, so `--from-bundle
+bundle/hopper*.tar.gz` works too.
 
 Running the study on a GPU that allows only 10-minute commands on a machine wiped between
 calls: run, in a loop, the same command
@@ -101,6 +102,7 @@ import io
 import json
 import math
 import os
+import re
 import shlex
 import sys
 import tarfile
@@ -429,6 +431,27 @@ def bundle_part(path: Path, k: int) -> Path:
     if name.endswith(".tar.gz"):
         return path.with_name(f"{name[: -len('.tar.gz')]}.{k}.tar.gz")
     return path.with_name(f"{name}.{k}")
+
+
+def bundle_head(paths: Sequence[Path]) -> Path:
+    """Part 0 of the bundle whose parts `paths` name (a shell glob's expansion, such as
+    `bundle/hopper*.tar.gz`, in any order); a lone path is returned as it is."""
+    if len(paths) == 1:
+        return paths[0]
+    names = sorted({p.name for p in paths})
+    heads = [p for p in paths if not re.fullmatch(r".+\.\d+\.tar\.gz", p.name)]
+    if len({h.resolve() for h in heads}) != 1:
+        raise ValueError(
+            f"--from-bundle got {names}: give one bundle's part 0 (NAME.tar.gz), alone or with "
+            "its parts NAME.1.tar.gz, ..."
+        )
+    head = heads[0]
+    for p in paths:
+        if p.resolve() != head.resolve() and not any(
+            p.resolve() == bundle_part(head, k).resolve() for k in range(1, len(paths) + 1)
+        ):
+            raise ValueError(f"--from-bundle got {p}, which is not a part of the bundle {head}")
+    return head
 
 
 def _bundle_id(members: Sequence[Path]) -> str:
@@ -1617,8 +1640,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--from-bundle",
         default=None,
+        nargs="+",
         metavar="FILE.tar.gz",
-        help="unpack FILE and its further parts into --out first",
+        help="unpack FILE and its further parts into --out first (FILE's parts may follow it, "
+        "as a glob like bundle/hopper*.tar.gz gives them)",
     )
     p.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
     p.add_argument(
@@ -1692,7 +1717,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             command=command,
         )
         if args.from_bundle:
-            unpack_bundle(Path(args.from_bundle), Path(args.out), study.log)
+            unpack_bundle(
+                bundle_head([Path(f) for f in args.from_bundle]), Path(args.out), study.log
+            )
         res = study.run()
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

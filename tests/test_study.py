@@ -283,6 +283,14 @@ def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_p
     assert {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()} == set(files)
     assert all((fresh / rel).read_bytes() == data for rel, data in files.items())
 
+    # a shell glob's expansion names the same bundle; parts of two bundles do not
+    glob = sorted(out.glob("b*.tar.gz"))
+    assert study.bundle_head(glob) == out / "b.tar.gz" == study.bundle_head([out / "b.tar.gz"])
+    with pytest.raises(ValueError, match="not a part of the bundle"):
+        study.bundle_head([out / "b.tar.gz", tmp_path / "c.1.tar.gz"])
+    with pytest.raises(ValueError, match="give one bundle's part 0"):
+        study.bundle_head([out / "b.1.tar.gz", out / "b.2.tar.gz"])
+
     # a part missing, or one of another call's bundle, is an error naming it
     (out / "b.2.tar.gz").rename(tmp_path / "b.2.tar.gz")
     with pytest.raises(FileNotFoundError, match="b.2.tar.gz is missing"):
