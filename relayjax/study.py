@@ -64,6 +64,16 @@ cache). It then exits with code 3 ("budget reached; rerun the same command to co
 With --bundle an off-policy run loses its replay buffer when it is split between calls, so it
 starts only where the longest finished off-policy run of the study would still fit.
 
+Jobs (`--jobs N`): the training runs that wait for nothing (every population and STA; the
+naive method waits for the relay matrix's state files) train N at a time, each in its own
+process, sharing the device. A vmapped SAC of 5 seeds is a chain of small kernels that leaves
+a GPU mostly idle, so runs side by side can finish sooner than one after another; whether they
+do on a given card is measured by `benchmarks/` (see RESULTS.md), not assumed. Each process
+trains exactly as the study would alone (the same seeds and config, hence the same agents) and
+stops at the same budget; the device memory is then allocated as needed
+(XLA_PYTHON_CLIENT_PREALLOCATE=false unless set), not 75% up front per process. Progress is a
+line per run every minute instead of bars.
+
 Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everything a later call
 needs and that is small goes into FILE: run.json, summary.json, metrics, learning curves and
 exported policies of every run; the latest orbax checkpoint of an unfinished run only (finished
@@ -94,6 +104,7 @@ seconds. `benchmarks/slim_wheels.py` makes the wheels that travel with each call
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
 import gzip
@@ -101,6 +112,7 @@ import hashlib
 import io
 import json
 import math
+import multiprocessing
 import os
 import re
 import shlex
@@ -392,6 +404,63 @@ class Clock:
                 raise BudgetReached(f"relay matrix stopped after pair ({stranger}, {test})")
 
         return cb
+
+
+def _train_run(
+    run_dir: Path,
+    kwargs: dict[str, Any],
+    progress: bool,
+    callback: Callable[[dict[str, Any]], None] | None,
+) -> Path:
+    """Train (or resume) the run in `run_dir` with train.train's `kwargs`."""
+    from relayjax import train
+
+    return ablations._train_once(
+        train.train,
+        run_dir,
+        **kwargs,
+        progress=progress,
+        tensorboard=False,
+        callback=callback,
+    )
+
+
+def _train_job(job: dict[str, Any]) -> str:
+    """One training run of `Study._train_side_by_side`, in a process of its own: 'done', or
+    'budget: ...' once it stopped at a checkpoint for the budget. A line of progress every
+    job['report_s'] seconds."""
+    if job["compile_cache"]:
+        compile_cache.enable(job["compile_cache"])
+    run_dir, name = Path(job["run_dir"]), job["name"]
+    clock = Clock(job["budget_s"], job["checkpoint_s"])
+    stop = clock.train_callback(run_dir)
+    total, last = int(job["kwargs"]["steps"]), {"t": time.monotonic(), "eval": None}
+
+    def callback(info: dict[str, Any]) -> None:
+        evals = [r["eval_return"] for r in info["rows"] if r.get("eval_return") is not None]
+        if evals:
+            last["eval"] = float(np.mean(evals))
+        if time.monotonic() - last["t"] >= job["report_s"]:
+            last["t"] = time.monotonic()
+            ev = "" if last["eval"] is None else f", last eval {last['eval']:.1f}"
+            done = int(np.min(info["env_steps"]))
+            msg = f"[study] {name}: {done:,} / {total:,} env steps{ev}"
+            print(msg, file=sys.stderr, flush=True)
+        if stop is not None:
+            stop(info)
+
+    try:
+        _train_run(run_dir, job["kwargs"], False, callback)
+    except BudgetReached as e:
+        return f"budget: {e}"
+    return "done"
+
+
+def _process_pool(workers: int) -> concurrent.futures.Executor:
+    # spawn, not fork: a forked child of a process that has started JAX's runtime can hang
+    return concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn")
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -955,6 +1024,7 @@ class Study:
         tsne: bool = True,
         ordinary_episodes: int | None = None,
         train_only: str | None = None,
+        jobs: int = 1,
         overrides: Mapping[str, Mapping[str, Any]] | None = None,
         progress: bool = True,
         command: str | None = None,
@@ -981,6 +1051,8 @@ class Study:
             raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
         if train_only not in (None, *FAMILY_NAMES):
             raise ValueError(f"unknown --train-only family {train_only!r}; choose off or on")
+        if jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {jobs}")
         self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
         if "sac" not in algos:
             self.log("adding sac to --algos: STA and the naive method are compared with SAC")
@@ -1002,6 +1074,9 @@ class Study:
         # one family's runs only (e.g. the 16-env paper PPO on a CPU, SAC on a GPU); the
         # relay stages wait for a call without it
         self.train_only = train_only
+        self.jobs = int(jobs)
+        # how --jobs > 1 starts its training processes (tests swap in threads)
+        self.executor: Callable[[int], concurrent.futures.Executor] = _process_pool
         self.bundle = Path(bundle) if bundle else None
         self.max_batch, self.tsne, self.progress = max_batch, tsne, progress
         # Table 4's ordinary rows: E episodes per agent (0: the runs' own last evaluation); tiny
@@ -1063,6 +1138,13 @@ class Study:
     # ---------------------------------------------------------------- stages
 
     def _train(self, m: Method, source_args: dict[str, Any]) -> Path:
+        d = self.run_dir(m.name)
+        return _train_run(
+            d, self._train_kwargs(m, source_args), self.progress, self.clock.train_callback(d)
+        )
+
+    def _train_kwargs(self, m: Method, source_args: dict[str, Any]) -> dict[str, Any]:
+        """train.train's arguments for method `m` (a note where its run started otherwise)."""
         from relayjax import train
 
         d = self.run_dir(m.name)
@@ -1077,24 +1159,96 @@ class Study:
                 self.log(f"note: {d} was started with preset {had.preset}; it keeps it")
             if had.overrides != jsonable(overrides):
                 self.log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
-        return ablations._train_once(
-            train.train,
-            d,
-            env_name=self.env,
-            algo=m.algo,
-            seeds=self.seeds,
-            steps=steps,
-            preset=preset,
-            overrides=dict(overrides),
-            source_args=source_args,
-            seed=SEED_BASE[m.name],
-            eval_steps=200 if preset == "tiny" else None,
-            checkpoint_minutes=self.checkpoint_minutes,
-            checkpoint_replay=self.checkpoint_replay,
-            progress=self.progress,
-            tensorboard=False,
-            callback=self.clock.train_callback(d),
-        )
+        return {
+            "env_name": self.env,
+            "algo": m.algo,
+            "seeds": self.seeds,
+            "steps": steps,
+            "preset": preset,
+            "overrides": dict(overrides),
+            "source_args": source_args,
+            "seed": SEED_BASE[m.name],
+            "eval_steps": 200 if preset == "tiny" else None,
+            "checkpoint_minutes": self.checkpoint_minutes,
+            "checkpoint_replay": self.checkpoint_replay,
+        }
+
+    def independent_runs(self) -> list[Method]:
+        """The training runs that wait for no other stage: every population and STA (of
+        --train-only's family only, with it), in the order they train one after another."""
+        pops = [m for m in methods_of(self.algos) if not m.test_only]
+        sta = methods_of(self.algos)[-1]
+        return [m for m in [*pops, sta] if self.train_only in (None, m.family)]
+
+    def _train_side_by_side(self, methods: Sequence[Method]) -> None:
+        """--jobs N: train `methods` (none waiting for another's output) N at a time, each
+        in a process of its own (`_train_job`). A budget stop or an error in one run lets the
+        running ones finish or stop at their own checkpoint, starts no more, then is raised."""
+        import jax
+
+        todo = []
+        for m in methods:
+            if is_finished(self.run_dir(m.name)):
+                self._stage(f"train:{m.name}", 0.0, True, lambda: None)
+                self._drop_unread_critics(m.name)
+            else:
+                todo.append(m)
+        cache = jax.config.jax_compilation_cache_dir or None
+        stop: BaseException | None = None
+        running: dict[concurrent.futures.Future[str], tuple[Method, float]] = {}
+        with self.executor(min(self.jobs, max(1, len(todo)))) as pool:
+            while todo or running:
+                while todo and stop is None and len(running) < self.jobs:
+                    m = todo[0]
+                    try:
+                        self.clock.check(f"train:{m.name}", self._train_estimate(m))
+                    except BudgetReached as e:
+                        stop = e
+                        break
+                    todo.pop(0)
+                    src = self._sta_args() if m.name == "sta" else {}
+                    job = {
+                        "name": f"train:{m.name}",
+                        "run_dir": str(self.run_dir(m.name)),
+                        "kwargs": self._train_kwargs(m, src),
+                        "budget_s": None
+                        if self.budget_s is None
+                        else self.budget_s - self.clock.elapsed(),
+                        "checkpoint_s": self.clock.checkpoint_s,
+                        "compile_cache": cache,
+                        "report_s": 60.0 if self.progress else math.inf,
+                    }
+                    others = ", ".join(r.name for r, _ in running.values())
+                    self.log(f"train:{m.name}: running" + (f" beside {others}" if others else ""))
+                    running[pool.submit(_train_job, job)] = (m, time.monotonic())
+                if not running:
+                    break
+                finished, _ = concurrent.futures.wait(
+                    running, return_when=concurrent.futures.FIRST_COMPLETED
+                )
+                for f in finished:
+                    m, t0 = running.pop(f)
+                    name = f"train:{m.name}"
+                    rec = self.state["stages"].setdefault(name, {"wall_s": 0.0, "done": False})
+                    rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t0
+                    try:
+                        status = f.result()
+                    except BaseException as e:
+                        status = f"error ({type(e).__name__}: {e})"
+                        if stop is None or isinstance(stop, BudgetReached):
+                            stop = e  # the first error outranks a budget stop
+                    if status == "done":
+                        rec["done"] = True
+                        self.log(f"{name}: done ({rec['wall_s']:.0f} s)")
+                    elif status.startswith("budget"):
+                        stop = stop or BudgetReached(status.removeprefix("budget: "))
+                    else:
+                        self.log(f"{name}: {status}")
+                    self._save_state()
+                    if status == "done":
+                        self._drop_unread_critics(m.name)
+        if stop is not None:
+            raise stop
 
     def _train_estimate(self, m: Method) -> float:
         """Seconds a training stage should have left before it starts. An off-policy run that
@@ -1283,6 +1437,15 @@ class Study:
         import jax
 
         t_call = time.time()
+        if self.jobs > 1:
+            # each of the --jobs processes would otherwise take 75% of the GPU's memory at start
+            # (children inherit the environment; this process's own backend starts just below)
+            pre = os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+            if pre.lower() not in ("false", "0"):
+                self.log(
+                    f"warning: XLA_PYTHON_CLIENT_PREALLOCATE={pre} with --jobs {self.jobs}: "
+                    "each process takes its share of the GPU's memory up front"
+                )
         self._load_state()
         call = {
             "command": self.command,
@@ -1334,10 +1497,10 @@ class Study:
     def _pipeline(self) -> None:
         est = STAGE_ESTIMATE_S
         pops = [m for m in methods_of(self.algos) if not m.test_only]
-        sta = methods_of(self.algos)[-1]
-        for m in [*pops, sta]:
-            if self.train_only not in (None, m.family):
-                continue
+        first = self.independent_runs()
+        if self.jobs > 1:
+            self._train_side_by_side(first)
+        for m in first if self.jobs == 1 else ():
             src = self._sta_args() if m.name == "sta" else {}
             done = is_finished(self.run_dir(m.name))
             run = functools.partial(self._train, m, src)
@@ -1666,6 +1829,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="train only this family's runs (off: SAC, TD3, STA; on: PPO, SA-PPO, ATLA), e.g. "
         "the paper's 16-env PPO on a CPU, then stop; a later call without it does the rest",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="training runs side by side, each in its own process on the same device "
+        "(default 1; the naive method still waits for the relay matrix)",
+    )
     p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     compile_cache.add_argument(p)
@@ -1707,6 +1877,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             tsne=not args.no_tsne,
             ordinary_episodes=args.ordinary_episodes,
             train_only=args.train_only,
+            jobs=args.jobs,
             overrides=parse_family_overrides(
                 args.env,
                 family_presets(args.preset, args.preset_off, args.preset_on),

@@ -372,3 +372,97 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert (fresh / "table4.md").read_text() == t4
     # the matrix was re-collected from the caches with the new paths (Q detection reads them)
     assert str(fresh) in (fresh / "matrix" / "pairs.csv").read_text()
+
+
+def _side_by_side(tmp_path, jobs, outcome, notes):
+    """A tiny study of SAC, TD3, PPO and STA whose `_train_job` is `outcome(name)`, in
+    threads; its off-policy runs (--train-only off)."""
+    import concurrent.futures
+    import threading
+
+    s = study.Study(
+        "hopper",
+        tmp_path,
+        preset="tiny",
+        algos=["sac", "td3", "ppo"],
+        train_only="off",
+        jobs=jobs,
+        log=notes.append,
+    )
+    s.executor = concurrent.futures.ThreadPoolExecutor
+    lock, now, seen = threading.Lock(), [0], {"max": 0, "started": []}
+
+    def fake_job(job):
+        with lock:
+            now[0] += 1
+            seen["max"] = max(seen["max"], now[0])
+            seen["started"].append(job["name"])
+        try:
+            return outcome(job["name"])
+        finally:
+            with lock:
+                now[0] -= 1
+
+    methods = s.independent_runs()
+    return s, methods, fake_job, seen
+
+
+def test_jobs_train_runs_side_by_side_at_most_n_at_once(tmp_path, monkeypatch):
+    notes = []
+
+    def outcome(name):
+        time.sleep(0.3)
+        return "done"
+
+    s, methods, fake_job, seen = _side_by_side(tmp_path, 2, outcome, notes)
+    monkeypatch.setattr(study, "_train_job", fake_job)
+    assert [m.name for m in methods] == ["sac", "td3", "sta"]
+    s._train_side_by_side(methods)
+    assert seen["max"] == 2 and sorted(seen["started"]) == ["train:sac", "train:sta", "train:td3"]
+    recs = s.state["stages"]
+    assert sorted(recs) == ["train:sac", "train:sta", "train:td3"]
+    assert all(r["done"] and r["wall_s"] >= 0.3 for r in recs.values())
+    assert "train:td3: running beside sac" in notes
+    assert json.loads((tmp_path / "study.json").read_text())["stages"] == recs
+
+
+def test_jobs_a_budget_stop_or_an_error_starts_no_more_runs_and_is_raised(tmp_path, monkeypatch):
+    def outcome(name):  # td3 stops (or fails) at once while sac still trains
+        if name == "train:td3":
+            if mode == "error":
+                raise RuntimeError("td3 blew up")
+            return "budget: training td3 stopped at chunk 3"
+        time.sleep(0.5)
+        return "done"
+
+    for mode, err, match in (
+        ("budget", study.BudgetReached, "td3 stopped at chunk 3"),
+        ("error", RuntimeError, "td3 blew up"),
+    ):
+        notes = []
+        s, methods, fake_job, seen = _side_by_side(tmp_path / mode, 2, outcome, notes)
+        monkeypatch.setattr(study, "_train_job", fake_job)
+        with pytest.raises(err, match=match):
+            s._train_side_by_side(methods)
+        assert seen["started"] == ["train:sac", "train:td3"]  # sta never started
+        recs = s.state["stages"]
+        assert recs["train:sac"]["done"] and not recs["train:td3"]["done"]
+        assert "train:sta" not in recs
+
+
+@pytest.mark.slow
+def test_jobs_train_in_processes_the_same_agents_as_one_after_another(done, tmp_path):
+    """SAC and STA of the tiny study, trained in two spawned processes at once, are the agents
+    that the fixture's call trained one after another (the same parameters, bit for bit)."""
+    out = tmp_path / "s"
+    assert study.main([*ARGS, "--out", str(out), "--train-only", "off", "--jobs", "2"]) == 0
+    for m in ("sac", "sta"):
+        mine = checkpoint.find_policies([out / "runs" / m])
+        ref = checkpoint.find_policies([done[0] / "runs" / m])
+        assert len(mine) == len(ref) == 2
+        digests = [
+            [checkpoint.params_sha256(checkpoint.load_policy(f)) for f in fs] for fs in (mine, ref)
+        ]
+        assert digests[0] == digests[1]
+    stages = json.loads((out / "study.json").read_text())["stages"]
+    assert stages["train:sac"]["done"] and stages["train:sta"]["done"]

@@ -1,0 +1,164 @@
+"""Training runs side by side on one device (the study's `--jobs N`) against one at a time.
+
+    python benchmarks/bench_jobs.py --env hopper --algo sac --jobs 1,2,3 --out $OUT/jobs.json
+    python benchmarks/bench_jobs.py --quick --out /tmp/jobs_quick.json      # CPU smoke test
+
+A vmapped SAC population (5 seeds, 128 envs each, 64 gradient updates per vectorised step) is a
+long chain of small kernels, so one process leaves much of a GPU idle. For each N in --jobs this
+starts N `python -m relayjax.train` processes at once (different seeds, the same config) and
+reads every run's metrics.jsonl: the steady env steps/s of a process is the steps between its
+first and last training chunk over the wall time between them (so compilation, which the
+warm-up run has put in the persistent cache for all of them, and start-up are left out). The
+aggregate is the sum over the N processes; "speedup" is the aggregate over N = 1's, i.e. how
+much sooner N runs finish side by side than one after another. The makespan (launch to the last
+exit) is reported too, start-up and cache loads included.
+
+Environment for the children: XLA_PYTHON_CLIENT_PREALLOCATE=false (otherwise the first process
+takes 75% of the GPU's memory and the next ones fail).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import device_info, print_table, write_json  # noqa: E402
+
+
+def train_cmd(a: argparse.Namespace, out: Path, seed: int, steps: float) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "relayjax.train",
+        "--env",
+        a.env,
+        "--algo",
+        a.algo,
+        "--preset",
+        a.preset,
+        "--seeds",
+        str(a.seeds),
+        "--seed",
+        str(seed),
+        "--steps",
+        str(int(steps)),
+        "--evals",
+        "0",
+        "--checkpoint-minutes",
+        "1000",
+        "--no-tensorboard",
+        "--quiet",
+        "--compile-cache",
+        a.compile_cache,
+        "--out",
+        str(out),
+    ]
+    for kv in a.set or ():
+        cmd += ["--set", kv]
+    return cmd
+
+
+def steady_rate(run_dir: Path, seeds: int) -> dict[str, float]:
+    """Env steps/s of all seeds of one run between its first and last training chunk."""
+    chunks: dict[int, tuple[int, float]] = {}
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if r.get("wall_s") is not None and r.get("step") is not None:
+            chunks[int(r["chunk"])] = (int(r["step"]), float(r["wall_s"]))
+    if len(chunks) < 2:
+        raise ValueError(f"{run_dir}: fewer than 2 training chunks; raise --steps")
+    (s0, w0), (s1, w1) = chunks[min(chunks)], chunks[max(chunks)]
+    return {"steps_per_s": seeds * (s1 - s0) / (w1 - w0), "chunks": len(chunks), "span_s": w1 - w0}
+
+
+def run_batch(a: argparse.Namespace, n: int, root: Path) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    dirs = [root / f"jobs{n}_{i}" for i in range(n)]
+    t0 = time.monotonic()
+    procs = [
+        subprocess.Popen(
+            train_cmd(a, d, 1000 * (i + 1), a.steps),
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=open(root / f"jobs{n}_{i}.log", "w"),  # noqa: SIM115 (closed with the process)
+        )
+        for i, d in enumerate(dirs)
+    ]
+    codes = [p.wait() for p in procs]
+    makespan = time.monotonic() - t0
+    if any(codes):
+        logs = [(root / f"jobs{n}_{i}.log").read_text()[-2000:] for i in range(n)]
+        raise RuntimeError(f"--jobs {n}: exit codes {codes}\n" + "\n".join(logs))
+    rates = [steady_rate(d, a.seeds) for d in dirs]
+    return {
+        "jobs": n,
+        "per_process_steps_per_s": [r["steps_per_s"] for r in rates],
+        "aggregate_steps_per_s": sum(r["steps_per_s"] for r in rates),
+        "makespan_s": makespan,
+        "steps_per_run": int(a.steps) * a.seeds,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="hopper")
+    p.add_argument("--algo", default="sac")
+    p.add_argument("--preset", default="default")
+    p.add_argument("--seeds", type=int, default=5, help="seeds per process (vmapped)")
+    p.add_argument("--steps", type=float, default=300_000, help="env steps per seed per run")
+    p.add_argument("--jobs", default="1,2,3", help="comma-separated process counts")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
+    p.add_argument("--compile-cache", default=None, help="shared JAX cache (default: a temp dir)")
+    p.add_argument("--out", default=None, help="JSON file for the results")
+    p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.preset, a.seeds, a.steps, a.jobs = "tiny", 2, 2_000, "1,2"
+    jobs = [int(x) for x in a.jobs.split(",") if x.strip()]
+    if not jobs or min(jobs) < 1:
+        p.error(f"--jobs needs process counts >= 1, got {a.jobs!r}")
+    # before this process starts its own backend (device_info): it would hold 75% of the GPU
+    os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        a.compile_cache = a.compile_cache or str(root / "cache")
+        info = device_info()
+        print(f"device: {info['device']} ({info['platform']}); {a.env} {a.algo} x{a.seeds}")
+        # fills the compile cache, so that every timed process only loads its programs
+        t = time.monotonic()
+        subprocess.run(
+            train_cmd(a, root / "warmup", 0, a.steps / 10),
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+        warm_s = time.monotonic() - t
+        rows = [run_batch(a, n, root) for n in jobs]
+    base = next((r["aggregate_steps_per_s"] for r in rows if r["jobs"] == 1), None)
+    for r in rows:
+        r["speedup"] = r["aggregate_steps_per_s"] / base if base else None
+    print_table(rows, ["jobs", "aggregate_steps_per_s", "speedup", "makespan_s"])
+    write_json(
+        a.out,
+        {
+            "device": info,
+            "command": " ".join(["python", "benchmarks/bench_jobs.py", *(argv or sys.argv[1:])]),
+            "settings": {
+                k: getattr(a, k) for k in ("env", "algo", "preset", "seeds", "steps", "set")
+            },
+            "warmup_s": warm_s,
+            "rows": rows,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

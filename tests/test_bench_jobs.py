@@ -1,0 +1,35 @@
+"""benchmarks/bench_jobs.py's arithmetic: a run's steady env steps/s from its metrics.jsonl.
+
+The side-by-side runs themselves are measured on the GPU (benchmarks/RESULTS.md), not here.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_jobs  # noqa: E402
+
+
+def test_steady_rate_spans_first_to_last_training_chunk(tmp_path):
+    rows = [
+        {"seed": 0, "step": 0, "chunk": 0, "eval_return": 1.0},  # the evaluation before training
+        *(
+            {"seed": s, "step": 1000 * c, "chunk": c, "wall_s": 30.0 + 2.0 * c, "return": 1.0}
+            for c in (1, 2, 3, 4)
+            for s in (0, 1)
+        ),
+    ]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    got = bench_jobs.steady_rate(tmp_path, seeds=2)
+    # chunks 1..4: 3000 steps per seed in 6 s; the 30 s of compile before chunk 1 left out
+    assert got["steps_per_s"] == pytest.approx(2 * 3000 / 6.0)
+    assert got["chunks"] == 4 and got["span_s"] == pytest.approx(6.0)
+
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows[:3]))
+    with pytest.raises(ValueError, match="fewer than 2 training chunks"):
+        bench_jobs.steady_rate(tmp_path, seeds=2)
