@@ -160,6 +160,8 @@ CRITICS_UNREAD = ("td3", "sta", "naive")
 STAGE_ESTIMATE_S = {"train": 120.0, "matrix": 120.0, "analysis": 60.0}
 STATES_S = 5.0
 ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
+# claim 2's steady-agent check: test agents falling in at most this share of ordinary episodes
+STEADY_MAX_FAILURE = 0.10
 RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
 
 
@@ -801,15 +803,52 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else (math.inf if a > 0 else math.nan)
 
 
+def steady_relay(
+    pairs: list[dict[str, Any]],
+    evaluation: dict[str, Any],
+    groups: Sequence[str] = ("sac", "sta"),
+    max_failure: float = STEADY_MAX_FAILURE,
+) -> dict[str, Any]:
+    """Claim 2 among steady test agents only: per test group, the relay failure (mean over
+    stranger groups of the mean over pairs, self pairs left out) of its agents whose own
+    ordinary failure rate (`evaluation`: a relayjax.evaluate summary.json; agents matched by
+    name) is at most `max_failure`. A test agent that falls from d0 also falls from strangers'
+    states; this separates that fragility from the relay failure the paper is about."""
+    truthy, f = ablations._truthy, ablations._float
+    own = {a["agent"]: float(a["failure_rate"]) for a in evaluation.get("agents", [])}
+    out: dict[str, Any] = {"max_failure": max_failure}
+    for g in groups:
+        tests = sorted({p["test"] for p in pairs if p["test_group"] == g})
+        steady = [t for t in tests if own.get(t, math.inf) <= max_failure]
+        means = []
+        for sg in dict.fromkeys(p["stranger_group"] for p in pairs):
+            v = [
+                f(p["failure_rate"])
+                for p in pairs
+                if p["stranger_group"] == sg and p["test"] in steady and not truthy(p["self"])
+            ]
+            if v:
+                means.append(float(np.mean(v)))
+        relay = float(np.mean(means)) if means else math.nan
+        out[g] = {"relay": relay, "agents": steady, "of": len(tests)}
+    if "sac" in out and "sta" in out:
+        out["ratio"] = _ratio(out["sac"]["relay"], out["sta"]["relay"])
+    return out
+
+
 def claim_numbers(
-    pairs: list[dict[str, Any]], t4: Table4 | None, populations: Sequence[str]
+    pairs: list[dict[str, Any]],
+    t4: Table4 | None,
+    populations: Sequence[str],
+    evaluation: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The paper's two claims in this run's numbers (fractions; nan where there is no data).
 
     claim 1: per stranger group, its reference failure (own states) vs the mean relay failure of
       the populations' test agents on its states (different agents only).
     claim 2: SAC / STA relay failure (mean over stranger groups of the table-4 cells) and the
-      ordinary returns of both."""
+      ordinary returns of both; with `evaluation` (the ordinary stage's summary.json) also
+      the same among steady test agents only (`steady_relay`)."""
     truthy = ablations._truthy
     f = ablations._float
     rows = []
@@ -853,6 +892,8 @@ def claim_numbers(
             "keeps_return": bool(keeps),
             "holds": bool(math.isfinite(ratio) and ratio > 1.0 and keeps),
         }
+        if evaluation is not None:
+            c2["steady"] = steady_relay(pairs, evaluation)
     out["claim2"] = c2
     return out
 
@@ -902,6 +943,16 @@ def claims_markdown(c: dict[str, Any]) -> str:
             f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}). Claim holds here "
             f"(cut > 1x and return kept): **{'yes' if c2['holds'] else 'no'}**.",
         ]
+        st = c2.get("steady")
+        if st is not None:
+            who = lambda g: f"{len(st[g]['agents'])} of {st[g]['of']}"  # noqa: E731
+            lines += [
+                "",
+                f"Among steady test agents only (ordinary failure <= {pct(st['max_failure'])}: "
+                f"SAC {who('sac')}, STA {who('sta')}; a test agent that falls from d0 falls "
+                f"from strangers' states too): relay failure SAC {pct(st['sac']['relay'])} vs "
+                f"STA {pct(st['sta']['relay'])}, a **{ratio(st['ratio'])}** cut.",
+            ]
     return "\n".join(lines) + "\n"
 
 
@@ -984,6 +1035,12 @@ def claims_text(c: dict[str, Any]) -> str:
             f"{c2['sac_return'][0]:.1f} vs STA {c2['sta_return'][0]:.1f} -> "
             f"{'holds' if c2['holds'] else 'does not hold here'}"
         )
+        st = c2.get("steady")
+        if st is not None:
+            s += (
+                f"; steady agents only: SAC {_pct(st['sac']['relay'])} vs STA "
+                f"{_pct(st['sta']['relay'])} ({_x(st['ratio'])} cut)"
+            )
     else:
         s += "\nclaim 2: not measured (no SAC or STA relay results)"
     return s
@@ -1624,7 +1681,7 @@ class Study:
                     "is in-distribution for it."
                 )
                 lines.append("")
-            claims = claim_numbers(pairs, t4, self.algos)
+            claims = claim_numbers(pairs, t4, self.algos, evaluation)
             lines.append(claims_markdown(claims))
             lines += ["## Beside the paper", "", beside_paper_markdown(self.env, failure_rows, t4)]
         else:

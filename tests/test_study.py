@@ -268,6 +268,34 @@ def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_
     assert len(notes) == 1
 
 
+def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
+    def pair(stranger, group, test, rate, self=False):
+        tg = test.split("_")[0]
+        return {
+            "stranger": stranger,
+            "stranger_group": group,
+            "test": test,
+            "test_group": tg,
+            "self": str(self),
+            "failure_rate": str(rate),
+        }
+
+    rates = {"sac_s0": (0.4, 0.2), "sac_s1": (0.9, 0.8), "sta_s0": (0.1, 0.1), "sta_s1": (0.3, 0.1)}
+    rates["sac_s2"] = (1.0, 1.0)  # not in the ordinary evaluation: never counted as steady
+    pairs = [pair("ppo_s0", "ppo", t, r[0]) for t, r in rates.items()]
+    pairs += [pair("td3_s0", "td3", t, r[1]) for t, r in rates.items()]
+    pairs.append(pair("sac_s0", "sac", "sac_s0", 0.9, self=True))  # a reference, not relay
+    own = {"sac_s0": 0.0, "sac_s1": 0.5, "sta_s0": 0.05, "sta_s1": 0.10}
+    evaluation = {"agents": [{"agent": a, "failure_rate": f} for a, f in own.items()]}
+    st = study.steady_relay(pairs, evaluation)
+    assert st["sac"] == {"relay": pytest.approx(0.3), "agents": ["sac_s0"], "of": 3}
+    assert st["sta"] == {"relay": pytest.approx(0.15), "agents": ["sta_s0", "sta_s1"], "of": 2}
+    assert st["ratio"] == pytest.approx(2.0)
+    none = study.steady_relay(pairs, evaluation, max_failure=-1.0)
+    assert none["sac"]["agents"] == [] and np.isnan(none["sac"]["relay"])
+    assert np.isnan(none["ratio"])
+
+
 def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_path):
     tree, rng = tmp_path / "tree", np.random.default_rng(0)
     files = {f"matrix/pairs/p{i}.npz": rng.bytes(100_000) for i in range(7)}  # incompressible
@@ -347,6 +375,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     md = (out / "study.md").read_text()
     assert re.search(r"\*\*Claim 1\*\*.*\n(.*\n)*Here: relay \d+\.\d% vs reference \d+\.\d%", md)
     assert re.search(r"\*\*Claim 2\*\*.*\n(.*\n)*Here: relay failure SAC \d+\.\d% vs STA", md)
+    assert "Among steady test agents only (ordinary failure <= 10.0%" in md
     assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
     assert "| ordinary | yes |" in md
     assert "python -m relayjax.study --env hopper" in md
