@@ -78,10 +78,12 @@ Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everythin
 needs and that is small goes into FILE: run.json, summary.json, metrics, learning curves and
 exported policies of every run; the latest orbax checkpoint of an unfinished run only (finished
 runs need none); matrix/ (state files, cached pairs, tables); the tables, figures, study.md and
-study.json. With `--bundle` the training checkpoints leave out the replay buffers (they could
-not travel anyway), so an off-policy run resumed on a fresh machine refills its buffer before
-updating again. Past 14 MiB compressed the bundle goes on in further parts beside FILE, e.g.
-hopper.1.tar.gz, hopper.2.tar.gz (a GPU sandbox returns files of at most 16 MiB), each part
+study.json. With `--bundle` the training checkpoints leave out the replay buffers and STA's
+pool and history (they could not travel anyway: 0.5 GiB and 0.2 GiB for 5 Hopper seeds), so an
+off-policy run resumed on a fresh machine refills its buffer before updating again, and STA
+its pool before restarting from it. Past 14 MiB compressed the bundle goes on in further parts
+beside FILE, e.g. hopper.1.tar.gz, hopper.2.tar.gz (a GPU sandbox returns files of at most 16
+MiB), each part
 marked as one bundle's; over 7 parts or 48 MiB it warns. `--from-bundle FILE.tar.gz` unpacks
 FILE and its parts into --out first (files already there are kept; a missing FILE only gets a
 note, so the first call and every later one can be the same command; a missing or foreign part

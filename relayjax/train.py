@@ -396,10 +396,22 @@ def _eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Callable:
     return jax.jit(evaluate)
 
 
+def is_buffer(x: Any) -> bool:
+    """Replay buffers and STA's state pool and history: the large parts of a training state,
+    which training refills by itself, so checkpoints may leave them out (--checkpoint-replay).
+    An STA pool restored empty (size 0) and a history with nothing waiting are valid states;
+    the naive method's pool is not one of these (its rows come from files, and zeros are not
+    states), and it is small."""
+    from relayjax import sta
+
+    return replay.is_replay(x) or isinstance(x, (sta.Pool, sta.History))
+
+
 def replay_bytes(state: Any) -> int:
-    """Bytes of all replay buffers (relayjax.replay.ReplayState) inside a (population) state."""
-    nodes = jax.tree.leaves(state, is_leaf=replay.is_replay)
-    return sum(replay.nbytes(n) for n in nodes if replay.is_replay(n))
+    """Bytes of all buffers (`is_buffer`: replay, STA's pool and history) inside a (population)
+    state; works on arrays and on ShapeDtypeStructs."""
+    nodes = [n for n in jax.tree.leaves(state, is_leaf=is_buffer) if is_buffer(n)]
+    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(nodes)))
 
 
 def _is_empty(x: Any) -> bool:
@@ -408,32 +420,34 @@ def _is_empty(x: Any) -> bool:
 
 def checkpoint_payload(state: Any, with_replay: bool) -> Any:
     """What goes into a checkpoint: `state` without zero-size leaves (orbax refuses them; MJX
-    states have some) and, unless `with_replay`, without its replay buffers (None instead)."""
+    states have some) and, unless `with_replay`, without its buffers (`is_buffer`: replay,
+    STA's pool and history; None instead)."""
 
     def drop(n: Any) -> Any:
-        if (replay.is_replay(n) and not with_replay) or _is_empty(n):
+        if (is_buffer(n) and not with_replay) or _is_empty(n):
             return None
-        if replay.is_replay(n):
+        if is_buffer(n):
             return jax.tree.map(lambda x: None if _is_empty(x) else x, n)
         return n
 
-    return jax.tree.map(drop, state, is_leaf=replay.is_replay)
+    return jax.tree.map(drop, state, is_leaf=is_buffer)
 
 
 def from_payload(abstract: Any, restored: Any, sharding: Any) -> Any:
-    """Undo `checkpoint_payload`: zero-size leaves and dropped replay buffers come back as zeros
-    shaped as in `abstract` (for a buffer: empty, size 0)."""
+    """Undo `checkpoint_payload`: zero-size leaves and dropped buffers come back as zeros
+    shaped as in `abstract` (a replay buffer or STA pool of size 0, a history with nothing
+    waiting)."""
 
     def zeros(a: Any) -> Any:
         z = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), a)
         return jax.device_put(z, sharding)
 
     def fill(a: Any, r: Any) -> Any:
-        if replay.is_replay(a):
+        if is_buffer(a):
             return zeros(a) if r is None else jax.tree.map(fill, a, r)
         return zeros(a) if _is_empty(a) else r
 
-    return jax.tree.map(fill, abstract, restored, is_leaf=replay.is_replay)
+    return jax.tree.map(fill, abstract, restored, is_leaf=is_buffer)
 
 
 def _with_sharding(abstract: Any, sharding: Any) -> Any:
@@ -665,10 +679,10 @@ def _run(
     )
     if rb and not save_replay and progress:
         print(
-            f"note: checkpoints leave out the replay buffers ({rb / 2**30:.1f} GiB for "
-            f"{spec.seeds} seeds); a resumed run starts with empty buffers, refills them before "
-            "updating again, and is no longer identical to an uninterrupted run "
-            "(--checkpoint-replay always keeps them)",
+            f"note: checkpoints leave out the replay buffers (and STA's pools; "
+            f"{rb / 2**30:.1f} GiB for {spec.seeds} seeds); a resumed run starts with empty "
+            "buffers, refills them before updating again, and is no longer identical to an "
+            "uninterrupted run (--checkpoint-replay always keeps them)",
             file=sys.stderr,
         )
     ckpt = checkpoint.TrainCheckpointer(run_dir / "checkpoints", keep=2)
@@ -924,8 +938,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint-replay",
         default="auto",
         choices=REPLAY_MODES,
-        help=f"put replay buffers in checkpoints: auto (default) = when all seeds' buffers take "
-        f"<= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with empty buffers)",
+        help=f"put replay buffers (and STA's pools) in checkpoints: auto (default) = when all "
+        f"seeds' buffers take <= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with "
+        "empty buffers)",
     )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")

@@ -264,6 +264,24 @@ def test_fifo_replacement_when_full():
     assert sorted(src2.pool_contents(st2)["obs"][:, 0].tolist()) == [1.0, 2.0, 3.0]
 
 
+def test_checkpoints_without_buffers_leave_the_pool_out_and_restore_it_empty():
+    from relayjax import train
+
+    src = source(lam=1, capacity=4)
+    st = fill_pool(src, src.init(jax.random.PRNGKey(0)), [7, 8], [1.0, 2.0], omega_max=2.0)
+    st = st.replace(omega=jnp.asarray(1.5, jnp.float32))
+    assert train.replay_bytes(st) > 0  # the pool and history count as buffers
+    kept = train.checkpoint_payload(st, with_replay=True)
+    assert int(kept.pool.size) == 2
+    lean = train.checkpoint_payload(st, with_replay=False)
+    assert lean.pool is None and lean.hist is None
+    back = train.from_payload(st, lean, None)
+    assert int(back.pool.size) == 0 and not bool(jnp.any(back.hist.alive))  # empty, valid
+    assert src.pool_contents(back)["obs"].shape[0] == 0
+    # the thresholds learned so far are kept: only the buffers are refilled
+    assert (float(back.omega), float(back.omega_max)) == (1.5, 2.0)
+
+
 # ------------------------------------------------------------------------------ restarts
 
 
@@ -575,6 +593,24 @@ def test_train_cli_with_sta_fills_the_pool_restarts_from_it_and_resumes(tmp_path
     for step in a:
         for k in a[step]:
             assert a[step][k] == b[step][k], (step, k)
+
+    # checkpoints without buffers (what the study's bundles carry) leave the pool and history
+    # out as they leave the replay buffer: the resumed run refills an empty pool and finishes
+    never = tmp_path / "never"
+    train.main([*STA_ARGV, "--steps", "160", "--checkpoint-replay", "never", "--out", str(never)])
+    train.main(["--resume", str(never), "--steps", "320", "--quiet", "--no-tensorboard"])
+    c = rows(never)
+    assert sorted(c) == sorted(a) and all(c[t] == a[t] for t in a if t <= 160)
+    assert c[200]["source_sta_pool_size"] < min(10, a[200]["source_sta_pool_size"])
+    assert c[320]["source_sta_pool_size"] > 10
+    assert (never / "policies" / "sta_s0.policy").is_file()
+    # the t-SNE of the pool reads it from the last checkpoint, where there is one to read
+    from relayjax.analysis import tsne
+
+    pool = tsne.load_sta_pool(whole)
+    assert pool["obs"].shape[0] == a[320]["source_sta_pool_size"] == pool["score"].shape[0]
+    with pytest.raises(ValueError, match="leave out the STA pool"):
+        tsne.load_sta_pool(never)
 
 
 @pytest.mark.slow

@@ -336,6 +336,12 @@ def load_sta_pool(run_dir: str | os.PathLike, seed_index: int = 0) -> dict[str, 
         with_replay = spec.checkpoint_replay == "always" or (
             spec.checkpoint_replay == "auto" and rb <= train.REPLAY_AUTO_LIMIT
         )
+        if not with_replay:
+            raise ValueError(
+                f"{run_dir}: its checkpoints leave out the STA pool (--checkpoint-replay "
+                f"{spec.checkpoint_replay}, buffers of {rb / 2**30:.1f} GiB); train with "
+                "--checkpoint-replay always to read it"
+            )
         dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         template = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
