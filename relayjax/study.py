@@ -50,7 +50,10 @@ continues where it stopped when the same command is run again:
              best two strangers of each algorithm (Figure 1, `relayjax.analysis.tsne`) into
              tsne/, coloured by agent and by the cached relay outcome of the best SAC and STA
              agents. Q detection and t-SNE are optional: a missing dependency or too few states
-             is reported in study.md, not raised.
+             is reported in study.md, not raised. With the ordinary stage, agents.{md,csv,png}:
+             each test agent's own failure rate from d0 beside its relay failure rate, and claim
+             2 again among the steady agents only (`STEADY_MAX_FAILURE`), since an agent that
+             falls from d0 falls from strangers' states too.
   report     study.md: every table, the device, date, commands, wall time per stage (summed
              over calls), the paper's two claims with this run's numbers beside them, and
              the paper's Table 1 and Table 4 cell by cell beside ours (`relayjax.paper`).
@@ -121,7 +124,7 @@ import shlex
 import sys
 import tarfile
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -144,6 +147,7 @@ FAMILY_NAMES = {"off": "off-policy (SAC, TD3, STA, naive)", "on": "on-policy (PP
 # first seed of each method: seeds differ across methods, so no STA agent is a SAC agent's twin
 SEED_BASE = {"sac": 0, "td3": 100, "ppo": 200, "sappo": 300, "atla": 400, "sta": 500, "naive": 600}
 LABELS = {"sac": "SAC", "naive": "Naive", "sta": "STA"}
+LABELS |= {"td3": "TD3", "ppo": "PPO", "sappo": "SA-PPO", "atla": "ATLA-PPO"}
 EXIT_BUDGET = 3
 BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
 BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
@@ -816,26 +820,91 @@ def steady_relay(
     ordinary failure rate (`evaluation`: a relayjax.evaluate summary.json; agents matched by
     name) is at most `max_failure`. A test agent that falls from d0 also falls from strangers'
     states; this separates that fragility from the relay failure the paper is about."""
-    truthy, f = ablations._truthy, ablations._float
     own = {a["agent"]: float(a["failure_rate"]) for a in evaluation.get("agents", [])}
     out: dict[str, Any] = {"max_failure": max_failure}
     for g in groups:
         tests = sorted({p["test"] for p in pairs if p["test_group"] == g})
         steady = [t for t in tests if own.get(t, math.inf) <= max_failure]
-        means = []
-        for sg in dict.fromkeys(p["stranger_group"] for p in pairs):
-            v = [
-                f(p["failure_rate"])
-                for p in pairs
-                if p["stranger_group"] == sg and p["test"] in steady and not truthy(p["self"])
-            ]
-            if v:
-                means.append(float(np.mean(v)))
-        relay = float(np.mean(means)) if means else math.nan
-        out[g] = {"relay": relay, "agents": steady, "of": len(tests)}
+        out[g] = {"relay": relay_of(pairs, steady)[0], "agents": steady, "of": len(tests)}
     if "sac" in out and "sta" in out:
         out["ratio"] = _ratio(out["sac"]["relay"], out["sta"]["relay"])
     return out
+
+
+def relay_of(pairs: list[dict[str, Any]], tests: Collection[str]) -> tuple[float, int]:
+    """The relay failure of the test agents `tests`: the mean over stranger groups of the mean
+    over their pairs (self pairs left out), as Table 4's cells and the claims weigh groups; and
+    how many strangers those pairs came from."""
+    truthy, f = ablations._truthy, ablations._float
+    mine = [p for p in pairs if p["test"] in tests and not truthy(p["self"])]
+    means = [
+        float(np.mean([f(p["failure_rate"]) for p in mine if p["stranger_group"] == sg]))
+        for sg in dict.fromkeys(p["stranger_group"] for p in mine)
+    ]
+    return (float(np.mean(means)) if means else math.nan), len({p["stranger"] for p in mine})
+
+
+def agent_rows(pairs: list[dict[str, Any]], evaluation: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per test agent of the matrix that the ordinary stage evaluated: its own ordinary
+    failure rate and return from d0 (`evaluation`: relayjax.evaluate's summary.json) beside its
+    relay failure (`relay_of`), in the matrix's test-group order. An agent high on both falls
+    whatever its start; one high on relay alone is the paper's failure to generalise."""
+    own = {a["agent"]: a for a in evaluation.get("agents", [])}
+    rows = []
+    for t in dict.fromkeys(p["test"] for p in pairs):
+        if t not in own:
+            continue
+        relay, n = relay_of(pairs, [t])
+        a = own[t]
+        rows.append(
+            {
+                "agent": t,
+                "method": next(p["test_group"] for p in pairs if p["test"] == t),
+                "ordinary_failure": float(a["failure_rate"]),
+                "ordinary_return": float(a["return_mean"]),
+                "relay_failure": relay,
+                "strangers": n,
+                "steady": float(a["failure_rate"]) <= STEADY_MAX_FAILURE,
+            }
+        )
+    return rows
+
+
+def agents_markdown(env: str, rows: list[dict[str, Any]]) -> str:
+    lines = [
+        f"**{env}: each test agent's own falls (ordinary, from d0) against its relay falls** "
+        f"(relay: mean over stranger groups; steady: ordinary failure <= "
+        f"{100 * STEADY_MAX_FAILURE:.0f}%)",
+        "",
+        "| agent | method | ordinary failure (%) | ordinary return | relay failure (%) | "
+        "strangers | steady |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        relay = "-" if not math.isfinite(r["relay_failure"]) else f"{100 * r['relay_failure']:.1f}"
+        lines.append(
+            f"| {r['agent']} | {r['method']} | {100 * r['ordinary_failure']:.1f} | "
+            f"{r['ordinary_return']:.0f} | {relay} | {r['strangers']} | "
+            f"{'yes' if r['steady'] else 'no'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_agents(env: str, rows: list[dict[str, Any]], path: Path) -> Path:
+    """Relay failure against ordinary failure, one point per test agent, coloured by method."""
+    from relayjax.analysis import plots
+
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    return plots.scatter_xy(
+        np.array([100 * r["ordinary_failure"] for r in rows]),
+        np.array([100 * r["relay_failure"] for r in rows]),
+        np.array([methods.index(r["method"]) for r in rows]),
+        [LABELS.get(m, m) for m in methods],
+        path,
+        xlabel="ordinary failure from d0 (%)",
+        ylabel="relay failure from strangers' states (%)",
+        title=f"{env}: test agents' own falls vs relay falls (y = x dashed)",
+    )
 
 
 def claim_numbers(
@@ -1685,6 +1754,14 @@ class Study:
                 lines.append("")
             claims = claim_numbers(pairs, t4, self.algos, evaluation)
             lines.append(claims_markdown(claims))
+            if evaluation is not None:
+                rows = agent_rows(pairs, evaluation)
+                write_csv(self.out / "agents.csv", rows)
+                (self.out / "agents.md").write_text(agents_markdown(self.env, rows))
+                lines += ["## Test agents: their own falls against their relay falls", ""]
+                lines.append(agents_markdown(self.env, rows))
+                plot_agents(self.env, rows, self.out / "agents.png")
+                lines += ["![agents](agents.png)", ""]
             lines += ["## Beside the paper", "", beside_paper_markdown(self.env, failure_rows, t4)]
         else:
             lines += ["No relay matrix yet.", ""]

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from relayjax import checkpoint, evaluate, relay, study, train, zoo
+from relayjax.tables import read_csv
 
 # One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
 # second algorithm (PPO) goes through the same stages and only adds its compiles (about 4 of the
@@ -268,14 +269,16 @@ def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_
     assert len(notes) == 1
 
 
-def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
+def _hand_made_pairs():
+    """Pairs of a PPO and a TD3 stranger with four test agents, a reference pair, an agent the
+    ordinary stage did not evaluate; and that stage's summary."""
+
     def pair(stranger, group, test, rate, self=False):
-        tg = test.split("_")[0]
         return {
             "stranger": stranger,
             "stranger_group": group,
             "test": test,
-            "test_group": tg,
+            "test_group": test.split("_")[0],
             "self": str(self),
             "failure_rate": str(rate),
         }
@@ -284,13 +287,32 @@ def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
     rates["sac_s2"] = (1.0, 1.0)  # not in the ordinary evaluation: never counted as steady
     pairs = [pair("ppo_s0", "ppo", t, r[0]) for t, r in rates.items()]
     pairs += [pair("td3_s0", "td3", t, r[1]) for t, r in rates.items()]
+    pairs.append(pair("td3_s1", "td3", "sac_s0", 0.6))  # a second TD3 stranger for sac_s0
     pairs.append(pair("sac_s0", "sac", "sac_s0", 0.9, self=True))  # a reference, not relay
     own = {"sac_s0": 0.0, "sac_s1": 0.5, "sta_s0": 0.05, "sta_s1": 0.10}
-    evaluation = {"agents": [{"agent": a, "failure_rate": f} for a, f in own.items()]}
+    agents = [{"agent": a, "failure_rate": f, "return_mean": 100.0} for a, f in own.items()]
+    return pairs, {"agents": agents}
+
+
+def test_agent_rows_set_own_falls_beside_relay_falls():
+    pairs, evaluation = _hand_made_pairs()
+    rows = {r["agent"]: r for r in study.agent_rows(pairs, evaluation)}
+    assert list(rows) == ["sac_s0", "sac_s1", "sta_s0", "sta_s1"]  # sac_s2 was not evaluated
+    # sac_s0: PPO group 0.4, TD3 group mean(0.2, 0.6) = 0.4; its reference pair left out
+    assert rows["sac_s0"]["relay_failure"] == pytest.approx(0.4)
+    assert rows["sac_s0"]["strangers"] == 3 and rows["sac_s0"]["steady"]
+    assert rows["sac_s1"]["relay_failure"] == pytest.approx(0.85) and not rows["sac_s1"]["steady"]
+    assert rows["sta_s1"]["steady"]  # 10% is still steady
+    md = study.agents_markdown("hopper", list(rows.values()))
+    assert "| sac_s1 | sac | 50.0 | 100 | 85.0 | 2 | no |" in md
+
+
+def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
+    pairs, evaluation = _hand_made_pairs()
     st = study.steady_relay(pairs, evaluation)
-    assert st["sac"] == {"relay": pytest.approx(0.3), "agents": ["sac_s0"], "of": 3}
+    assert st["sac"] == {"relay": pytest.approx(0.4), "agents": ["sac_s0"], "of": 3}
     assert st["sta"] == {"relay": pytest.approx(0.15), "agents": ["sta_s0", "sta_s1"], "of": 2}
-    assert st["ratio"] == pytest.approx(2.0)
+    assert st["ratio"] == pytest.approx(0.4 / 0.15)
     none = study.steady_relay(pairs, evaluation, max_failure=-1.0)
     assert none["sac"]["agents"] == [] and np.isnan(none["sac"]["relay"])
     assert np.isnan(none["ratio"])
@@ -376,6 +398,9 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert re.search(r"\*\*Claim 1\*\*.*\n(.*\n)*Here: relay \d+\.\d% vs reference \d+\.\d%", md)
     assert re.search(r"\*\*Claim 2\*\*.*\n(.*\n)*Here: relay failure SAC \d+\.\d% vs STA", md)
     assert "Among steady test agents only (ordinary failure <= 10.0%" in md
+    assert "## Test agents: their own falls against their relay falls" in md
+    assert (out / "agents.md").read_text() in md and len(read_csv(out / "agents.csv")) == 6
+    assert (out / "agents.png").read_bytes()[:4] == b"\x89PNG"
     assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
     assert "| ordinary | yes |" in md
     assert "python -m relayjax.study --env hopper" in md

@@ -110,6 +110,43 @@ def scatter_groups(
     return save(fig, path)
 
 
+def scatter_xy(
+    x: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray,
+    names: Sequence[str],
+    path: str | os.PathLike,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    limits: tuple[float, float] = (0.0, 100.0),
+) -> Path:
+    """Points (x [N], y [N]) on labelled axes, coloured by group index groups [N] (names [G]),
+    with the diagonal y = x dashed: e.g. per agent, a rate measured two ways. NaN points are
+    left out (and out of the legend's counts)."""
+    x, y, groups = np.asarray(x, float), np.asarray(y, float), np.asarray(groups)
+    if not x.shape == y.shape == groups.shape or x.ndim != 1:
+        raise ValueError(f"x, y and groups must be [N]; got {x.shape}, {y.shape}, {groups.shape}")
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.6, 5.0))
+    ok = np.isfinite(x) & np.isfinite(y)
+    for g, name in enumerate(names):
+        m = ok & (groups == g)
+        if np.any(m):
+            ax.scatter(x[m], y[m], s=36, c=color(g), label=f"{name} ({int(m.sum())})", alpha=0.85)
+    ax.plot(limits, limits, "--", color="#7f7f7f", lw=1)
+    pad = 0.03 * (limits[1] - limits[0])
+    ax.set_xlim(limits[0] - pad, limits[1] + pad)
+    ax.set_ylim(limits[0] - pad, limits[1] + pad)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="best", framealpha=0.8)
+    fig.tight_layout()
+    return save(fig, path)
+
+
 def histograms(
     panels: Mapping[str, Mapping[str, np.ndarray]],
     path: str | os.PathLike,
