@@ -523,10 +523,11 @@ def bundle_head(paths: Sequence[Path]) -> Path:
             "its parts NAME.1.tar.gz, ..."
         )
     head = heads[0]
+    stem = head.name.removesuffix(".tar.gz")
     for p in paths:
-        if p.resolve() != head.resolve() and not any(
-            p.resolve() == bundle_part(head, k).resolve() for k in range(1, len(paths) + 1)
-        ):
+        part = re.fullmatch(re.escape(stem) + r"\.\d+\.tar\.gz", p.name)
+        beside = p.resolve().parent == head.resolve().parent
+        if p.resolve() != head.resolve() and not (part and beside):
             raise ValueError(f"--from-bundle got {p}, which is not a part of the bundle {head}")
     return head
 

@@ -336,8 +336,10 @@ def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_p
     # a shell glob's expansion names the same bundle; parts of two bundles do not
     glob = sorted(out.glob("b*.tar.gz"))
     assert study.bundle_head(glob) == out / "b.tar.gz" == study.bundle_head([out / "b.tar.gz"])
-    with pytest.raises(ValueError, match="not a part of the bundle"):
-        study.bundle_head([out / "b.tar.gz", tmp_path / "c.1.tar.gz"])
+    assert study.bundle_head([out / "b.3.tar.gz", out / "b.tar.gz"]) == out / "b.tar.gz"
+    for stranger in (out / "c.1.tar.gz", tmp_path / "b.1.tar.gz"):  # another name, another dir
+        with pytest.raises(ValueError, match="not a part of the bundle"):
+            study.bundle_head([out / "b.tar.gz", stranger])
     with pytest.raises(ValueError, match="give one bundle's part 0"):
         study.bundle_head([out / "b.1.tar.gz", out / "b.2.tar.gz"])
 
