@@ -75,7 +75,9 @@ do on a given card is measured by `benchmarks/` (see RESULTS.md), not assumed. E
 trains exactly as the study would alone (the same seeds and config, hence the same agents) and
 stops at the same budget; the device memory is then allocated as needed
 (XLA_PYTHON_CLIENT_PREALLOCATE=false unless set), not 75% up front per process. Progress is a
-line per run every minute instead of bars.
+line per run every minute instead of bars. With --bundle, every run that a budget stops carries
+its checkpoint into the bundle (about 21 MiB for Walker2d's 5-seed SAC without its buffers), so
+N such runs make the bundle about N times larger.
 
 Bundle (`--bundle FILE.tar.gz`): at the end, also after a budget stop, everything a later call
 needs and that is small goes into FILE: run.json, summary.json, metrics, learning curves and
