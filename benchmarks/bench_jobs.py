@@ -61,7 +61,9 @@ def train_cmd(a: argparse.Namespace, out: Path, seed: int, steps: float) -> list
         "--out",
         str(out),
     ]
-    for kv in a.set or ():
+    # the config reads --steps into total_steps unless that is set; pinning it to the timed runs'
+    # keeps the warm-up's programs the same, so that the timed processes load them from the cache
+    for kv in [f"total_steps={int(a.steps)}", *(a.set or ())]:
         cmd += ["--set", kv]
     return cmd
 
@@ -140,7 +142,12 @@ def main(argv: list[str] | None = None) -> int:
             stdout=subprocess.DEVNULL,
         )
         warm_s = time.monotonic() - t
+        cached = lambda: sum(1 for f in Path(a.compile_cache).rglob("*") if f.is_file())  # noqa: E731
+        n_warm = cached()
         rows = [run_batch(a, n, root) for n in jobs]
+        # 0 when the timed processes only loaded what the warm-up compiled (as intended)
+        new_programs = cached() - n_warm
+        print(f"programs compiled by the timed processes beyond the warm-up's: {new_programs}")
     base = next((r["aggregate_steps_per_s"] for r in rows if r["jobs"] == 1), None)
     for r in rows:
         r["speedup"] = r["aggregate_steps_per_s"] / base if base else None
@@ -154,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
                 k: getattr(a, k) for k in ("env", "algo", "preset", "seeds", "steps", "set")
             },
             "warmup_s": warm_s,
+            "cache_entries_after_warmup": n_warm,
+            "cache_entries_added_by_timed_runs": new_programs,
             "rows": rows,
         },
     )
