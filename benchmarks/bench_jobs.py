@@ -20,7 +20,6 @@ takes 75% of the GPU's memory and the next ones fail).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -31,6 +30,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_info, print_table, write_json  # noqa: E402
+
+from relayjax.train import read_metrics  # noqa: E402
 
 
 def train_cmd(a: argparse.Namespace, out: Path, seed: int, steps: float) -> list[str]:
@@ -71,8 +72,7 @@ def train_cmd(a: argparse.Namespace, out: Path, seed: int, steps: float) -> list
 def steady_rate(run_dir: Path, seeds: int) -> dict[str, float]:
     """Env steps/s of all seeds of one run between its first and last training chunk."""
     chunks: dict[int, tuple[int, float]] = {}
-    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
-        r = json.loads(line)
+    for r in read_metrics(run_dir):
         if r.get("wall_s") is not None and r.get("step") is not None:
             chunks[int(r["chunk"])] = (int(r["step"]), float(r["wall_s"]))
     if len(chunks) < 2:
@@ -84,21 +84,26 @@ def steady_rate(run_dir: Path, seeds: int) -> dict[str, float]:
 def run_batch(a: argparse.Namespace, n: int, root: Path) -> dict[str, Any]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     dirs = [root / f"jobs{n}_{i}" for i in range(n)]
+    logs = [open(root / f"jobs{n}_{i}.log", "w") for i in range(n)]  # noqa: SIM115
     t0 = time.monotonic()
-    procs = [
-        subprocess.Popen(
-            train_cmd(a, d, 1000 * (i + 1), a.steps),
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=open(root / f"jobs{n}_{i}.log", "w"),  # noqa: SIM115 (closed with the process)
-        )
-        for i, d in enumerate(dirs)
-    ]
-    codes = [p.wait() for p in procs]
+    try:
+        procs = [
+            subprocess.Popen(
+                train_cmd(a, d, 1000 * (i + 1), a.steps),
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=log,
+            )
+            for i, (d, log) in enumerate(zip(dirs, logs, strict=True))
+        ]
+        codes = [p.wait() for p in procs]
+    finally:
+        for log in logs:
+            log.close()
     makespan = time.monotonic() - t0
     if any(codes):
-        logs = [(root / f"jobs{n}_{i}.log").read_text()[-2000:] for i in range(n)]
-        raise RuntimeError(f"--jobs {n}: exit codes {codes}\n" + "\n".join(logs))
+        tails = [(root / f"jobs{n}_{i}.log").read_text()[-2000:] for i in range(n)]
+        raise RuntimeError(f"--jobs {n}: exit codes {codes}\n" + "\n".join(tails))
     rates = [steady_rate(d, a.seeds) for d in dirs]
     return {
         "jobs": n,

@@ -76,8 +76,9 @@ def sample(state: ReplayState, key: jax.Array, shape: int | tuple[int, ...]) -> 
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
 
-def nbytes(state: ReplayState) -> int:
-    """Bytes taken by the buffer's rows (works on arrays and on ShapeDtypeStructs)."""
+def nbytes(state: Any) -> int:
+    """Bytes taken by the buffer's rows, or by any pytree's leaves (works on arrays and on
+    ShapeDtypeStructs)."""
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state)))
 
 

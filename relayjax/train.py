@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, replay, rollout, sharding
+from relayjax import checkpoint, compile_cache, replay, rollout, sharding, sta
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, env_sizes, replace_config, start_envs
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
@@ -402,16 +402,14 @@ def is_buffer(x: Any) -> bool:
     An STA pool restored empty (size 0) and a history with nothing waiting are valid states;
     the naive method's pool is not one of these (its rows come from files, and zeros are not
     states), and it is small."""
-    from relayjax import sta
-
     return replay.is_replay(x) or isinstance(x, (sta.Pool, sta.History))
 
 
 def replay_bytes(state: Any) -> int:
     """Bytes of all buffers (`is_buffer`: replay, STA's pool and history) inside a (population)
     state; works on arrays and on ShapeDtypeStructs."""
-    nodes = [n for n in jax.tree.leaves(state, is_leaf=is_buffer) if is_buffer(n)]
-    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(nodes)))
+    nodes = jax.tree.leaves(state, is_leaf=is_buffer)
+    return sum(replay.nbytes(n) for n in nodes if is_buffer(n))
 
 
 def _is_empty(x: Any) -> bool:
