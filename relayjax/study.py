@@ -1337,7 +1337,7 @@ class Study:
                         stop = e
                         break
                     todo.pop(0)
-                    src = self._sta_args() if m.name == "sta" else {}
+                    src = self._source_args(m)
                     job = {
                         "name": f"train:{m.name}",
                         "run_dir": str(self.run_dir(m.name)),
@@ -1401,7 +1401,11 @@ class Study:
         ]
         return max([base, *walls])
 
-    def _sta_args(self) -> dict[str, Any]:
+    def _source_args(self, m: Method) -> dict[str, Any]:
+        """Where method `m`'s episodes restart (train's source args) among the runs that wait
+        for nothing: STA's pool (smaller at the CPU presets), d0 for every population."""
+        if m.name != "sta":
+            return {}
         small = self.presets["off"] in ("tiny", "cpu")
         return {"sta": True, **(ablations.SMALL_STA_ARGS if small else {})}
 
@@ -1632,7 +1636,7 @@ class Study:
         if self.jobs > 1:
             self._train_side_by_side(first)
         for m in first if self.jobs == 1 else ():
-            src = self._sta_args() if m.name == "sta" else {}
+            src = self._source_args(m)
             done = is_finished(self.run_dir(m.name))
             run = functools.partial(self._train, m, src)
             self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
