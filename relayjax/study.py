@@ -114,6 +114,7 @@ import argparse
 import concurrent.futures
 import dataclasses
 import functools
+import glob
 import gzip
 import hashlib
 import io
@@ -510,6 +511,18 @@ def bundle_part(path: Path, k: int) -> Path:
     if name.endswith(".tar.gz"):
         return path.with_name(f"{name[: -len('.tar.gz')]}.{k}.tar.gz")
     return path.with_name(f"{name}.{k}")
+
+
+def bundle_paths(args: Sequence[str]) -> list[Path]:
+    """--from-bundle's arguments as paths, a glob among them expanded here: a quoted glob
+    (`'bundle/walker2d*.tar.gz'`) reaches us unexpanded, and read as one missing file it would
+    start the study afresh beside its bundle. A glob that matches nothing stays as it is, as in
+    a shell (the first call of a loop, before any bundle exists)."""
+    paths: list[Path] = []
+    for a in args:
+        hits = sorted(glob.glob(a)) if any(c in a for c in "*?[") else []
+        paths += [Path(h) for h in hits] or [Path(a)]
+    return paths
 
 
 def bundle_head(paths: Sequence[Path]) -> Path:
@@ -2031,9 +2044,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             command=command,
         )
         if args.from_bundle:
-            unpack_bundle(
-                bundle_head([Path(f) for f in args.from_bundle]), Path(args.out), study.log
-            )
+            unpack_bundle(bundle_head(bundle_paths(args.from_bundle)), Path(args.out), study.log)
         res = study.run()
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

@@ -337,6 +337,10 @@ def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_p
     glob = sorted(out.glob("b*.tar.gz"))
     assert study.bundle_head(glob) == out / "b.tar.gz" == study.bundle_head([out / "b.tar.gz"])
     assert study.bundle_head([out / "b.3.tar.gz", out / "b.tar.gz"]) == out / "b.tar.gz"
+    # a quoted glob reaches --from-bundle unexpanded: it is expanded there, not read as a file
+    assert study.bundle_paths([str(out / "b*.tar.gz")]) == glob
+    assert study.bundle_head(study.bundle_paths([str(out / "b*.tar.gz")])) == out / "b.tar.gz"
+    assert study.bundle_paths([str(out / "none*.tar.gz")]) == [out / "none*.tar.gz"]
     for stranger in (out / "c.1.tar.gz", tmp_path / "b.1.tar.gz"):  # another name, another dir
         with pytest.raises(ValueError, match="not a part of the bundle"):
             study.bundle_head([out / "b.tar.gz", stranger])
