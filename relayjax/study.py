@@ -366,13 +366,19 @@ def study_protocol(preset: str, force: str | None = None) -> tuple[Protocol, boo
 class Clock:
     """Wall time of this call against --budget-s (None: no budget)."""
 
-    def __init__(self, budget_s: float | None, checkpoint_s: float):
-        self.t0 = time.monotonic()
+    def __init__(
+        self,
+        budget_s: float | None,
+        checkpoint_s: float,
+        now: Callable[[], float] = time.monotonic,
+    ):
+        self.now = now  # seconds; a test's own clock
+        self.t0 = now()
         self.budget_s = budget_s
         self.checkpoint_s = checkpoint_s
 
     def elapsed(self) -> float:
-        return time.monotonic() - self.t0
+        return self.now() - self.t0
 
     def left(self) -> float:
         if self.budget_s is None:
@@ -396,12 +402,22 @@ class Clock:
         if self.budget_s is None:
             return None
 
+        # the longest chunk seen between two callbacks (evaluations make some chunks several
+        # times longer); a quarter of a checkpoint interval until one is measured
+        seen: dict[str, float] = {}
+
         def cb(info: dict[str, Any]) -> None:
+            now = self.now()
+            if "prev" in seen:
+                seen["longest"] = max(seen.get("longest", 0.0), now - seen["prev"])
+            seen["prev"] = now
+            chunk_s = seen.get("longest", 0.25 * self.checkpoint_s)
             left = self.left()
             # train.py saves chunk c after calling back for it: checkpoint c - 1 on disk means
-            # that stopping now loses only chunk c
+            # that stopping now loses only chunk c. Going on pays only if the next checkpoint,
+            # one interval away and due at a chunk's end, still comes before the budget's end.
             saved = (run_dir / "checkpoints" / str(int(info["chunk"]) - 1)).is_dir()
-            if left <= 0 or (saved and left < 1.5 * self.checkpoint_s + 10.0):
+            if left <= 0 or (saved and left < self.checkpoint_s + 2.0 * chunk_s + 10.0):
                 raise BudgetReached(f"training {run_dir.name} stopped at chunk {info['chunk']}")
 
         return cb
@@ -1235,7 +1251,8 @@ class Study:
         self.command = command or "relayjax.study.Study(...).run()"
         # checkpoints often enough that a budget stop loses little; no replay if the machine is
         # wiped between calls (buffers could not travel in a bundle)
-        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 240.0))
+        # (a budget stop keeps back about one interval: ~70 s of a 560 s call)
+        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 480.0))
         self.checkpoint_minutes = ckpt_min
         self.checkpoint_replay = "never" if self.bundle else "auto"
         self.clock = Clock(budget_s, 60.0 * ckpt_min)

@@ -633,14 +633,22 @@ def resume(
     progress: bool = True,
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint_minutes: float | None = None,
 ) -> Path:
-    """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own)."""
+    """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own;
+    saving every `checkpoint_minutes` from now on, default its own: a caller that stops the
+    run for a deadline must know when the next checkpoint falls due)."""
     run_dir = Path(run_dir)
     spec = load_spec(run_dir)
     if steps is not None:
         if steps < 1:
             raise ValueError(f"--steps must be >= 1, got {steps}")
         spec.steps = int(steps)
+    if checkpoint_minutes is not None:
+        if checkpoint_minutes < 0:
+            raise ValueError(f"--checkpoint-minutes must be >= 0, got {checkpoint_minutes}")
+        spec.checkpoint_minutes = float(checkpoint_minutes)
+    if steps is not None or checkpoint_minutes is not None:
         (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
     return _run(run_dir, spec, build_population(spec), True, progress, tensorboard, callback)
 

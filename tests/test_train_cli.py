@@ -123,7 +123,9 @@ def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     kw = dict(KWARGS, checkpoint_replay="never", evals=0)
     with pytest.raises(_Crash):
         train.train(ENV, "sac", 2, STEPS, out, callback=crash, **kw)
-    train.resume(out, progress=False)
+    # (a deadline-driven caller, the study, sets its own checkpoint interval on resume)
+    train.resume(out, progress=False, checkpoint_minutes=2.5)
+    assert train.load_spec(out).checkpoint_minutes == 2.5
     rows = [r for r in train.read_metrics(out) if r["seed"] == 0]
     size = {r["chunk"]: r["buffer_size"] for r in rows}
     assert size[7] == 7 * 80 and size[8] == 80  # the resumed chunk 8 began with an empty buffer

@@ -327,6 +327,7 @@ def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
                 progress=kw.get("progress", False),
                 tensorboard=False,
                 callback=kw.get("callback"),
+                checkpoint_minutes=kw.get("checkpoint_minutes"),
             )
         )
     return Path(train_fn(out=run_dir, **kw))
