@@ -172,6 +172,7 @@ ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
 # claim 2's steady-agent check: test agents falling in at most this share of ordinary episodes
 STEADY_MAX_FAILURE = 0.10
 RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
+CALL_SHARE = 0.8  # of a call's --budget-s: the most one stage is expected to use of a call
 
 
 class BudgetReached(Exception):
@@ -386,15 +387,31 @@ class Clock:
         return self.budget_s - RESERVE_S - self.elapsed()
 
     def check(self, stage: str, estimate_s: float) -> None:
+        """Raise BudgetReached unless a stage of about `estimate_s` seconds should start now."""
         if self.budget_s is None:
             return
-        # an estimate above most of a call's budget would stop every call before the stage
-        estimate_s = min(estimate_s, 0.8 * self.budget_s)
-        if self.elapsed() + estimate_s > self.budget_s:
+        need = self.start_needs(estimate_s)
+        if self.elapsed() + need > self.budget_s:
             raise BudgetReached(
-                f"{stage} needs about {estimate_s:.0f} s; {self.elapsed():.0f} of "
+                f"{stage} needs about {need:.0f} s to start; {self.elapsed():.0f} of "
                 f"{self.budget_s:.0f} s used"
             )
+
+    def start_needs(self, estimate_s: float) -> float:
+        """Seconds a stage of `estimate_s` should have left in this call to start now. One
+        that fits a call (at most `CALL_SHARE` of the budget) needs all of it. One longer than
+        that is split over calls whatever happens (k calls from a fresh one, k = ceil(estimate
+        / cap)); started in this call's last t seconds it takes no more pieces than from a
+        fresh call where the rest fits k - 1 calls, t >= estimate - (k - 1) cap: so it starts
+        in the tail of a call instead of leaving that idle (a split off-policy run loses its
+        replay buffer at each piece, so the number of pieces is what is kept). Never less than
+        a short stage's estimate: a tail shorter than a start-up is not worth a piece."""
+        assert self.budget_s is not None
+        cap = CALL_SHARE * self.budget_s
+        if estimate_s <= cap or cap <= 0:
+            return estimate_s
+        calls = math.ceil(estimate_s / cap)
+        return min(cap, max(STAGE_ESTIMATE_S["train"], estimate_s - (calls - 1) * cap))
 
     def train_callback(self, run_dir: Path) -> Callable[[dict[str, Any]], None] | None:
         """train.py's per-chunk callback: stop right after a checkpoint once the budget is close
@@ -1415,8 +1432,9 @@ class Study:
         """Seconds a training stage should have left before it starts. An off-policy run that
         cannot carry its replay buffer into the next call (with --bundle) is worth starting
         only where it can finish in this one, so it is estimated by the longest finished
-        off-policy run of this study (the same steps and preset); `Clock.check` caps that at
-        most of a call, so a run too long for any call still starts and is split."""
+        off-policy run of this study (the same steps and preset); a run too long for any call
+        is split whatever happens, and `Clock.start_needs` starts it in a call's tail where
+        that adds no piece."""
         base = STAGE_ESTIMATE_S["train"]
         if m.family != "off" or self.checkpoint_replay != "never":
             return base

@@ -183,12 +183,24 @@ def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tm
     assert estimate("ppo") == base  # its checkpoints carry all it needs
     assert estimate("td3", bundle=False) == base  # buffers stay in the checkpoints
     assert estimate("td3", started=True) == base  # its buffer is lost already
-    clock = study.Clock(budget_s=540.0, checkpoint_s=60.0)
-    clock.t0 -= 200.0
+    t = [0.0]
+    clock = study.Clock(budget_s=540.0, checkpoint_s=60.0, now=lambda: t[0])  # cap 432 s
+    t[0] = 200.0
     with pytest.raises(study.BudgetReached):
-        clock.check("train:td3", 1e6)  # capped at 0.8 of the call, 432 s: 200 + 432 > 540
-    clock.t0 += 200.0
+        clock.check("train:td3", 400.0)  # fits a call: it waits for one it can finish in
+    clock.check("train:td3", 300.0)  # 200 + 300 <= 540
+    # too long for any call: 894 s takes 3 calls from a fresh one; started in a tail of at
+    # least 894 - 2 x 432 = 30 s (floored to a short stage's 120 s) it takes 3 pieces too
+    assert clock.start_needs(894.0) == base
+    clock.check("train:td3", 894.0)  # 340 s left: starts in this call's tail
+    # 700 s takes 2 calls from a fresh one; 2 pieces from a tail of at least 700 - 432 = 268 s
+    assert clock.start_needs(700.0) == 700.0 - 432.0
+    t[0] = 300.0
+    with pytest.raises(study.BudgetReached):
+        clock.check("train:td3", 700.0)  # 240 s left: a third piece; wait for a fresh call
+    t[0] = 0.0
     clock.check("train:td3", 1e6)  # a run too long for any call still starts in a fresh one
+    assert clock.start_needs(1e6) <= 432.0
 
 
 def test_training_stops_just_after_a_checkpoint_when_the_budget_is_close(tmp_path):
