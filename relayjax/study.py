@@ -858,6 +858,28 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else (math.inf if a > 0 else math.nan)
 
 
+def run_progress(run_dir: Path) -> tuple[int, int] | None:
+    """(env steps its slowest seed has logged, the run's steps) of the training run in
+    `run_dir`; None where no run started there (or for a stage that is not a run)."""
+    from relayjax import train
+
+    if not (run_dir / RUN_FILE).is_file():
+        return None
+    last: dict[int, int] = {}
+    logged = (run_dir / train.METRICS_FILE).is_file()
+    for r in train.read_metrics(run_dir) if logged else []:
+        if r.get("step") is not None:
+            last[int(r["seed"])] = max(last.get(int(r["seed"]), 0), int(r["step"]))
+    return (min(last.values()) if last else 0), int(train.load_spec(run_dir).steps)
+
+
+def _progress_cell(steps: tuple[int, int] | None) -> str:
+    """'done of total' while a run trains; its steps alone once there (whole chunks overshoot)."""
+    if steps is None:
+        return ""
+    return f"{steps[0]:,}" if steps[0] >= steps[1] else f"{steps[0]:,} of {steps[1]:,}"
+
+
 def steady_relay(
     pairs: list[dict[str, Any]],
     evaluation: dict[str, Any],
@@ -1767,21 +1789,25 @@ class Study:
             "",
             "## Stages (wall time summed over calls)",
             "",
-            "| stage | done | wall s |",
-            "|---|---|---|",
+            "| stage | done | wall s | env steps per agent |",
+            "|---|---|---|---|",
         ]
         for name, rec in self.state["stages"].items():
             if name == "report":  # written while this table is: its time is in study.json
                 continue
+            run = name.removeprefix("train:")
+            steps = run_progress(self.run_dir(run)) if run != name else None
             lines.append(
                 f"| {name} | {'yes' if rec.get('done') else 'no'} | "
-                f"{float(rec.get('wall_s', 0.0)):.1f} |"
+                f"{float(rec.get('wall_s', 0.0)):.1f} | " + _progress_cell(steps) + " |"
             )
         lines += [
             "",
             f"Calls: {len(calls)}; "
             + ", ".join(
-                f"{c.get('wall_s', 0):.0f} s (exit {c.get('exit_code', '?')})" for c in calls
+                f"{c.get('wall_s', 0):.0f} s on {c.get('device', '?')} "
+                f"(exit {c.get('exit_code', '?')})"
+                for c in calls
             ),
             "",
         ]

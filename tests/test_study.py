@@ -2,6 +2,7 @@
 evaluation too), study.md with both claims, a second call that recomputes nothing, a budget
 stop, and a bundle that round-trips."""
 
+import dataclasses
 import json
 import re
 import shutil
@@ -334,6 +335,25 @@ def test_agent_rows_set_own_falls_beside_relay_falls():
     assert "| sac_s1 | sac | 50.0 | 100 | 85.0 | 2 | no |" in md
 
 
+def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):
+    s = study.Study("hopper", tmp_path, preset="tiny")
+    d = s.run_dir("td3")
+    assert study.run_progress(d) is None  # not started
+    spec = train.make_spec("hopper", "td3", 2, 800, "tiny")
+    d.mkdir(parents=True)
+    (d / train.RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec)))
+    assert study.run_progress(d) == (0, spec.steps)  # started, nothing logged yet
+    rows = [{"seed": 100, "step": 160}, {"seed": 101, "step": 160}, {"seed": 100, "step": 320}]
+    (d / train.METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert study.run_progress(d) == (160, spec.steps)  # the slowest seed's
+    s.state["stages"] = {"train:td3": {"wall_s": 12.0, "done": False}, "matrix": {"wall_s": 0}}
+    s.state["calls"] = [{"wall_s": 30.0, "device": "NVIDIA H200", "exit_code": 3}]
+    md = s.report(final=False)[0].read_text()
+    assert f"| train:td3 | no | 12.0 | 160 of {spec.steps:,} |" in md
+    assert "| matrix | no | 0.0 |  |" in md
+    assert "30 s on NVIDIA H200 (exit 3)" in md
+
+
 def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
     pairs, evaluation = _hand_made_pairs()
     st = study.steady_relay(pairs, evaluation)
@@ -435,6 +455,8 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert (out / "agents.md").read_text() in md and len(read_csv(out / "agents.csv")) == 6
     assert (out / "agents.png").read_bytes()[:4] == b"\x89PNG"
     assert "device: cpu" in md.lower() and "| train:naive | yes |" in md
+    steps = study.run_progress(out / "runs" / "naive")
+    assert steps[0] >= steps[1] and f"| {steps[0]:,} |" in md  # a finished run: its steps
     assert "| ordinary | yes |" in md
     assert "python -m relayjax.study --env hopper" in md
     # the paper's Table 1 beside ours: Reference and SAC -> SAC measured, the rest the paper's only
