@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, replay, rollout, sharding, sta
+from relayjax import checkpoint, compile_cache, host_eval, replay, rollout, sharding, sta
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, env_sizes, replace_config, start_envs
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
@@ -288,6 +288,8 @@ class Population:
     chunk: Callable[[Any], tuple[Any, dict[str, jax.Array]]]
     env_steps: Callable[[Any], jax.Array]
     evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
+    # state -> (program, params, normalizer): `evaluate` is program(params, normalizer, keys)
+    eval_inputs: Callable[[Any], tuple[Callable[..., dict[str, jax.Array]], Any, Any]]
 
 
 def build_population(spec: RunSpec) -> Population:
@@ -340,11 +342,15 @@ def _programs(
     def init(keys: jax.Array) -> Any:
         return init_rest(keys, start(keys))
 
-    def evaluate(state: Any, keys: jax.Array) -> dict[str, jax.Array]:
+    def eval_inputs(state: Any) -> tuple[Callable[..., dict[str, jax.Array]], Any, Any]:
         # the export of a stacked state is the stack of the seeds' exports (it only selects)
         parts = agent.export(cfg, env, state)
         prog = _eval_program(env, checkpoint.arch_of(parts.meta), eval_episodes, eval_steps)
-        return prog(parts.params, parts.normalizer, keys)
+        return prog, parts.params, parts.normalizer
+
+    def evaluate(state: Any, keys: jax.Array) -> dict[str, jax.Array]:
+        prog, params, normalizer = eval_inputs(state)
+        return prog(params, normalizer, keys)
 
     none = jnp.zeros((0, 2), jnp.uint32)
     return Population(
@@ -366,6 +372,7 @@ def _programs(
         ),
         env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),
         evaluate=evaluate,
+        eval_inputs=eval_inputs,
     )
 
 
@@ -590,6 +597,7 @@ def train(
     progress: bool = True,
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    eval_on_host: bool | None = None,
 ) -> Path:
     """Train `seeds` agents of `algo` on `env_name` for `steps` env steps each; returns the run
     directory (see the module docstring for what it holds).
@@ -598,6 +606,8 @@ def train(
     source_args: reset-source options by dest name, e.g. {"sta": True} (see relayjax.sources).
     callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
     metrics); for live plots in notebooks. An exception in it stops the run like a crash.
+    eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
+    training (`relayjax.host_eval`); None: wherever the default backend is not the CPU.
     """
     spec = make_spec(
         env_name,
@@ -623,7 +633,7 @@ def train(
     pop = build_population(spec)  # the reset source may still reject its options here
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
-    return _run(run_dir, spec, pop, False, progress, tensorboard, callback)
+    return _run(run_dir, spec, pop, False, progress, tensorboard, callback, eval_on_host)
 
 
 def resume(
@@ -634,6 +644,7 @@ def resume(
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_minutes: float | None = None,
+    eval_on_host: bool | None = None,
 ) -> Path:
     """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own;
     saving every `checkpoint_minutes` from now on, default its own: a caller that stops the
@@ -650,7 +661,8 @@ def resume(
         spec.checkpoint_minutes = float(checkpoint_minutes)
     if steps is not None or checkpoint_minutes is not None:
         (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
-    return _run(run_dir, spec, build_population(spec), True, progress, tensorboard, callback)
+    pop = build_population(spec)
+    return _run(run_dir, spec, pop, True, progress, tensorboard, callback, eval_on_host)
 
 
 def _run(
@@ -661,6 +673,7 @@ def _run(
     progress: bool,
     tensorboard: bool,
     callback: Callable[[dict[str, Any]], None] | None,
+    eval_on_host: bool | None = None,
 ) -> Path:
     from tqdm.auto import tqdm
 
@@ -705,7 +718,17 @@ def _run(
         info = {}
 
     chunks = int(info.get("chunks", 0))
+    # evaluations whose results are logged; `evals_started` counts one still playing on the
+    # host too (a checkpoint waits for it, so a run stopped before its next checkpoint plays
+    # it again on resume, on the same starts)
     evals_done = int(info.get("evals_done", 0))
+    evals_started = evals_done
+    if eval_on_host is None:
+        eval_on_host = jax.default_backend() != "cpu"
+    host = host_eval.host_device() if eval_on_host and spec.evals else None
+    if eval_on_host and spec.evals and host is None and progress:
+        print("note: no CPU backend here; evaluations play on the device", file=sys.stderr)
+    evaluator = host_eval.HostEval(host) if host is not None else None
     wall_before = float(info.get("wall_s", 0.0))
     # a resumed run drops the log rows written after its checkpoint (all of them if none)
     purge = (chunks if restored else -1) if resuming else None
@@ -715,9 +738,47 @@ def _run(
     t_start = time.time()
     t_ckpt = t_start
 
+    def log_host_eval(wait: bool) -> None:
+        """Log the on-host evaluation that has finished (or, with `wait`, is in flight). One
+        that fails turns the run's evaluations back onto the device, from the next chunk on."""
+        nonlocal evals_done, evals_started, last_eval, evaluator
+        try:
+            got = evaluator.collect(wait) if evaluator is not None else None
+        except Exception as e:
+            print(
+                f"note: an evaluation on the host failed ({type(e).__name__}: {e}); "
+                "evaluating on the device from now on",
+                file=sys.stderr,
+            )
+            evaluator.close(wait=False)
+            evaluator, evals_started = None, evals_done  # played again, on the device
+            return
+        if got is None:
+            return
+        ev, tag = got
+        last_eval = {k: [float(x) for x in v] for k, v in ev.items()}
+        evals_done += 1
+        # the step its parameters are from; the chunk it is logged in, which a resume's purge
+        # of rows after its checkpoint goes by (a purged one is not in that checkpoint's count)
+        logger.write(
+            [
+                {"seed": s, "step": tag["steps"][i], "chunk": chunks}
+                | {k: v[i] for k, v in last_eval.items()}
+                for i, s in enumerate(seeds)
+            ]
+        )
+
     def run_eval(step_rows: list[dict[str, Any]] | None, steps_now: np.ndarray) -> None:
-        nonlocal evals_done, last_eval
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_done)
+        nonlocal evals_done, evals_started, last_eval
+        if evaluator is not None:
+            log_host_eval(wait=True)  # one in flight at a time
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_started)
+        evals_started += 1
+        if evaluator is not None:  # rows of its own once it has played (log_host_eval)
+            prog, params, norm = pop.eval_inputs(state)
+            tag = {"steps": [int(x) for x in steps_now]}
+            evaluator.submit(prog, params, norm, keys, tag)
+            return
         ev = jax.device_get(pop.evaluate(state, keys))
         last_eval = {k: [float(x) for x in v] for k, v in ev.items()}
         evals_done += 1
@@ -734,6 +795,8 @@ def _run(
 
     def save(steps_now: np.ndarray) -> None:
         nonlocal t_ckpt
+        # an evaluation still playing is logged first: a checkpoint holds all it has started
+        log_host_eval(wait=True)
         payload = checkpoint_payload(state, save_replay)
         ckpt.save(
             chunks,
@@ -750,7 +813,7 @@ def _run(
         t_ckpt = time.time()
 
     steps_now = np.asarray(pop.env_steps(state))
-    if spec.evals and evals_done == 0:
+    if spec.evals and evals_started == 0:
         run_eval(None, steps_now)
     bar = tqdm(
         total=spec.steps,
@@ -776,9 +839,10 @@ def _run(
                 if r.get("return") is not None:
                     recent[i] = r["return"]
             done = int(steps_now.min()) >= spec.steps
-            if spec.evals and (done or steps_now.min() >= evals_done * eval_every):
+            if spec.evals and (done or steps_now.min() >= evals_started * eval_every):
                 run_eval(rows, steps_now)
             logger.write(rows)
+            log_host_eval(wait=done)  # the last one before the final checkpoint and export
             known = [x for x in recent if x is not None]
             bar.update(min(int(steps_now.min()), spec.steps) - before)
             postfix = {"ret": f"{np.mean(known):.1f}" if known else "-"}
@@ -792,6 +856,8 @@ def _run(
         if ckpt.latest_step() != chunks:
             save(steps_now)  # a finished run always ends on a checkpoint
     finally:
+        if evaluator is not None:  # a stopped run does not wait (a resume plays it again)
+            evaluator.close(wait=False)
         bar.close()
         logger.close()
         ckpt.close()
@@ -948,6 +1014,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"seeds' buffers take <= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with "
         "empty buffers)",
     )
+    g.add_argument(
+        "--eval-on-host",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="play the evaluations on the host CPU beside the accelerator's training "
+        "(relayjax.host_eval): auto (default) = when the device is not the CPU",
+    )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
     compile_cache.add_argument(g)
@@ -971,7 +1044,10 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
         if args.steps != int(args.steps) or args.steps < 1:
             raise _fail(f"--steps must be a positive whole number, got {args.steps}")
         steps = int(args.steps)
-    common = dict(progress=not args.quiet, tensorboard=not args.no_tensorboard)
+    on_host = {"auto": None, "on": True, "off": False}[args.eval_on_host]
+    common = dict(
+        progress=not args.quiet, tensorboard=not args.no_tensorboard, eval_on_host=on_host
+    )
 
     if args.resume is not None:
         try:

@@ -134,6 +134,70 @@ def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     assert (out / "policies" / "sac_s0.policy").exists()
 
 
+def _evals(run_dir):
+    """{(seed, step): eval metrics} of a run's logged evaluations."""
+    rows = [r for r in train.read_metrics(run_dir) if "eval_return" in r]
+    metrics = [{k: v for k, v in r.items() if k.startswith("eval_")} for r in rows]
+    out = {(r["seed"], r["step"]): m for r, m in zip(rows, metrics, strict=True)}
+    assert len(out) == len(rows)  # no step evaluated twice
+    return out
+
+
+def test_evaluations_on_the_host_log_what_evaluations_on_the_device_log(cli_run, tmp_path):
+    """On the CPU the host is the device: the on-host path (a background thread, rows of their
+    own) must give the inline evaluations' numbers at the same steps, and not touch training."""
+    out = tmp_path / "host"
+    train.train(ENV, "sac", 2, STEPS, out, eval_on_host=True, tensorboard=False, **KWARGS)
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _evals(out) == _evals(cli_run) and len(_evals(out)) == 2 * 5
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["eval_return"] for r in summary] == [
+        r["eval_return"] for r in json.loads((cli_run / "summary.json").read_text())
+    ]
+
+    # a crash while one plays: the resumed run plays it again (on the same starts), once
+    crashed = tmp_path / "host_crashed"
+
+    def crash(info):
+        if info["chunk"] == 8:  # its evaluation at 640 steps was submitted in this chunk
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        kw = dict(KWARGS, eval_on_host=True, tensorboard=False)
+        train.train(ENV, "sac", 2, STEPS, crashed, callback=crash, **kw)
+    train.resume(crashed, progress=False, tensorboard=False, eval_on_host=True)
+    assert _evals(crashed) == _evals(cli_run)
+
+
+def test_a_failing_host_evaluation_turns_the_runs_evaluations_back_onto_the_device(
+    cli_run, tmp_path, monkeypatch, capsys
+):
+    from relayjax import host_eval
+
+    submit = host_eval.HostEval.submit
+    calls = []
+
+    def failing_first(self, program, *args, **kw):
+        def boom(*_):
+            raise RuntimeError("incompatible devices")
+
+        calls.append(1)
+        return submit(self, boom if len(calls) == 1 else program, *args, **kw)
+
+    monkeypatch.setattr(host_eval.HostEval, "submit", failing_first)
+    out = tmp_path / "fallback"
+    train.train(ENV, "sac", 2, STEPS, out, eval_on_host=True, tensorboard=False, **KWARGS)
+    assert "evaluating on the device from now on" in capsys.readouterr().err
+    assert len(calls) == 1  # the rest played on the device
+    evals, want = _evals(out), _evals(cli_run)
+    assert len(evals) == len(want)  # the failed one (before training) played a chunk later
+    later = sorted(set(want) - set(evals))
+    assert [step for _, step in later] == [0, 0]
+    for k in set(evals) & set(want):
+        assert evals[k] == want[k]
+
+
 def test_population_equals_single_seed_runs(cli_run, tmp_path):
     for s in (0, 1):
         out = tmp_path / f"single{s}"

@@ -1,0 +1,88 @@
+"""Training's ordinary evaluations on the host's CPU, beside the accelerator's training.
+
+An evaluation plays E episodes of up to 1000 steps from d0 with each seed's deterministic
+policy. On a GPU that is 1000 sequential MJX steps of a small batch (5 seeds x 16 episodes):
+latency-bound, about 15 s on an H100 or H200 for Walker2d, during which the card trains
+nothing; a 2M-step SAC run there spent about 16% of its wall time in its 11 evaluations. Here
+the policy's parameters are copied to the host when the evaluation is due, and the same
+program (`train._eval_program`) plays the episodes on the host's CPU in a background thread
+while the accelerator goes on training; the results are logged when they arrive, as rows of
+their own at the step the parameters were taken (`HostEval.rows`).
+
+One evaluation is in flight at a time: one that falls due while the last is still playing
+waits for it, and so does a checkpoint (which then holds every evaluation it has started); a
+slow host costs at most what an on-device evaluation would. One that fails (a device this
+JAX cannot place the program on, say) turns the run's evaluations back onto the device. The
+numbers are the
+CPU's: on another backend the same episodes round differently, so curves of on-host and
+on-device evaluations need not agree to the last digit. On a CPU-only machine this buys
+nothing (the host *is* the device), and `train` evaluates inline there by default.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def host_device() -> jax.Device | None:
+    """The host's first CPU device; None where JAX has no CPU backend (JAX_PLATFORMS=cuda)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
+class HostEval:
+    """Evaluations of exported policies on `device` (the host CPU), one at a time, in a
+    background thread."""
+
+    def __init__(self, device: jax.Device):
+        self.device = device
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="relayjax-eval")
+        self._pending: tuple[concurrent.futures.Future, dict[str, Any]] | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._pending is not None
+
+    def submit(
+        self,
+        program: Callable[..., dict[str, Any]],
+        params: Any,
+        normalizer: Any,
+        keys: jax.Array,
+        tag: dict[str, Any],
+    ) -> None:
+        """Start program(params, normalizer, keys) -> {metric: [N]} (jitted: it runs where its
+        inputs are committed, here the host). The inputs are copied off the accelerator before
+        this returns, so the training state they came from may be donated right after. `tag`
+        comes back with the results (e.g. the step and chunk the parameters are from)."""
+        if self._pending is not None:
+            raise RuntimeError("an evaluation is still in flight; collect it first")
+        host = jax.device_get((params, normalizer, keys))
+
+        def work() -> dict[str, np.ndarray]:
+            return jax.device_get(program(*jax.device_put(host, self.device)))
+
+        self._pending = (self._pool.submit(work), tag)
+
+    def collect(self, wait: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+        """The finished evaluation's (results, tag), or None while it plays (and `wait` is
+        off) or when none is in flight. An error in it is raised here."""
+        if self._pending is None:
+            return None
+        future, tag = self._pending
+        if not wait and not future.done():
+            return None
+        self._pending = None
+        return future.result(), tag
+
+    def close(self, wait: bool = True) -> None:
+        """Stop the thread; without `wait` an evaluation still playing is abandoned."""
+        self._pending = None
+        self._pool.shutdown(wait=wait, cancel_futures=True)
