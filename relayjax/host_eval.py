@@ -5,7 +5,7 @@ policy. On a GPU that is 1000 sequential MJX steps of a small batch (5 seeds x 1
 latency-bound, about 15 s on an H100 or H200 for Walker2d, during which the card trains
 nothing; a 2M-step SAC run there spent about 16% of its wall time in its 11 evaluations. Here
 the policy's parameters are copied to the host when the evaluation is due, and the same
-program (`train._eval_program`) plays the episodes on the host's CPU in a background thread
+program (`train._host_eval_program`) plays the episodes on the host's CPU in a background thread
 while the accelerator goes on training; the results are logged when they arrive, as rows of
 their own at the step the parameters were taken (`HostEval.rows`).
 
@@ -67,7 +67,9 @@ class HostEval:
         host = jax.device_get((params, normalizer, keys))
 
         def work() -> dict[str, np.ndarray]:
-            return jax.device_get(program(*jax.device_put(host, self.device)))
+            # arrays the tracing makes go to the host too (JAX's default device is per thread)
+            with jax.default_device(self.device):
+                return jax.device_get(program(*jax.device_put(host, self.device)))
 
         self._pending = (self._pool.submit(work), tag)
 

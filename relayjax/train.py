@@ -288,8 +288,8 @@ class Population:
     chunk: Callable[[Any], tuple[Any, dict[str, jax.Array]]]
     env_steps: Callable[[Any], jax.Array]
     evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
-    # state -> (program, params, normalizer): `evaluate` is program(params, normalizer, keys)
-    eval_inputs: Callable[[Any], tuple[Callable[..., dict[str, jax.Array]], Any, Any]]
+    # state -> (policy architecture, params, normalizer): what `evaluate` plays
+    eval_inputs: Callable[[Any], tuple[tuple, Any, Any]]
 
 
 def build_population(spec: RunSpec) -> Population:
@@ -342,15 +342,14 @@ def _programs(
     def init(keys: jax.Array) -> Any:
         return init_rest(keys, start(keys))
 
-    def eval_inputs(state: Any) -> tuple[Callable[..., dict[str, jax.Array]], Any, Any]:
+    def eval_inputs(state: Any) -> tuple[tuple, Any, Any]:
         # the export of a stacked state is the stack of the seeds' exports (it only selects)
         parts = agent.export(cfg, env, state)
-        prog = _eval_program(env, checkpoint.arch_of(parts.meta), eval_episodes, eval_steps)
-        return prog, parts.params, parts.normalizer
+        return checkpoint.arch_of(parts.meta), parts.params, parts.normalizer
 
     def evaluate(state: Any, keys: jax.Array) -> dict[str, jax.Array]:
-        prog, params, normalizer = eval_inputs(state)
-        return prog(params, normalizer, keys)
+        arch, params, normalizer = eval_inputs(state)
+        return _eval_program(env, arch, eval_episodes, eval_steps)(params, normalizer, keys)
 
     none = jnp.zeros((0, 2), jnp.uint32)
     return Population(
@@ -393,6 +392,24 @@ def _start_program(env: Env, num_envs: int, d0_size: int | None, placement: Any)
 def _eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Callable:
     """(policy params [N], normalizers [N], keys [N, 2]) -> each seed's ordinary evaluation
     (`rollout.evaluate` of its deterministic policy), for policies of architecture `arch`."""
+    return _make_eval_program(env, arch, episodes, steps)
+
+
+@functools.lru_cache(maxsize=8)
+def _host_eval_program(
+    device: jax.Device, env: Env, arch: tuple, episodes: int, steps: int
+) -> Callable:
+    """`_eval_program` for `relayjax.host_eval` on `device`: around an env made there, so that
+    no array the program closes over (the MJX model) lives on the accelerator. On a machine
+    whose default device it is, the device's own program (nothing to compile twice)."""
+    if device == jax.devices()[0]:
+        return _eval_program(env, arch, episodes, steps)
+    with jax.default_device(device):
+        host_env = make_env(env.name, env.episode_length, **dict(env.options))
+    return _make_eval_program(host_env, arch, episodes, steps)
+
+
+def _make_eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Callable:
     act = checkpoint.act_of_arch(arch)
 
     def evaluate(params: Any, normalizer: Any, keys: jax.Array) -> dict[str, jax.Array]:
@@ -775,7 +792,10 @@ def _run(
         keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_started)
         evals_started += 1
         if evaluator is not None:  # rows of its own once it has played (log_host_eval)
-            prog, params, norm = pop.eval_inputs(state)
+            arch, params, norm = pop.eval_inputs(state)
+            prog = _host_eval_program(
+                evaluator.device, pop.env, arch, spec.eval_episodes, spec.eval_steps
+            )
             tag = {"steps": [int(x) for x in steps_now]}
             evaluator.submit(prog, params, norm, keys, tag)
             return

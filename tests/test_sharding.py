@@ -139,6 +139,10 @@ def test_population_sharded_equals_unsharded(train_child):
     assert res["max_scaled_diff"] <= ROUNDING, res
     assert res["params"]["count"] > 0 and res["params"]["max_scaled_diff"] <= ROUNDING, res
     assert res["param_changed"] > 0  # the chunks did train
+    # an evaluation on another device than the training's (host_eval) plays the same episodes
+    he = res["host_eval"]
+    assert he["own_program"] and he["int_equal"] and he["bool_equal"], he
+    assert he["max_scaled_diff"] <= ROUNDING, he
     # 3 seeds do not split over 4 devices: one device, and a note that says so, once
     assert res["fallback_devices"] == 1
     assert err.count("--seeds 3 does not split over the 4 devices") == 1
@@ -335,6 +339,22 @@ def _run_train() -> dict:
         for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(jax.device_get(state)), strict=True)
         if np.issubdtype(np.asarray(a).dtype, np.floating)
     )
+    # relayjax.host_eval on a device that is not the training's first (as the host CPU is not
+    # on a GPU machine): its program is built around an env made there, takes the policies
+    # sharded over all 4 devices off them, and plays what the device's program plays
+    from relayjax import host_eval
+
+    arch, p_eval, norm = pop.eval_inputs(state)
+    keys, host = pop.eval_keys, jax.devices()[NDEV - 1]
+    on_host = train._host_eval_program(host, pop.env, arch, 4, 50)
+    here = train._eval_program(pop.env, arch, 4, 50)
+    ev = host_eval.HostEval(host)
+    ev.submit(on_host, p_eval, norm, keys, {"n": 1})
+    got, tag = ev.collect(wait=True)
+    ev.close()
+    want = jax.device_get(here(p_eval, norm, keys))
+    host_cmp = _compare(dict(got), dict(want))
+    host_cmp["own_program"] = on_host is not here and tag == {"n": 1}
     # 3 seeds on 4 devices: the fallback (twice, to see that the note is printed once)
     spec3 = train.make_spec("inverted_pendulum", "ppo", seeds=3, preset="tiny", evals=0)
     pop3 = train.build_population(spec3)
@@ -347,6 +367,7 @@ def _run_train() -> dict:
         "resharded_leaves": resharded,
         "param_changed": changed,
         "fallback_devices": len(pop3.sharding.device_set),
+        "host_eval": host_cmp,
         **{k: v for k, v in out.items() if k != "bool_equal"},
         "bools_equal": out["bool_equal"],
     }
