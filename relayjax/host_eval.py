@@ -3,7 +3,7 @@
 An evaluation plays E episodes of up to 1000 steps from d0 with each seed's deterministic
 policy. On a GPU that is 1000 sequential MJX steps of a small batch (5 seeds x 16 episodes):
 latency-bound, about 15 s on an H100 or H200 for Walker2d, during which the card trains
-nothing; a 2M-step SAC run there spent about 16% of its wall time in its 11 evaluations. Here
+nothing; a 2M-step SAC run there spent a fifth of its wall time in its 11 evaluations. Here
 the policy's parameters are copied to the host when the evaluation is due, and the same
 program (`train._host_eval_program`) plays the episodes on the host's CPU in a background thread
 while the accelerator goes on training; the results are logged when they arrive, as rows of
