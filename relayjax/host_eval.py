@@ -7,7 +7,8 @@ nothing; a 2M-step SAC run there spent a fifth of its wall time in its 11 evalua
 the policy's parameters are copied to the host when the evaluation is due, and the same
 program (`train._host_eval_program`) plays the episodes on the host's CPU in a background thread
 while the accelerator goes on training; the results are logged when they arrive, as rows of
-their own at the step the parameters were taken (`HostEval.rows`).
+their own at the step the parameters were taken. The run's last evaluation, the one its
+export and summary.json report, still plays on the device and is waited for.
 
 One evaluation is in flight at a time: one that falls due while the last is still playing
 waits for it, and so does a checkpoint (which then holds every evaluation it has started); a

@@ -785,13 +785,17 @@ def _run(
             ]
         )
 
-    def run_eval(step_rows: list[dict[str, Any]] | None, steps_now: np.ndarray) -> None:
+    def run_eval(
+        step_rows: list[dict[str, Any]] | None, steps_now: np.ndarray, final: bool = False
+    ) -> None:
+        """Evaluate the current policies: on the host, logged later, unless `final` (the one
+        the export and summary.json report plays here, on the device, and is waited for)."""
         nonlocal evals_done, evals_started, last_eval
         if evaluator is not None:
             log_host_eval(wait=True)  # one in flight at a time
         keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_started)
         evals_started += 1
-        if evaluator is not None:  # rows of its own once it has played (log_host_eval)
+        if evaluator is not None and not final:  # its own rows once played (log_host_eval)
             arch, params, norm = pop.eval_inputs(state)
             prog = _host_eval_program(
                 evaluator.device, pop.env, arch, spec.eval_episodes, spec.eval_steps
@@ -860,9 +864,9 @@ def _run(
                     recent[i] = r["return"]
             done = int(steps_now.min()) >= spec.steps
             if spec.evals and (done or steps_now.min() >= evals_started * eval_every):
-                run_eval(rows, steps_now)
+                run_eval(rows, steps_now, final=done)
             logger.write(rows)
-            log_host_eval(wait=done)  # the last one before the final checkpoint and export
+            log_host_eval(wait=False)
             known = [x for x in recent if x is not None]
             bar.update(min(int(steps_now.min()), spec.steps) - before)
             postfix = {"ret": f"{np.mean(known):.1f}" if known else "-"}
