@@ -1453,10 +1453,10 @@ class Study:
     def _train_estimate(self, m: Method) -> float:
         """Seconds a training stage should have left before it starts. An off-policy run that
         cannot carry its replay buffer into the next call (with --bundle) is worth starting
-        only where it can finish in this one, so it is estimated by the longest finished
-        off-policy run of this study (the same steps and preset); a run too long for any call
-        is split whatever happens, and `Clock.start_needs` starts it in a call's tail where
-        that adds no piece."""
+        only where it can finish in this one, if a call can hold it: it is estimated by the
+        longest finished off-policy run of this study (the same steps and preset). A run too
+        long for any call is split whatever happens, and `Clock.start_needs` starts it in a
+        call's tail where that adds no piece."""
         base = STAGE_ESTIMATE_S["train"]
         if m.family != "off" or self.checkpoint_replay != "never":
             return base
