@@ -12,7 +12,10 @@ on several devices the seed axis is sharded over them when they divide N (relayj
 
 A run directory holds
   run.json             what was asked for (env, algo, preset, resolved config, seeds, ...)
-  metrics.jsonl        one row per seed per chunk: training stats, losses, evaluations
+  metrics.jsonl        one row per seed per chunk: training stats, losses, evaluations (on a
+                       GPU the evaluations play on the host CPU beside the training and come
+                       as rows of their own, at the step their parameters are from:
+                       relayjax.host_eval, --eval-on-host)
   tb/seed_<s>/         TensorBoard event files, one directory per seed
   checkpoints/         orbax checkpoints of the whole population state (every few minutes)
   policies/*.policy    one exported policy per seed (relayjax.checkpoint.load_policy)
