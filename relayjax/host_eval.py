@@ -5,19 +5,21 @@ policy. On a GPU that is 1000 sequential MJX steps of a small batch (5 seeds x 1
 latency-bound, about 15 s on an H100 or H200 for Walker2d, during which the card trains
 nothing; a 2M-step SAC run there spent a fifth of its wall time in its 11 evaluations. Here
 the policy's parameters are copied to the host when the evaluation is due, and the same
-program (`train._host_eval_program`) plays the episodes on the host's CPU in a background thread
-while the accelerator goes on training; the results are logged when they arrive, as rows of
-their own at the step the parameters were taken. The run's last evaluation, the one its
-export and summary.json report, still plays on the device and is waited for.
+evaluation, built around an env made on the host (`train._host_eval_program`), plays there in
+a background thread while the accelerator goes on training; the results are logged when they
+arrive, as rows of their own at the step the parameters were taken. The run's last
+evaluation, the one its export and summary.json report, still plays on the device and is
+waited for.
 
 One evaluation is in flight at a time: one that falls due while the last is still playing
-waits for it, and so does a checkpoint (which then holds every evaluation it has started); a
-slow host costs at most what an on-device evaluation would. One that fails (a device this
-JAX cannot place the program on, say) turns the run's evaluations back onto the device. The
-numbers are the
+waits for it, and so does a checkpoint (which then holds every evaluation it has started), so
+a host slower than the interval between evaluations gives back part of the gain (the first
+of a process also waits for its CPU compile). One that fails (a device this JAX cannot place
+the program on, say) turns the run's evaluations back onto the device. The numbers are the
 CPU's: on another backend the same episodes round differently, so curves of on-host and
-on-device evaluations need not agree to the last digit. On a CPU-only machine this buys
-nothing (the host *is* the device), and `train` evaluates inline there by default.
+on-device evaluations need not agree to the last digit. On a CPU-only machine the host is the
+device, and `train` evaluates inline there by default (`--eval-on-host on` still moves the
+evaluations to a thread, which a spare core can play beside the training).
 """
 
 from __future__ import annotations
