@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_jobs import train_cmd  # noqa: E402
+from bench_jobs import steady_rate, train_cmd, train_parser  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
 
 from relayjax.train import read_metrics  # noqa: E402
@@ -42,10 +42,7 @@ def timed_run(a: argparse.Namespace, out: Path, mode: str, steps: float) -> dict
         subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=log)
     total = time.monotonic() - t0
     rows = read_metrics(out)
-    chunks = {int(r["chunk"]): r for r in rows if r.get("wall_s") is not None}
-    first, last = chunks[min(chunks)], chunks[max(chunks)]
-    span = float(last["wall_s"]) - float(first["wall_s"])
-    steps = a.seeds * (int(last["step"]) - int(first["step"]))
+    rate = steady_rate(out, a.seeds)  # training chunks only: on-host evaluations have no wall_s
     evals = sorted(
         (int(r["step"]), float(r["eval_return"]))
         for r in rows
@@ -53,26 +50,17 @@ def timed_run(a: argparse.Namespace, out: Path, mode: str, steps: float) -> dict
     )
     return {
         "eval_on_host": mode,
-        "steps_per_s": steps / span,
-        "span_s": span,
+        "steps_per_s": rate["steps_per_s"],
+        "span_s": rate["span_s"],
         "process_s": total,
         "evals_seed0": evals,
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="walker2d")
-    p.add_argument("--algo", default="sac")
-    p.add_argument("--preset", default="default")
-    p.add_argument("--seeds", type=int, default=5, help="seeds (vmapped)")
+    p = train_parser(__doc__.split("\n")[0], env="walker2d")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=float, default=300_000, help="env steps per seed")
     p.add_argument("--evals", type=int, default=6, help="evaluations per run")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
-    p.add_argument("--compile-cache", default=None, help="shared JAX cache (default: a temp dir)")
-    p.add_argument("--out", default=None, help="JSON file for the results")
-    p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
     a = p.parse_args(argv)
     if a.quick:
         a.env, a.preset, a.seeds, a.steps, a.evals = "hopper", "tiny", 2, 4_000, 4

@@ -114,18 +114,24 @@ def run_batch(a: argparse.Namespace, n: int, root: Path) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="hopper")
+def train_parser(description: str, env: str) -> argparse.ArgumentParser:
+    """The options `train_cmd` reads, and --out / --quick, for a benchmark of training runs."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--env", default=env)
     p.add_argument("--algo", default="sac")
     p.add_argument("--preset", default="default")
     p.add_argument("--seeds", type=int, default=5, help="seeds per process (vmapped)")
     p.add_argument("--steps", type=float, default=300_000, help="env steps per seed per run")
-    p.add_argument("--jobs", default="1,2,3", help="comma-separated process counts")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
     p.add_argument("--compile-cache", default=None, help="shared JAX cache (default: a temp dir)")
     p.add_argument("--out", default=None, help="JSON file for the results")
     p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = train_parser(__doc__.split("\n")[0], env="hopper")
+    p.add_argument("--jobs", default="1,2,3", help="comma-separated process counts")
     a = p.parse_args(argv)
     if a.quick:
         a.preset, a.seeds, a.steps, a.jobs = "tiny", 2, 2_000, "1,2"
