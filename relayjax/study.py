@@ -1224,6 +1224,7 @@ class Study:
         ordinary_episodes: int | None = None,
         train_only: str | None = None,
         jobs: int = 1,
+        eval_on_host: bool = False,
         overrides: Mapping[str, Mapping[str, Any]] | None = None,
         progress: bool = True,
         command: str | None = None,
@@ -1274,6 +1275,7 @@ class Study:
         # relay stages wait for a call without it
         self.train_only = train_only
         self.jobs = int(jobs)
+        self.eval_on_host = bool(eval_on_host)
         # how --jobs > 1 starts its training processes (tests swap in threads)
         self.executor: Callable[[int], concurrent.futures.Executor] = _process_pool
         self.bundle = Path(bundle) if bundle else None
@@ -1371,6 +1373,7 @@ class Study:
             "eval_steps": 200 if preset == "tiny" else None,
             "checkpoint_minutes": self.checkpoint_minutes,
             "checkpoint_replay": self.checkpoint_replay,
+            "eval_on_host": self.eval_on_host,
         }
 
     def independent_runs(self) -> list[Method]:
@@ -2053,6 +2056,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="training runs side by side, each in its own process on the same device "
         "(default 1; the naive method still waits for the relay matrix)",
     )
+    p.add_argument(
+        "--eval-on-host",
+        choices=("on", "off"),
+        default="off",
+        help="play the training runs' evaluations on the host CPU beside the accelerator's "
+        "training (train.py's flag); off (default): on the device",
+    )
     p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     compile_cache.add_argument(p)
@@ -2095,6 +2105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ordinary_episodes=args.ordinary_episodes,
             train_only=args.train_only,
             jobs=args.jobs,
+            eval_on_host=args.eval_on_host == "on",
             overrides=parse_family_overrides(
                 args.env,
                 family_presets(args.preset, args.preset_off, args.preset_on),

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from relayjax import checkpoint, evaluate, relay, study, train, zoo
+from relayjax.analysis import ablations
 from relayjax.tables import read_csv
 
 # One stranger algorithm with two seeds (each the other's stranger, so Q detection has pairs): a
@@ -162,6 +163,31 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
     assert study.main([*args, "--train-only", "off"]) == 0 and seen == ["sac", "sac+sta"]
     with pytest.raises(ValueError, match="unknown --train-only family 'both'"):
         study.Study("hopper", tmp_path, preset="tiny", train_only="both")
+
+
+def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_train(**kw):  # a run started, then stopped for the budget
+        seen.append(("train", kw["eval_on_host"]))
+        kw["out"].mkdir(parents=True)
+        (kw["out"] / train.RUN_FILE).write_text("{}")
+        raise study.BudgetReached("stop")
+
+    def fake_resume(run_dir, **kw):
+        seen.append(("resume", kw["eval_on_host"]))
+        return run_dir
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "resume", fake_resume)
+    out = tmp_path / "s"
+    assert study.main([*ARGS, "--out", str(out), "--eval-on-host", "on"]) == 3
+    assert seen == [("train", True)]
+    # the next call resumes it (the study hands its train.train arguments to ablations'
+    # _train_once, which takes train.resume for a started run)
+    ablations._train_once(train.train, out / "runs" / "sac", eval_on_host=True)
+    assert seen[-1] == ("resume", True)
+    assert study.build_parser().parse_args([*ARGS, "--out", "x"]).eval_on_host == "off"
 
 
 def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
