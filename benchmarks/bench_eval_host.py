@@ -12,6 +12,12 @@ the env steps between them. "speedup" is on's env steps/s over off's. The evalua
 of both are reported too: the same policies at the same steps (training does not depend on
 where the evaluations play), evaluated on two backends, so they agree up to rounding where the
 devices differ.
+
+Size it for the host: an on-host run waits for each evaluation that is still playing when the
+next falls due. On an H200's host (2026-12-23) one took 82 s of MJX on its CPU, against 15 s on
+the card and ~50 s of training between two of a 2M-step run's evaluations, so `--steps 200000`
+with 6 evaluations was killed at a 600 s call's limit before it printed a figure, and the
+feature is off by default (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations

@@ -11,6 +11,13 @@ arrive, as rows of their own at the step the parameters were taken. The run's la
 evaluation, the one its export and summary.json report, still plays on the device and is
 waited for.
 
+Off by default (`train --eval-on-host on`): on the GPU hosts timed it does not pay. MJX on a
+CPU plays that evaluation far slower than the card: 82 s (the first, with its CPU compile,
+115 s) on an H200 host's 16 cores against 15 s on the card (Walker2d TD3, 2026-12-23,
+benchmarks/RESULTS.md), longer than the ~50 s of training between two evaluations, so the
+training waited for it at the next evaluation and at each checkpoint. It pays only where the
+host plays an evaluation in less than that interval.
+
 One evaluation is in flight at a time: one that falls due while the last is still playing
 waits for it, and so does a checkpoint (which then holds every evaluation it has started), so
 a host slower than the interval between evaluations gives back part of the gain (the first
@@ -18,8 +25,8 @@ of a process also waits for its CPU compile). One that fails (a device this JAX 
 the program on, say) turns the run's evaluations back onto the device. The numbers are the
 CPU's: on another backend the same episodes round differently, so curves of on-host and
 on-device evaluations need not agree to the last digit. On a CPU-only machine the host is the
-device, and `train` evaluates inline there by default (`--eval-on-host on` still moves the
-evaluations to a thread, which a spare core can play beside the training).
+device (`--eval-on-host on` moves the evaluations to a thread, which a spare core can play
+beside the training).
 """
 
 from __future__ import annotations

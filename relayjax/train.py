@@ -12,10 +12,10 @@ on several devices the seed axis is sharded over them when they divide N (relayj
 
 A run directory holds
   run.json             what was asked for (env, algo, preset, resolved config, seeds, ...)
-  metrics.jsonl        one row per seed per chunk: training stats, losses, evaluations (on a
-                       GPU the evaluations play on the host CPU beside the training and come
-                       as rows of their own, at the step their parameters are from:
-                       relayjax.host_eval, --eval-on-host)
+  metrics.jsonl        one row per seed per chunk: training stats, losses, evaluations (with
+                       --eval-on-host on they play on the host CPU beside the training and
+                       come as rows of their own, at the step their parameters are from:
+                       relayjax.host_eval)
   tb/seed_<s>/         TensorBoard event files, one directory per seed
   checkpoints/         orbax checkpoints of the whole population state (every few minutes)
   policies/*.policy    one exported policy per seed (relayjax.checkpoint.load_policy)
@@ -617,7 +617,7 @@ def train(
     progress: bool = True,
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
-    eval_on_host: bool | None = None,
+    eval_on_host: bool = False,
 ) -> Path:
     """Train `seeds` agents of `algo` on `env_name` for `steps` env steps each; returns the run
     directory (see the module docstring for what it holds).
@@ -627,7 +627,7 @@ def train(
     callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
     metrics); for live plots in notebooks. An exception in it stops the run like a crash.
     eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
-    training (`relayjax.host_eval`); None: wherever the default backend is not the CPU.
+    training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
     """
     spec = make_spec(
         env_name,
@@ -664,7 +664,7 @@ def resume(
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_minutes: float | None = None,
-    eval_on_host: bool | None = None,
+    eval_on_host: bool = False,
 ) -> Path:
     """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own;
     saving every `checkpoint_minutes` from now on, default its own: a caller that stops the
@@ -693,7 +693,7 @@ def _run(
     progress: bool,
     tensorboard: bool,
     callback: Callable[[dict[str, Any]], None] | None,
-    eval_on_host: bool | None = None,
+    eval_on_host: bool = False,
 ) -> Path:
     from tqdm.auto import tqdm
 
@@ -743,8 +743,6 @@ def _run(
     # it again on resume, on the same starts)
     evals_done = int(info.get("evals_done", 0))
     evals_started = evals_done
-    if eval_on_host is None:
-        eval_on_host = jax.default_backend() != "cpu"
     host = host_eval.host_device() if eval_on_host and spec.evals else None
     if eval_on_host and spec.evals and host is None and progress:
         print("note: no CPU backend here; evaluations play on the device", file=sys.stderr)
@@ -1043,10 +1041,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--eval-on-host",
-        default="auto",
-        choices=("auto", "on", "off"),
-        help="play the evaluations on the host CPU beside the accelerator's training "
-        "(relayjax.host_eval): auto (default) = when the device is not the CPU",
+        default="off",
+        choices=("on", "off"),
+        help="play the evaluations on the host CPU in a thread beside the accelerator's "
+        "training (relayjax.host_eval); off (default): on the device, which was faster on "
+        "the GPU hosts timed (benchmarks/RESULTS.md)",
     )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
@@ -1071,7 +1070,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
         if args.steps != int(args.steps) or args.steps < 1:
             raise _fail(f"--steps must be a positive whole number, got {args.steps}")
         steps = int(args.steps)
-    on_host = {"auto": None, "on": True, "off": False}[args.eval_on_host]
+    on_host = args.eval_on_host == "on"
     common = dict(
         progress=not args.quiet, tensorboard=not args.no_tensorboard, eval_on_host=on_host
     )
