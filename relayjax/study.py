@@ -136,7 +136,7 @@ import numpy as np
 from relayjax import compile_cache
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
-from relayjax.train import RUN_FILE, is_finished, jsonable
+from relayjax.train import RUN_FILE, StopTraining, is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
 # a family's own preset may also be the paper's (its SAC, one env and one update a step for 3M
@@ -175,8 +175,10 @@ RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
 CALL_SHARE = 0.8  # of a call's --budget-s: the most one stage is expected to use of a call
 
 
-class BudgetReached(Exception):
-    """Raised inside a stage (a training callback, a relay pair hook) when time is up."""
+class BudgetReached(StopTraining):
+    """Raised inside a stage (a training callback, a relay pair hook) when time is up. From a
+    training callback it is train's StopTraining: the run checkpoints the chunk just played
+    before it stops, so the next call resumes from there."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -414,12 +416,13 @@ class Clock:
         return min(cap, max(STAGE_ESTIMATE_S["train"], estimate_s - (calls - 1) * cap))
 
     def train_callback(self, run_dir: Path) -> Callable[[dict[str, Any]], None] | None:
-        """train.py's per-chunk callback: stop right after a checkpoint once the budget is close
-        (at most one chunk lost), or at once when it is over."""
+        """train.py's per-chunk callback: stop once the next chunk might not end in time. The
+        stop is train's StopTraining, so the chunk just played is checkpointed and nothing is
+        lost (the periodic checkpoints only guard against a kill)."""
         if self.budget_s is None:
             return None
 
-        # the longest chunk seen between two callbacks (evaluations make some chunks several
+        # the longest chunk seen between two callbacks (an evaluation makes a chunk several
         # times longer); a quarter of a checkpoint interval until one is measured
         seen: dict[str, float] = {}
 
@@ -429,12 +432,10 @@ class Clock:
                 seen["longest"] = max(seen.get("longest", 0.0), now - seen["prev"])
             seen["prev"] = now
             chunk_s = seen.get("longest", 0.25 * self.checkpoint_s)
-            left = self.left()
-            # train.py saves chunk c after calling back for it: checkpoint c - 1 on disk means
-            # that stopping now loses only chunk c. Going on pays only if the next checkpoint,
-            # one interval away and due at a chunk's end, still comes before the budget's end.
-            saved = (run_dir / "checkpoints" / str(int(info["chunk"]) - 1)).is_dir()
-            if left <= 0 or (saved and left < self.checkpoint_s + 2.0 * chunk_s + 10.0):
+            # going on pays if one more chunk, as long as the longest yet (or twice that: the
+            # first evaluation of a call is not seen before it comes), and the checkpoint
+            # after it (seconds) still end before the budget does
+            if self.left() < 2.0 * chunk_s + 10.0:
                 raise BudgetReached(f"training {run_dir.name} stopped at chunk {info['chunk']}")
 
         return cb
@@ -1290,10 +1291,10 @@ class Study:
         # reuses the compiled relay program (shapes stay [1, chunk]) instead of compiling again
         self.agents_per_call = agents_per_call or (1 if preset == "tiny" else None)
         self.command = command or "relayjax.study.Study(...).run()"
-        # checkpoints often enough that a budget stop loses little; no replay if the machine is
-        # wiped between calls (buffers could not travel in a bundle)
-        # (a budget stop keeps back about one interval: ~70 s of a 560 s call)
-        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 480.0))
+        # a budget stop checkpoints where it stops (Clock.train_callback), so the periodic
+        # checkpoints only bound what a kill loses: a quarter of a call; no replay if the
+        # machine is wiped between calls (buffers could not travel in a bundle)
+        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 240.0))
         self.checkpoint_minutes = ckpt_min
         self.checkpoint_replay = "never" if self.bundle else "auto"
         self.clock = Clock(budget_s, 60.0 * ckpt_min)

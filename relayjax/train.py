@@ -59,6 +59,13 @@ REPLAY_AUTO_LIMIT = 4 << 30  # bytes of replay (all seeds) that 'auto' still put
 _EVAL_TAG = 0x5EED  # folded into each seed's key for evaluation keys, apart from training keys
 
 
+class StopTraining(Exception):
+    """Raised by a `train` / `resume` callback to stop the run where it is: the chunk just
+    played is checkpointed first and the exception goes on up, so a resume continues from
+    that chunk and loses nothing (the study's budget stop). Any other exception in a callback
+    stops the run like a crash: a resume goes back to the last periodic checkpoint."""
+
+
 # --------------------------------------------------------------------------------------------
 # What a run is
 
@@ -625,7 +632,8 @@ def train(
     overrides: config fields to change, e.g. {"hidden": (64, 64), "num_envs": 16}.
     source_args: reset-source options by dest name, e.g. {"sta": True} (see relayjax.sources).
     callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
-    metrics); for live plots in notebooks. An exception in it stops the run like a crash.
+    metrics); for live plots in notebooks. `StopTraining` raised in it stops the run after a
+    checkpoint of that chunk; any other exception stops it like a crash.
     eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
     training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
     """
@@ -875,7 +883,12 @@ def _run(
                 postfix["eval"] = f"{np.mean(last_eval['eval_return']):.1f}"
             bar.set_postfix(postfix, refresh=False)
             if callback is not None:
-                callback({"chunk": chunks, "env_steps": steps_now, "rows": rows})
+                try:
+                    callback({"chunk": chunks, "env_steps": steps_now, "rows": rows})
+                except StopTraining:
+                    if ckpt.latest_step() != chunks:
+                        save(steps_now)
+                    raise
             if done or time.time() - t_ckpt >= 60.0 * spec.checkpoint_minutes:
                 save(steps_now)
         if ckpt.latest_step() != chunks:

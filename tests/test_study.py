@@ -230,34 +230,34 @@ def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tm
     assert clock.start_needs(1e6) <= 432.0
 
 
-def test_training_stops_just_after_a_checkpoint_when_the_budget_is_close(tmp_path):
+def test_training_stops_when_the_next_chunk_might_not_end_in_time(tmp_path):
     clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0)
     cb = clock.train_callback(tmp_path)
-    (tmp_path / "checkpoints" / "4").mkdir(parents=True)
     cb({"chunk": 5})  # plenty of time left: go on
-    clock.t0 -= 1000.0 - study.RESERVE_S - 65.0  # 65 s left: < 60 + 10 + 2 x a ~0 s chunk
-    cb({"chunk": 7})  # chunk 6 not checkpointed: stopping now would lose it
+    clock.t0 -= 1100.0
+    with pytest.raises(study.BudgetReached) as stop:
+        cb({"chunk": 6})  # over the budget: stop
+    assert isinstance(stop.value, train.StopTraining)  # train checkpoints chunk 6 first
+    clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0)
+    clock.t0 -= 1000.0 - study.RESERVE_S - 35.0  # 35 s left, no chunk timed yet: ~15 s each
     with pytest.raises(study.BudgetReached):
-        cb({"chunk": 5})  # chunk 4 is on disk: stop, losing one chunk
-    clock.t0 -= 100.0
-    with pytest.raises(study.BudgetReached):
-        cb({"chunk": 7})  # over the budget: stop anyway
+        clock.train_callback(tmp_path)({"chunk": 1})  # < 2 x 15 + 10
     assert study.Clock(None, 60.0).train_callback(tmp_path) is None
 
-    # once chunks are timed, the margin is the next checkpoint plus two of the longest chunks
-    # seen: short chunks go on to the next checkpoint, a long one (an evaluation) stops earlier
+    # once chunks are timed, the margin is two of the longest chunks seen (and the save):
+    # short chunks go on close to the end, a long one (an evaluation) stops earlier
     t = [0.0]
     clock = study.Clock(budget_s=1000.0, checkpoint_s=60.0, now=lambda: t[0])
     cb = clock.train_callback(tmp_path)
     for _ in range(3):
         cb({"chunk": 5})
         t[0] += 4.0  # 4 s chunks
-    clock.t0 = t[0] - (1000.0 - study.RESERVE_S - 84.0)
-    cb({"chunk": 5})  # 84 s left after a 4 s chunk: > 60 + 2 x 4 + 10, go on
+    clock.t0 = t[0] - (1000.0 - study.RESERVE_S - 20.0)
+    cb({"chunk": 5})  # 20 s left after a 4 s chunk: > 2 x 4 + 10, go on
     t[0] += 20.0
     clock.t0 += 20.0
     with pytest.raises(study.BudgetReached):
-        cb({"chunk": 5})  # 84 s left after a 20 s chunk (an evaluation): < 60 + 2 x 20 + 10
+        cb({"chunk": 5})  # 20 s left after a 20 s chunk (an evaluation): < 2 x 20 + 10
 
 
 def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):

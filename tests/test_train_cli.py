@@ -113,6 +113,22 @@ def test_crash_then_resume_equals_uninterrupted_run(cli_run, tmp_path):
     assert _rows(out) == _rows(cli_run)  # no duplicated or missing rows, same numbers
 
 
+def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cli_run, tmp_path):
+    out = tmp_path / "stopped"
+
+    def stop_at_chunk_8(info):  # a deadline (the study's budget): chunk 8 is kept
+        if info["chunk"] == 8:
+            raise train.StopTraining("time is up")
+
+    with pytest.raises(train.StopTraining):
+        train.train(ENV, "sac", 2, STEPS, out, callback=stop_at_chunk_8, **KWARGS)
+    assert checkpoint.TrainCheckpointer(out / "checkpoints").latest_step() == 8
+    train.resume(out, progress=False, tensorboard=False)
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _rows(out) == _rows(cli_run)
+
+
 def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     out = tmp_path / "noreplay"
 
