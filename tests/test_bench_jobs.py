@@ -33,3 +33,22 @@ def test_steady_rate_spans_first_to_last_training_chunk(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows[:3]))
     with pytest.raises(ValueError, match="fewer than 2 training chunks"):
         bench_jobs.steady_rate(tmp_path, seeds=2)
+
+
+def test_xla_flags_bench_splits_chunks_with_and_without_an_evaluation(tmp_path):
+    import bench_xla_flags
+
+    walls = {1: 40.0, 2: 43.0, 3: 46.0, 4: 64.0, 5: 67.0, 6: 85.0}  # 3 s chunks, 15 s evaluations
+    rows = [
+        {"seed": 0, "step": 1000 * c, "chunk": c, "wall_s": w}
+        | ({"eval_return": 5.0} if c in (4, 6) else {})
+        for c, w in walls.items()
+    ]
+    rows.append({"seed": 1, "step": 1000, "chunk": 1, "wall_s": 99.0})  # another seed: not read
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    got = bench_xla_flags.chunk_times(tmp_path, seed=0)
+    # chunk 1 (40 s: the compile) left out; chunks 2, 3, 5 plain; 4 and 6 with an evaluation
+    assert got == {"chunk_s": 3.0, "steps_per_chunk": 1000, "eval_s": 15.0}
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]))
+    with pytest.raises(ValueError, match="no timed chunk without an evaluation"):
+        bench_xla_flags.chunk_times(tmp_path, seed=0)
