@@ -432,9 +432,9 @@ class Clock:
                 seen["longest"] = max(seen.get("longest", 0.0), now - seen["prev"])
             seen["prev"] = now
             chunk_s = seen.get("longest", 0.25 * self.checkpoint_s)
-            # going on pays if one more chunk, as long as the longest yet (or twice that: the
-            # first evaluation of a call is not seen before it comes), and the checkpoint
-            # after it (seconds) still end before the budget does
+            # going on pays if the next chunk and the checkpoint after it (seconds) still end
+            # before the budget does; the margin is two of the longest chunks seen, as the next
+            # may hold an evaluation longer than any chunk seen so far
             if self.left() < 2.0 * chunk_s + 10.0:
                 raise BudgetReached(f"training {run_dir.name} stopped at chunk {info['chunk']}")
 

@@ -328,7 +328,7 @@ def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
                 tensorboard=False,
                 callback=kw.get("callback"),
                 checkpoint_minutes=kw.get("checkpoint_minutes"),
-                eval_on_host=kw.get("eval_on_host"),
+                eval_on_host=bool(kw.get("eval_on_host", False)),
             )
         )
     return Path(train_fn(out=run_dir, **kw))
