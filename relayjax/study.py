@@ -136,7 +136,7 @@ import numpy as np
 from relayjax import compile_cache
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
-from relayjax.train import RUN_FILE, StopTraining, is_finished, jsonable
+from relayjax.train import BUFFERS_DIR, RUN_FILE, StopTraining, is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
 # a family's own preset may also be the paper's (its SAC, one env and one update a step for 3M
@@ -519,6 +519,7 @@ def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
 
 def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
     """Files of `out` that a later call needs: everything but TensorBoard logs, temporary files,
+    the replay buffers kept beside checkpoints (train's BUFFERS_DIR: for this machine only),
     the checkpoints of finished runs and all but the latest checkpoint of unfinished ones."""
     skip = {p.resolve() for p in exclude}
     files: list[Path] = []
@@ -528,7 +529,7 @@ def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
             latest = None if is_finished(r.parent) else _latest_checkpoint(r)
             dirs[:] = [latest.name] if latest is not None else []
             continue
-        dirs[:] = sorted(d for d in dirs if d != "tb")
+        dirs[:] = sorted(d for d in dirs if d not in ("tb", BUFFERS_DIR))
         for n in sorted(names):
             p = r / n
             if n.endswith(".tmp") or p.resolve() in skip or not p.is_file():
@@ -1292,11 +1293,12 @@ class Study:
         self.agents_per_call = agents_per_call or (1 if preset == "tiny" else None)
         self.command = command or "relayjax.study.Study(...).run()"
         # a budget stop checkpoints where it stops (Clock.train_callback), so the periodic
-        # checkpoints only bound what a kill loses: a quarter of a call; no replay if the
-        # machine is wiped between calls (buffers could not travel in a bundle)
+        # checkpoints only bound what a kill loses: a quarter of a call. With a bundle the
+        # replay buffers stay out of the checkpoints (they could not travel) and beside them
+        # on this machine ("local"): the next call on a machine still warm goes on with them
         ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 240.0))
         self.checkpoint_minutes = ckpt_min
-        self.checkpoint_replay = "never" if self.bundle else "auto"
+        self.checkpoint_replay = "local" if self.bundle else "auto"
         self.clock = Clock(budget_s, 60.0 * ckpt_min)
         self.mdir = self.out / "matrix"
         self.state: dict[str, Any] = {"stages": {}, "calls": []}

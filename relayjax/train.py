@@ -36,6 +36,7 @@ import math
 import os
 import sys
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
@@ -54,7 +55,8 @@ from relayjax.sources import add_source_args, build_source
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 SMALL_PRESETS = ("cpu", "tiny")
-REPLAY_MODES = ("auto", "always", "never")
+REPLAY_MODES = ("auto", "always", "never", "local")
+BUFFERS_DIR = "buffers"  # beside checkpoints/: --checkpoint-replay local's buffers (this machine)
 REPLAY_AUTO_LIMIT = 4 << 30  # bytes of replay (all seeds) that 'auto' still puts in checkpoints
 _EVAL_TAG = 0x5EED  # folded into each seed's key for evaluation keys, apart from training keys
 
@@ -465,21 +467,40 @@ def checkpoint_payload(state: Any, with_replay: bool) -> Any:
     return jax.tree.map(drop, state, is_leaf=is_buffer)
 
 
+def _fill(a: Any, r: Any, sharding: Any) -> Any:
+    """Restored node `r` of abstract node `a`, zeros where the payload left it out (None: a
+    dropped buffer, a zero-size leaf)."""
+
+    def zeros(x: Any) -> Any:
+        z = jax.tree.map(lambda y: jnp.zeros(y.shape, y.dtype), x)
+        return jax.device_put(z, sharding)
+
+    if is_buffer(a):
+        return zeros(a) if r is None else jax.tree.map(lambda x, y: _fill(x, y, sharding), a, r)
+    return zeros(a) if _is_empty(a) else r
+
+
 def from_payload(abstract: Any, restored: Any, sharding: Any) -> Any:
     """Undo `checkpoint_payload`: zero-size leaves and dropped buffers come back as zeros
     shaped as in `abstract` (a replay buffer or STA pool of size 0, a history with nothing
     waiting)."""
+    return jax.tree.map(lambda a, r: _fill(a, r, sharding), abstract, restored, is_leaf=is_buffer)
 
-    def zeros(a: Any) -> Any:
-        z = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), a)
-        return jax.device_put(z, sharding)
 
-    def fill(a: Any, r: Any) -> Any:
-        if is_buffer(a):
-            return zeros(a) if r is None else jax.tree.map(fill, a, r)
-        return zeros(a) if _is_empty(a) else r
+def buffers_payload(state: Any) -> list[Any]:
+    """The buffers (`is_buffer`) of `state` alone, in tree order, zero-size leaves left out:
+    what --checkpoint-replay local saves beside a lean checkpoint."""
+    nodes = [n for n in jax.tree.leaves(state, is_leaf=is_buffer) if is_buffer(n)]
+    return [jax.tree.map(lambda x: None if _is_empty(x) else x, n) for n in nodes]
 
-    return jax.tree.map(fill, abstract, restored, is_leaf=is_buffer)
+
+def with_buffers(state: Any, abstract: Any, restored: list[Any], sharding: Any) -> Any:
+    """`state` with its buffers replaced by `restored` (a `buffers_payload`, as restored)."""
+    leaves, treedef = jax.tree.flatten(state, is_leaf=is_buffer)
+    shapes = [n for n in jax.tree.leaves(abstract, is_leaf=is_buffer) if is_buffer(n)]
+    it = iter(zip(shapes, restored, strict=True))
+    out = [_fill(*next(it), sharding) if is_buffer(n) else n for n in leaves]
+    return jax.tree.unflatten(treedef, out)
 
 
 def _with_sharding(abstract: Any, sharding: Any) -> Any:
@@ -724,21 +745,39 @@ def _run(
     save_replay = spec.checkpoint_replay == "always" or (
         spec.checkpoint_replay == "auto" and rb <= REPLAY_AUTO_LIMIT
     )
+    # local: the buffers also go beside each checkpoint, in BUFFERS_DIR, which bundles leave
+    # out: a resume on this machine continues with them, one elsewhere refills them
+    save_local = bool(rb) and spec.checkpoint_replay == "local"
     if rb and not save_replay and progress:
+        where = (
+            f"; they are kept beside them in {BUFFERS_DIR}/, so a resume on this machine goes "
+            "on with them, and one elsewhere starts with empty buffers"
+            if save_local
+            else "; a resumed run starts with empty buffers"
+        )
         print(
             f"note: checkpoints leave out the replay buffers (and STA's pools; "
-            f"{rb / 2**30:.1f} GiB for {spec.seeds} seeds); a resumed run starts with empty "
-            "buffers, refills them before updating again, and is no longer identical to an "
-            "uninterrupted run (--checkpoint-replay always keeps them)",
+            f"{rb / 2**30:.1f} GiB for {spec.seeds} seeds){where}, refills them before updating "
+            "again, and is no longer identical to an uninterrupted run (--checkpoint-replay "
+            "always keeps them)",
             file=sys.stderr,
         )
     ckpt = checkpoint.TrainCheckpointer(run_dir / "checkpoints", keep=2)
+    bufs = checkpoint.TrainCheckpointer(run_dir / BUFFERS_DIR, keep=1) if save_local else None
     info: dict[str, Any] = {}
     restored = resuming and ckpt.latest_step() is not None
     if restored:
         template = checkpoint_payload(abstract, save_replay)
         payload, info = ckpt.restore(_with_sharding(template, pop.sharding))
         state = from_payload(abstract, payload, pop.sharding)
+        token = info.get("buffers_token")
+        if bufs is not None and token and bufs.latest_step() == ckpt.latest_step():
+            b_template = _with_sharding(buffers_payload(abstract), pop.sharding)
+            b_payload, b_info = bufs.restore(b_template)
+            if b_info.get("token") == token:  # saved with this very checkpoint
+                state = with_buffers(state, abstract, b_payload, pop.sharding)
+                if progress:
+                    print(f"note: resumed with the buffers kept in {BUFFERS_DIR}/", file=sys.stderr)
     else:
         if resuming and progress:
             print(f"note: no checkpoint in {run_dir} yet; starting from scratch", file=sys.stderr)
@@ -831,10 +870,15 @@ def _run(
         # an evaluation still playing is logged first: a checkpoint holds all it has started
         log_host_eval(wait=True)
         payload = checkpoint_payload(state, save_replay)
+        # the buffers first: a kill between the two leaves a checkpoint whose token they lack
+        token = uuid.uuid4().hex if bufs is not None else None
+        if bufs is not None:
+            bufs.save(chunks, buffers_payload(state), {"chunks": chunks, "token": token})
         ckpt.save(
             chunks,
             payload,
             {
+                "buffers_token": token,
                 "chunks": chunks,
                 "env_steps": [int(x) for x in steps_now],
                 "evals_done": evals_done,
@@ -899,6 +943,8 @@ def _run(
         bar.close()
         logger.close()
         ckpt.close()
+        if bufs is not None:
+            bufs.close()
 
     _export(run_dir, spec, pop, state, steps_now, last_eval)
     plot_learning_curve(run_dir)
@@ -1050,7 +1096,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=REPLAY_MODES,
         help=f"put replay buffers (and STA's pools) in checkpoints: auto (default) = when all "
         f"seeds' buffers take <= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with "
-        "empty buffers)",
+        f"empty buffers); local = beside them in {BUFFERS_DIR}/, for a resume on this machine, "
+        "while the checkpoints stay small enough to travel (the study's bundles)",
     )
     g.add_argument(
         "--eval-on-host",

@@ -604,6 +604,13 @@ def test_train_cli_with_sta_fills_the_pool_restarts_from_it_and_resumes(tmp_path
     assert c[200]["source_sta_pool_size"] < min(10, a[200]["source_sta_pool_size"])
     assert c[320]["source_sta_pool_size"] > 10
     assert (never / "policies" / "sta_s0.policy").is_file()
+    # kept beside the checkpoints instead ("local": the study's, on a machine still warm), the
+    # pool and history come back on resume: the uninterrupted run's pool, thresholds, returns
+    local = tmp_path / "local"
+    train.main([*STA_ARGV, "--steps", "160", "--checkpoint-replay", "local", "--out", str(local)])
+    train.main(["--resume", str(local), "--steps", "320", "--quiet", "--no-tensorboard"])
+    d = rows(local)
+    assert all(d[t] == a[t] for t in a)
     # the t-SNE of the pool reads it from the last checkpoint, where there is one to read
     from relayjax.analysis import tsne
 

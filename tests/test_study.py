@@ -273,6 +273,7 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
         touch(rel)
     for rel in ("runs/b/checkpoints/2/state", "runs/b/checkpoints/4/state", "matrix/x.npz.tmp"):
         touch(rel)
+    touch(f"runs/b/{train.BUFFERS_DIR}/4/state")  # this machine's replay buffers: never packed
     touch("matrix/pairs/p.npz")
     got = {str(p.relative_to(tree)) for p in study.bundle_members(tree)}
     assert got == {

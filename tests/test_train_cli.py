@@ -129,6 +129,35 @@ def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cl
     assert _rows(out) == _rows(cli_run)
 
 
+def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_path):
+    out, moved = tmp_path / "local", tmp_path / "moved"
+
+    def stop(info):
+        if info["chunk"] == 8:
+            raise train.StopTraining("time is up")
+
+    kw = dict(KWARGS, checkpoint_replay="local")
+    with pytest.raises(train.StopTraining):
+        train.train(ENV, "sac", 2, STEPS, out, callback=stop, **kw)
+    ckpt = checkpoint.TrainCheckpointer(out / "checkpoints")
+    assert ckpt.latest_step() == 8
+    assert (out / train.BUFFERS_DIR / "8").is_dir()
+    shutil.copytree(out, moved)  # another machine's copy, as a bundle brings it: no buffers
+    shutil.rmtree(moved / train.BUFFERS_DIR)
+
+    # on the same machine: the buffers come back and the run is the uninterrupted one
+    train.resume(out, progress=False, tensorboard=False)
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _rows(out) == _rows(cli_run)
+
+    # elsewhere: empty buffers, refilled (chunk 9 starts from 0 rows)
+    train.resume(moved, progress=False, tensorboard=False)
+    rows = [r for r in train.read_metrics(moved) if r["seed"] == 0 and "buffer_size" in r]
+    size = {r["chunk"]: r["buffer_size"] for r in rows}
+    assert size[8] == 8 * 80 and size[9] == 80
+
+
 def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     out = tmp_path / "noreplay"
 
