@@ -1464,9 +1464,10 @@ class Study:
         long for any call is split whatever happens, and `Clock.start_needs` starts it in a
         call's tail where that adds no piece."""
         base = STAGE_ESTIMATE_S["train"]
-        if m.family != "off" or self.checkpoint_replay != "never":
+        # (local buffers outlive a call only on a machine still warm: not to be counted on)
+        if m.family != "off" or self.checkpoint_replay not in ("never", "local"):
             return base
-        if (self.run_dir(m.name) / RUN_FILE).is_file():  # started already: its buffer is gone
+        if (self.run_dir(m.name) / RUN_FILE).is_file():  # started already: split anyway
             return base
         walls = [
             float(rec.get("wall_s", 0.0))
