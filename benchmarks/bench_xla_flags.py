@@ -19,8 +19,10 @@ XLA_FLAGS, the same config and seeds each time, and reads its metrics.jsonl:
   compiled, so nothing comes from a shared cache);
 - `eval_returns`: seed 0's evaluations, which a variant that computes the same numbers repeats.
 
-A variant whose process fails (an unknown flag, a crash) is reported with its error, not
-dropped. The first variant is the baseline of `speedup`.
+A variant whose process fails (an unknown flag, a crash) or runs past `--variant-timeout-s` is
+reported with its error, not dropped, and the JSON is rewritten after every variant, so a call
+killed at its limit still returns the variants it finished. The first variant is the baseline
+of `speedup`.
 """
 
 from __future__ import annotations
@@ -78,10 +80,16 @@ def run_variant(a: argparse.Namespace, root: Path, name: str, flags: str) -> dic
     t0 = time.monotonic()
     log = out.with_suffix(".log")
     with open(log, "w") as f:
-        code = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=f).returncode
+        try:
+            code = subprocess.run(
+                cmd, env=env, stdout=subprocess.DEVNULL, stderr=f, timeout=a.variant_timeout_s
+            ).returncode
+            why = f"exit {code}"
+        except subprocess.TimeoutExpired:
+            code, why = -1, f"killed after {a.variant_timeout_s:.0f} s"
     row: dict[str, Any] = {"variant": name, "xla_flags": flags, "process_s": time.monotonic() - t0}
     if code != 0:
-        return row | {"error": f"exit {code}: " + log.read_text()[-1500:]}
+        return row | {"error": f"{why}: " + log.read_text()[-1500:]}
     t = chunk_times(out, a.seed)
     evals = [
         (int(r["step"]), float(r["eval_return"]))
@@ -101,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(steps=100_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--evals", type=int, default=2, help="evaluations per run")
+    p.add_argument("--variant-timeout-s", type=float, default=300.0, help="per variant (300)")
     p.add_argument(
         "--variants",
         default=",".join(VARIANTS),
@@ -116,32 +125,37 @@ def main(argv: list[str] | None = None) -> int:
     os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # before device_info starts a backend
     info = device_info()
     print(f"device: {info['device']} ({info['platform']}); {a.env} {a.algo} x{a.seeds}")
+    settings = ("env", "algo", "preset", "seeds", "steps", "evals", "variant_timeout_s")
+    rows: list[dict[str, Any]] = []
+
+    def record() -> None:  # after every variant: a killed call keeps what it finished
+        base = rows[0].get("train_steps_per_s")
+        for r in rows:
+            if base and r.get("train_steps_per_s"):
+                r["speedup"] = r["train_steps_per_s"] / base
+        write_json(
+            a.out,
+            {
+                "device": info,
+                "command": " ".join(["python", SCRIPT, *(argv or sys.argv[1:])]),
+                "settings": {k: getattr(a, k) for k in settings},
+                "rows": rows,
+            },
+        )
+
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         a.compile_cache = a.compile_cache or str(root / "cache")
-        rows = []
         for name in names:
             rows.append(run_variant(a, root, name, VARIANTS[name]))
-            print(f"{name}: {rows[-1].get('error') or 'ok'}", flush=True)
-    base = rows[0].get("train_steps_per_s")
-    for r in rows:
-        if base and r.get("train_steps_per_s"):
-            r["speedup"] = r["train_steps_per_s"] / base
+            record()
+            r = rows[-1]
+            got = r.get("error") or f"{r['train_steps_per_s']:,.0f} env steps/s, eval {r['eval_s']}"
+            print(f"{name}: {got} ({r['process_s']:.0f} s)", flush=True)
     ok = [r for r in rows if "error" not in r]
     print_table(ok, ["variant", "train_steps_per_s", "speedup", "chunk_s", "eval_s", "process_s"])
     for r in ok:
         print(f"evaluations ({r['variant']}), seed {a.seed}: {r['eval_returns']}")
-    write_json(
-        a.out,
-        {
-            "device": info,
-            "command": " ".join(["python", SCRIPT, *(argv or sys.argv[1:])]),
-            "settings": {
-                k: getattr(a, k) for k in ("env", "algo", "preset", "seeds", "steps", "evals")
-            },
-            "rows": rows,
-        },
-    )
     return 0
 
 
