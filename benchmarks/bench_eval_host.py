@@ -32,10 +32,8 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_jobs import steady_rate, train_cmd, train_parser  # noqa: E402
+from bench_jobs import seed_evaluations, steady_rate, train_cmd, train_parser  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
-
-from relayjax.train import read_metrics  # noqa: E402
 
 SCRIPT = "benchmarks/bench_eval_host.py"
 
@@ -47,13 +45,8 @@ def timed_run(a: argparse.Namespace, out: Path, mode: str, steps: float) -> dict
     with open(out.with_suffix(".log"), "w") as log:
         subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=log)
     total = time.monotonic() - t0
-    rows = read_metrics(out)
     rate = steady_rate(out, a.seeds)  # training chunks only: on-host evaluations have no wall_s
-    evals = sorted(
-        (int(r["step"]), float(r["eval_return"]))
-        for r in rows
-        if r.get("eval_return") is not None and r["seed"] == a.seed
-    )
+    evals = seed_evaluations(out, a.seed)
     return {
         "eval_on_host": mode,
         "steps_per_s": rate["steps_per_s"],

@@ -81,6 +81,15 @@ def steady_rate(run_dir: Path, seeds: int) -> dict[str, float]:
     return {"steps_per_s": seeds * (s1 - s0) / (w1 - w0), "chunks": len(chunks), "span_s": w1 - w0}
 
 
+def seed_evaluations(run_dir: Path, seed: int) -> list[tuple[int, float]]:
+    """(step, eval_return) of every evaluation of one seed of a run, by step."""
+    return sorted(
+        (int(r["step"]), float(r["eval_return"]))
+        for r in read_metrics(run_dir)
+        if r["seed"] == seed and r.get("eval_return") is not None
+    )
+
+
 def run_batch(a: argparse.Namespace, n: int, root: Path) -> dict[str, Any]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     dirs = [root / f"jobs{n}_{i}" for i in range(n)]

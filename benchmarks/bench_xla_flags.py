@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_jobs import train_cmd, train_parser  # noqa: E402
+from bench_jobs import seed_evaluations, train_cmd, train_parser  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
 
 from relayjax.train import read_metrics  # noqa: E402
@@ -91,16 +91,11 @@ def run_variant(a: argparse.Namespace, root: Path, name: str, flags: str) -> dic
     if code != 0:
         return row | {"error": f"{why}: " + log.read_text()[-1500:]}
     t = chunk_times(out, a.seed)
-    evals = [
-        (int(r["step"]), float(r["eval_return"]))
-        for r in read_metrics(out)
-        if r["seed"] == a.seed and r.get("eval_return") is not None
-    ]
     return row | {
         "train_steps_per_s": a.seeds * t["steps_per_chunk"] / t["chunk_s"],
         "chunk_s": t["chunk_s"],
         "eval_s": t["eval_s"],
-        "eval_returns": sorted(evals),
+        "eval_returns": seed_evaluations(out, a.seed),
     }
 
 

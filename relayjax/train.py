@@ -441,11 +441,16 @@ def is_buffer(x: Any) -> bool:
     return replay.is_replay(x) or isinstance(x, (sta.Pool, sta.History))
 
 
+def buffer_nodes(state: Any) -> list[Any]:
+    """The buffers (`is_buffer`) inside a (population) state, in tree order; works on arrays
+    and on ShapeDtypeStructs."""
+    return [n for n in jax.tree.leaves(state, is_leaf=is_buffer) if is_buffer(n)]
+
+
 def replay_bytes(state: Any) -> int:
     """Bytes of all buffers (`is_buffer`: replay, STA's pool and history) inside a (population)
     state; works on arrays and on ShapeDtypeStructs."""
-    nodes = jax.tree.leaves(state, is_leaf=is_buffer)
-    return sum(replay.nbytes(n) for n in nodes if is_buffer(n))
+    return sum(replay.nbytes(n) for n in buffer_nodes(state))
 
 
 def _is_empty(x: Any) -> bool:
@@ -460,11 +465,14 @@ def checkpoint_payload(state: Any, with_replay: bool) -> Any:
     def drop(n: Any) -> Any:
         if (is_buffer(n) and not with_replay) or _is_empty(n):
             return None
-        if is_buffer(n):
-            return jax.tree.map(lambda x: None if _is_empty(x) else x, n)
-        return n
+        return _without_empty(n) if is_buffer(n) else n
 
     return jax.tree.map(drop, state, is_leaf=is_buffer)
+
+
+def _without_empty(buffer: Any) -> Any:
+    """A buffer node with its zero-size leaves None (orbax refuses them)."""
+    return jax.tree.map(lambda x: None if _is_empty(x) else x, buffer)
 
 
 def _fill(a: Any, r: Any, sharding: Any) -> Any:
@@ -490,15 +498,13 @@ def from_payload(abstract: Any, restored: Any, sharding: Any) -> Any:
 def buffers_payload(state: Any) -> list[Any]:
     """The buffers (`is_buffer`) of `state` alone, in tree order, zero-size leaves left out:
     what --checkpoint-replay local saves beside a lean checkpoint."""
-    nodes = [n for n in jax.tree.leaves(state, is_leaf=is_buffer) if is_buffer(n)]
-    return [jax.tree.map(lambda x: None if _is_empty(x) else x, n) for n in nodes]
+    return [_without_empty(n) for n in buffer_nodes(state)]
 
 
 def with_buffers(state: Any, abstract: Any, restored: list[Any], sharding: Any) -> Any:
     """`state` with its buffers replaced by `restored` (a `buffers_payload`, as restored)."""
     leaves, treedef = jax.tree.flatten(state, is_leaf=is_buffer)
-    shapes = [n for n in jax.tree.leaves(abstract, is_leaf=is_buffer) if is_buffer(n)]
-    it = iter(zip(shapes, restored, strict=True))
+    it = iter(zip(buffer_nodes(abstract), restored, strict=True))
     out = [_fill(*next(it), sharding) if is_buffer(n) else n for n in leaves]
     return jax.tree.unflatten(treedef, out)
 

@@ -52,3 +52,14 @@ def test_xla_flags_bench_splits_chunks_with_and_without_an_evaluation(tmp_path):
     (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]))
     with pytest.raises(ValueError, match="no timed chunk without an evaluation"):
         bench_xla_flags.chunk_times(tmp_path, seed=0)
+
+
+def test_seed_evaluations_are_one_seeds_evaluations_by_step(tmp_path):
+    rows = [
+        {"seed": 0, "step": 2000, "chunk": 2, "wall_s": 5.0, "eval_return": 7.5},
+        {"seed": 0, "step": 1000, "chunk": 1, "wall_s": 3.0},  # no evaluation
+        {"seed": 1, "step": 2000, "chunk": 2, "eval_return": 9.0},  # another seed
+        {"seed": 0, "step": 0, "chunk": 0, "eval_return": 1.0},  # before training
+    ]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    assert bench_jobs.seed_evaluations(tmp_path, seed=0) == [(0, 1.0), (2000, 7.5)]
