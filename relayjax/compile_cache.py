@@ -6,6 +6,14 @@ programs as the run before it. Every CLI takes `--compile-cache DIR` (default
 `$RELAYJAX_JAX_CACHE`, else `~/.cache/relayjax/jax`; `none` turns it off) and stores there every
 program that took at least a second to compile. A cache set up earlier in the process (by the
 caller, or by the test suite's conftest) is left as it is.
+
+The cache can move: its entries are keyed on the program alone, so a cache copied to another
+path or machine (carried between GPU calls, packed into a study's bundle) serves what it holds,
+on the same kind of device and software. JAX, left to itself, also turns on XLA's per-fusion
+autotuning cache in a subdirectory and keys every entry on that subdirectory's path, so that a
+cache anywhere but where it was written misses every program; `enable` turns that sub-cache
+off. The executables keep the autotuning they were compiled with; only a program compiled
+afresh autotunes again.
 """
 
 from __future__ import annotations
@@ -43,4 +51,6 @@ def enable(path: str | os.PathLike) -> bool:
         return False
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
+    # no XLA sub-caches: their paths would go into every entry's key (see the module docstring)
+    jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     return True

@@ -1,6 +1,12 @@
 """The persistent compilation cache shared by every CLI (relayjax.compile_cache)."""
 
+import ast
 import importlib
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import pytest
@@ -21,16 +27,18 @@ CLIS = (
 @pytest.fixture
 def no_cache():
     """No cache configured for the duration of a test (conftest turns one on for the suite)."""
-    saved = (
-        jax.config.jax_compilation_cache_dir,
-        jax.config.jax_persistent_cache_min_compile_time_secs,
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_enable_xla_caches",
     )
+    saved = {n: jax.config.values[n] for n in names}
     jax.config.update("jax_compilation_cache_dir", None)
     try:
         yield
     finally:
-        jax.config.update("jax_compilation_cache_dir", saved[0])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
+        for n, v in saved.items():
+            jax.config.update(n, v)
 
 
 def test_enable_sets_the_directory(no_cache, tmp_path):
@@ -39,6 +47,7 @@ def test_enable_sets_the_directory(no_cache, tmp_path):
     assert (
         jax.config.jax_persistent_cache_min_compile_time_secs == compile_cache.MIN_COMPILE_SECONDS
     )
+    assert jax.config.values["jax_persistent_cache_enable_xla_caches"] == "none"
 
 
 def test_none_leaves_it_off(no_cache):
@@ -64,3 +73,41 @@ def test_every_cli_takes_the_flag(module):
     parser = importlib.import_module(module).build_parser()
     action = next(a for a in parser._actions if "--compile-cache" in a.option_strings)
     assert action.default == compile_cache.default_dir()
+
+
+# A child process: turn the cache on at argv[1] as the CLIs do, compile one program, print the
+# cache's entries. Every program is cached here (the threshold at 0), so a hit adds no entry.
+_CHILD = """
+import sys
+from pathlib import Path
+import jax, jax.numpy as jnp
+from relayjax import compile_cache
+compile_cache.enable(sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+jax.jit(lambda x: jnp.sin(x) @ x.T + 1.0)(jnp.ones((8, 8))).block_until_ready()
+print(sorted(p.name for p in Path(sys.argv[1]).glob("jit_*")))
+"""
+
+
+def _entries(cache: Path) -> list[str]:
+    env = {k: v for k, v in os.environ.items() if k != compile_cache.ENV_VAR}
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(cache)],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    return ast.literal_eval(out.strip().splitlines()[-1])
+
+
+def test_a_cache_moved_elsewhere_still_hits(tmp_path):
+    """Entries are keyed on the program, not on where the cache sits: a cache packed into a
+    study's bundle, or copied to another machine, serves the programs it holds. (JAX's own
+    default puts XLA's autotuning cache under the cache directory and keys every entry on that
+    path, so a moved cache missed everything.)"""
+    first = _entries(tmp_path / "a")
+    assert any(e.startswith("jit__lambda-") for e in first)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    assert _entries(tmp_path / "b") == first  # a hit writes no new entry
