@@ -2,7 +2,6 @@
 
 import ast
 import importlib
-import os
 import shutil
 import subprocess
 import sys
@@ -91,10 +90,8 @@ print(sorted(p.name for p in Path(sys.argv[1]).glob("jit_*")))
 
 
 def _entries(cache: Path) -> list[str]:
-    env = {k: v for k, v in os.environ.items() if k != compile_cache.ENV_VAR}
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, str(cache)],
-        env=env,
         check=True,
         capture_output=True,
         text=True,
