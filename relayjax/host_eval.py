@@ -32,6 +32,7 @@ beside the training).
 from __future__ import annotations
 
 import concurrent.futures
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -49,11 +50,12 @@ def host_device() -> jax.Device | None:
 
 class HostEval:
     """Evaluations of exported policies on `device` (the host CPU), one at a time, in a
-    background thread."""
+    background thread. The thread is a daemon: an evaluation abandoned by `close(wait=False)`
+    (a run stopped by its budget, say) does not hold the process's exit, as an executor's
+    worker would until the episodes end."""
 
     def __init__(self, device: jax.Device):
         self.device = device
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="relayjax-eval")
         self._pending: tuple[concurrent.futures.Future, dict[str, Any]] | None = None
 
     @property
@@ -76,12 +78,18 @@ class HostEval:
             raise RuntimeError("an evaluation is still in flight; collect it first")
         host = jax.device_get((params, normalizer, keys))
 
-        def work() -> dict[str, np.ndarray]:
-            # arrays the tracing makes go to the host too (JAX's default device is per thread)
-            with jax.default_device(self.device):
-                return jax.device_get(program(*jax.device_put(host, self.device)))
+        future: concurrent.futures.Future = concurrent.futures.Future()
 
-        self._pending = (self._pool.submit(work), tag)
+        def work() -> None:
+            try:
+                # arrays the tracing makes go to the host too (JAX's default device is per thread)
+                with jax.default_device(self.device):
+                    future.set_result(jax.device_get(program(*jax.device_put(host, self.device))))
+            except BaseException as e:  # raised in the caller by `collect`
+                future.set_exception(e)
+
+        threading.Thread(target=work, name="relayjax-eval", daemon=True).start()
+        self._pending = (future, tag)
 
     def collect(self, wait: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
         """The finished evaluation's (results, tag), or None while it plays (and `wait` is
@@ -95,6 +103,9 @@ class HostEval:
         return future.result(), tag
 
     def close(self, wait: bool = True) -> None:
-        """Stop the thread; without `wait` an evaluation still playing is abandoned."""
-        self._pending = None
-        self._pool.shutdown(wait=wait, cancel_futures=True)
+        """Forget the evaluation in flight; with `wait`, first wait for it to end (its result or
+        error is dropped). Without `wait` it is abandoned: its daemon thread plays on until the
+        episodes end or the process exits, whichever comes first."""
+        pending, self._pending = self._pending, None
+        if wait and pending is not None:
+            concurrent.futures.wait([pending[0]])

@@ -1,6 +1,10 @@
 """relayjax.host_eval: one evaluation at a time in a background thread, on the host device."""
 
+import subprocess
+import sys
+import textwrap
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -44,3 +48,22 @@ def test_an_evaluation_runs_on_the_host_and_comes_back_with_its_tag():
     with pytest.raises(ValueError, match="bad device"):  # an error surfaces in collect
         ev.collect(wait=True)
     ev.close()
+
+
+def test_an_abandoned_evaluation_does_not_hold_the_process_exit():
+    # a child submits an evaluation that would play for a minute, abandons it, and exits: with
+    # an executor's worker thread the exit waited for the minute
+    child = textwrap.dedent(
+        """
+        import time
+        from relayjax import host_eval
+        ev = host_eval.HostEval(host_eval.host_device())
+        ev.submit(lambda *a: time.sleep(60), {}, 0.0, [0], {})
+        ev.close(wait=False)
+        print("closed", flush=True)
+        """
+    )
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "closed" in out.stdout, out.stderr
+    assert time.perf_counter() - t0 < 40  # import jax and go: seconds, not the minute
