@@ -44,6 +44,12 @@ def add_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> N
     )
 
 
+def current_dir() -> Path | None:
+    """The cache directory this process uses; None while the cache is off."""
+    d = jax.config.jax_compilation_cache_dir
+    return Path(d) if d else None
+
+
 def enable(path: str | os.PathLike) -> bool:
     """Turn the persistent cache on at `path` ('none': leave it off). Returns whether this call
     turned it on (False when disabled or when a cache directory was already configured)."""

@@ -156,7 +156,9 @@ BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
 BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
 BUNDLE_PART_BYTES = BUNDLE_LIMIT - (2 << 20)  # stops short of it: a member may be big
 BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
-BUNDLE_TOTAL_BYTES = 48 << 20  # what can travel there beside the code and wheels
+# what can travel there (64 MiB in all) beside the code (~5 MiB) and the wheels (~11 MiB),
+# with room for the code to grow
+BUNDLE_TOTAL_BYTES = 44 << 20
 BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
 STUDY_FILE = "study.json"
 # Conservative minimum seconds a stage needs to be worth starting (compile plus some progress);
@@ -592,7 +594,8 @@ def _bundle_id(members: Sequence[Path]) -> str:
 
 class _PartWriter:
     """One part of a bundle: a tar inside a gzip stream whose compressed size is known as
-    members go in (zlib holds back at most some KiB), so the next member can go elsewhere."""
+    members go in (gzip and zlib hold back up to ~128 KiB; `BUNDLE_PART_BYTES` leaves 2 MiB),
+    so the next member can go elsewhere."""
 
     def __init__(self, tmp: Path):
         self.tmp = tmp
@@ -601,7 +604,11 @@ class _PartWriter:
         self.tar = tarfile.open(fileobj=self.gz, mode="w")  # noqa: SIM115
         self.n = 0
 
-    def size(self) -> int:
+    def size(self, exact: bool = False) -> int:
+        """Compressed bytes written; `exact` flushes what gzip and zlib hold back first (up to
+        ~128 KiB: without it the size runs behind) at a small cost in compression."""
+        if exact:
+            self.gz.flush()
         return self.raw.tell()
 
     def add(self, f: Path, arcname: str) -> None:
@@ -618,23 +625,56 @@ class _PartWriter:
         self.raw.close()
 
 
+def _cache_last(members: list[Path], cache: Path | None) -> tuple[list[Path], list[Path]]:
+    """`members` split into (the study's files, the compile cache's entries newest first)."""
+    if cache is None:
+        return members, []
+    root = cache.resolve()
+    entries = [f for f in members if root in f.resolve().parents]
+    rest = [f for f in members if root not in f.resolve().parents]
+    return rest, sorted(entries, key=lambda f: f.stat().st_mtime_ns, reverse=True)
+
+
 def write_bundle(
-    out: Path, path: Path, log: Callable[[str], None], part_bytes: int = BUNDLE_PART_BYTES
+    out: Path,
+    path: Path,
+    log: Callable[[str], None],
+    part_bytes: int = BUNDLE_PART_BYTES,
+    total_bytes: int = BUNDLE_TOTAL_BYTES,
+    cache: Path | None = None,
 ) -> list[Path]:
     """Pack `bundle_members(out)` into the tar.gz `path`, going on in `bundle_part(path, k)`
     for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (a GPU sandbox returns
     files of at most 16 MiB each). Each part ends with a `BUNDLE_INDEX` member, {id, part,
     last}, the same id in every part, so `unpack_bundle` takes exactly this bundle's parts.
     Parts are written to temporary names and renamed at the end, and the parts of an older,
-    longer bundle at the same place are deleted. Returns the parts' paths."""
+    longer bundle at the same place are deleted. Returns the parts' paths.
+
+    The entries of a JAX compile cache `cache` (`--compile-cache`) inside `out` go last,
+    newest first, and only while the bundle stays within `total_bytes`: a program missing from
+    the cache only compiles again, while every other file is the study itself. The newest are
+    the ones a next call most likely reads (the stage this call stopped in); the cache does
+    not compress, so on a different card it is only weight."""
     path.parent.mkdir(parents=True, exist_ok=True)
     old = _existing_parts(path)
     skip = [p.with_name(p.name + s) for p in [path, *old] for s in ("", ".tmp")]
-    members = bundle_members(out, exclude=skip)
-    bundle_id = _bundle_id(members)
+    study_files, cached = _cache_last(bundle_members(out, exclude=skip), cache)
+    bundle_id = _bundle_id(study_files + cached)
     parts = [_PartWriter(bundle_part(path, 0).with_name(path.name + ".tmp"))]
-    for f in members:
-        if parts[-1].n and parts[-1].size() + f.stat().st_size > part_bytes:
+    closed = 0  # compressed bytes of the parts closed so far
+    left_out: list[Path] = []
+    optional = set(cached)
+    for f in study_files + cached:
+        size = f.stat().st_size
+        new_part = parts[-1].n > 0 and parts[-1].size() + size > part_bytes
+        if f in optional and (
+            closed + parts[-1].size(exact=True) + size > total_bytes
+            or (new_part and len(parts) >= BUNDLE_MAX_PARTS)
+        ):
+            left_out.append(f)
+            continue
+        if new_part:
+            closed += parts[-1].size()
             parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
             nxt = bundle_part(path, len(parts))
             parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
@@ -649,7 +689,14 @@ def write_bundle(
     names = ", ".join(p.name for p in written[1:])
     more = f" in {len(written)} parts (also {names})" if len(written) > 1 else ""
     log(f"bundle {path}: {sum(sizes) / 2**20:.1f} MiB{more}")
-    if len(written) > BUNDLE_MAX_PARTS or sum(sizes) > BUNDLE_TOTAL_BYTES:
+    if left_out:
+        mib = sum(f.stat().st_size for f in left_out) / 2**20
+        log(
+            f"bundle: left out the {len(left_out)} oldest of the compile cache's "
+            f"{len(cached)} entries ({mib:.1f} MiB) to stay within {total_bytes / 2**20:.0f} MiB; "
+            "their programs compile again where they are needed"
+        )
+    if len(written) > BUNDLE_MAX_PARTS or sum(sizes) > total_bytes:
         log(
             f"warning: the bundle is {sum(sizes) / 2**20:.1f} MiB in {len(written)} parts; a GPU "
             f"sandbox returns at most 8 files and 64 MiB, and the working tree that travels to it "
@@ -1689,7 +1736,7 @@ class Study:
             call.update(wall_s=time.time() - t_call, exit_code="error")
             self._save_state()
             if self.bundle is not None:
-                write_bundle(self.out, self.bundle, self.log)
+                write_bundle(self.out, self.bundle, self.log, cache=compile_cache.current_dir())
             raise
         call["wall_s"] = time.time() - t_call
         call["exit_code"] = code
@@ -1703,7 +1750,7 @@ class Study:
                 raise
             self.log(f"note: no study.md yet ({type(e).__name__}: {e})")
         if self.bundle is not None:
-            write_bundle(self.out, self.bundle, self.log)
+            write_bundle(self.out, self.bundle, self.log, cache=compile_cache.current_dir())
         return StudyResult(code, self.out, report, claims, self.state["stages"])
 
     def _pipeline(self) -> None:

@@ -4,6 +4,7 @@ stop, and a bundle that round-trips."""
 
 import dataclasses
 import json
+import os
 import re
 import shutil
 import tarfile
@@ -390,6 +391,36 @@ def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
     none = study.steady_relay(pairs, evaluation, max_failure=-1.0)
     assert none["sac"]["agents"] == [] and np.isnan(none["sac"]["relay"])
     assert np.isnan(none["ratio"])
+
+
+def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp_path):
+    tree, rng = tmp_path / "tree", np.random.default_rng(1)
+    files = {"study.json": rng.bytes(1000), "matrix/pairs/p.npz": rng.bytes(60_000)}
+    cache = tree / "jax_cache"  # --compile-cache inside --out, so that it rides in the bundle
+    files |= {f"jax_cache/jit_f{k}-cache": rng.bytes(50_000) for k in range(6)}
+    for k, (rel, data) in enumerate(files.items()):
+        (tree / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tree / rel).write_bytes(data)
+        os.utime(tree / rel, (1e9 + k, 1e9 + k))  # the cache's jit_f5 is its newest entry
+    notes: list[str] = []
+    kw = dict(part_bytes=120_000, total_bytes=250_000, cache=cache)
+    parts = study.write_bundle(tree, tmp_path / "b.tar.gz", notes.append, **kw)
+    assert sum(p.stat().st_size for p in parts) <= 250_000
+    fresh = tmp_path / "fresh"
+    study.unpack_bundle(tmp_path / "b.tar.gz", fresh, print)
+    # every study file, and as many of the newest entries as fit (incompressible: 3 of 50 kB)
+    kept = {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()}
+    assert kept == {
+        "study.json",
+        "matrix/pairs/p.npz",
+        *(f"jax_cache/jit_f{k}-cache" for k in (3, 4, 5)),
+    }
+    assert all((fresh / rel).read_bytes() == files[rel] for rel in kept)
+    assert any("left out the 3 oldest of the compile cache's 6 entries" in n for n in notes)
+    assert not any("warning" in n for n in notes)
+    # a cache elsewhere, or none named, leaves the members as they were: all of them go
+    parts = study.write_bundle(tree, tmp_path / "all.tar.gz", notes.append, part_bytes=120_000)
+    assert study.unpack_bundle(tmp_path / "all.tar.gz", tmp_path / "f2", print) == len(files)
 
 
 def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_path):
