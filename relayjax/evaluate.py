@@ -15,7 +15,9 @@ about 0.6-7%. This is the "ordinary" row of Table 4 measured properly.
 Policies of one architecture run in one compiled program (`rollout.play_policies`: the S x E
 episodes step as one env batch and stepping stops once all have ended), in chunks of at most
 `--max-batch` envs; the last chunk is padded with copies so that every call has one shape.
-It runs on one device.
+It runs on one device. With `--reuse`, policies whose files `--out` has already played under
+the same settings keep those episodes, so an evaluation can grow as runs finish or be split
+between machines (each row names the device kind that played it).
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ class AgentEval:
     returns: np.ndarray  # [E] float32
     lengths: np.ndarray  # [E] int32
     terminated: np.ndarray  # [E] bool
+    device: str = ""  # the device kind that played the episodes
 
     def row(self) -> dict[str, Any]:
         n, k = len(self.returns), int(self.terminated.sum())
@@ -87,6 +90,7 @@ class AgentEval:
             "train_eval_episodes": int(self.meta.get("eval_episodes", 0) or 0),
             "path": self.path,
             "sha256": self.sha256,
+            "device": self.device,
         }
 
 
@@ -224,6 +228,33 @@ class Evaluation(NamedTuple):
     results: list[AgentEval]
     steps: int
     report: str
+    reused: int = 0  # agents whose episodes came from `out` (evaluate's `reuse`)
+
+
+def _reusable(
+    out: Path, env: str, episodes: int, steps: int, seed: int
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+    """(returns, lengths, terminated, device) of each policy (by the sha256 of its file) that
+    `out` holds episodes of, played under these settings; empty when it holds none. Every
+    policy plays the same starts whatever the others are, so these are the episodes it would
+    play again."""
+    s, e = out / "summary.json", out / "episodes.npz"
+    if not (s.is_file() and e.is_file()):
+        return {}
+    summary = json.loads(s.read_text())
+    got = tuple(summary.get(k) for k in ("env", "episodes", "steps", "seed"))
+    if got != (env, episodes, steps, seed):
+        return {}
+    ep = np.load(e)
+    return {
+        row["sha256"]: (
+            ep["returns"][i],
+            ep["lengths"][i],
+            ep["terminated"][i],
+            str(row.get("device", "")),
+        )
+        for i, row in enumerate(summary["agents"])
+    }
 
 
 def evaluate(
@@ -235,18 +266,30 @@ def evaluate(
     max_batch: int = 8192,
     out: str | os.PathLike | None = None,
     progress: bool = True,
+    reuse: bool = False,
 ) -> Evaluation:
     """Load the policies that `paths` name (files, run directories, zoo specs; one env),
     evaluate them and, given `out`, write evaluation.csv (per agent), evaluation_by_method.csv,
-    evaluation.md, episodes.npz (every episode's return, length, termination) and summary.json."""
+    evaluation.md, episodes.npz (every episode's return, length, termination) and summary.json.
+
+    `reuse`: the policies whose files `out` has episodes of, under the same env, episodes,
+    steps and seed, keep those episodes (and the device that played them, a row's `device`);
+    only the others play. An evaluation can so grow by runs as they finish, or be split
+    between machines."""
     env, agents = load_agents(paths, group_by=group_by)
     steps = int(steps or env.episode_length)
-    eps = evaluate_policies(
-        env, [a.policy for a in agents], episodes, steps, seed, max_batch, progress
+    old = _reusable(Path(out), env.name, episodes, steps, seed) if reuse and out else {}
+    todo = [a for a in agents if a.sha256 not in old]
+    played = (
+        evaluate_policies(env, [a.policy for a in todo], episodes, steps, seed, max_batch, progress)
+        if todo
+        else []
     )
+    device = jax.devices()[0].device_kind
+    new = {a.sha256: (*e[:3], device) for a, e in zip(todo, played, strict=True)}
     results = [
-        AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *e[:3])
-        for a, e in zip(agents, eps, strict=True)
+        AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *(old | new)[a.sha256])
+        for a in agents
     ]
     rows, methods = [r.row() for r in results], by_method(results)
     report = markdown(rows, methods, env.name, steps)
@@ -273,7 +316,7 @@ def evaluate(
             "methods": methods,
         }
         (d / "summary.json").write_text(json.dumps(summary, indent=1))
-    return Evaluation(env, results, steps, report)
+    return Evaluation(env, results, steps, report, len(agents) - len(todo))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -291,6 +334,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--max-batch", type=int, default=8192, help="envs per device call (8192)")
     ap.add_argument("--out", default=None, help="write evaluation.csv / .md, episodes.npz here")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the episodes --out already holds of these policy files (same env, episodes, "
+        "steps, seed) and play only the others",
+    )
     ap.add_argument("--no-progress", action="store_true")
     compile_cache.add_argument(ap)
     return ap
@@ -311,10 +360,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_batch=args.max_batch,
             out=args.out,
             progress=not args.no_progress,
+            reuse=args.reuse,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    if ev.reused:
+        print(f"reused the episodes of {ev.reused} of {len(ev.results)} agents from {args.out}")
     print(ev.report)
     if args.out:
         print(f"wrote {args.out}/evaluation.csv, evaluation_by_method.csv, evaluation.md")

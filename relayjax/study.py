@@ -1676,14 +1676,19 @@ class Study:
     def _ordinary(self) -> None:
         from relayjax import evaluate
 
-        evaluate.evaluate(
+        # agents that ordinary/ has played already (a stage before the last run finished, or
+        # `relayjax.evaluate --out <study>/ordinary` on another machine) are not played again
+        ev = evaluate.evaluate(
             [str(d) for d in self.runs().values()],
             episodes=self.ordinary_episodes,
             steps=self.ordinary_steps,
             max_batch=self.max_batch,
             out=self.out / ORDINARY_DIR,
             progress=self.progress,
+            reuse=True,
         )
+        if ev.reused:
+            self.log(f"ordinary: kept the episodes of {ev.reused} of {len(ev.results)} agents")
 
     def runs(self) -> dict[str, Path]:
         """Finished runs by method."""

@@ -101,3 +101,27 @@ def test_cli_writes_per_agent_and_per_method_tables(tmp_path, capsys):
 def test_cli_errors_name_the_bad_value(argv, message, capsys):
     assert evaluate.main([*argv, "--no-progress"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_reuse_keeps_the_episodes_out_holds_and_plays_only_the_new_policies(tmp_path):
+    out = tmp_path / "ev"
+    kw = dict(episodes=EPISODES, steps=STEPS, out=out, progress=False)
+    first = evaluate.evaluate(["zoo:hopper/sac"], **kw)
+    assert first.reused == 0 and {r.device for r in first.results} == {"cpu"}
+    # mark sac_s0's stored episodes, so that a reused row shows it came from the file
+    ep = dict(np.load(out / "episodes.npz"))
+    ep["returns"] = ep["returns"] + np.array([[1000.0], [0.0]], np.float32)
+    np.savez(out / "episodes.npz", **ep)
+    marked = float(ep["returns"][0].mean())
+    grown = evaluate.evaluate(["zoo:hopper/sac", "zoo:hopper/sta"], reuse=True, **kw)
+    assert grown.reused == 2
+    rows = {a["agent"]: a for a in json.loads((out / "summary.json").read_text())["agents"]}
+    assert set(rows) == {"sac_s0", "sac_s1", "sta_s0", "sta_s1"}
+    assert rows["sac_s0"]["return_mean"] == pytest.approx(marked)
+    # the STA agents played now, on the same starts: their returns are their own
+    assert rows["sta_s0"]["return_mean"] != rows["sac_s0"]["return_mean"]
+    assert np.load(out / "episodes.npz")["returns"].shape == (4, EPISODES)
+    # other settings (here the seed of the starts) reuse nothing; without reuse, nothing either
+    again = evaluate.evaluate(["zoo:hopper/sac"], reuse=True, seed=1, **kw)
+    assert again.reused == 0 and again.results[0].returns.mean() < marked - 500
+    assert evaluate.evaluate(["zoo:hopper/sac"], **kw).reused == 0
