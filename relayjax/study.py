@@ -160,6 +160,9 @@ BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
 # with room for the code to grow
 BUNDLE_TOTAL_BYTES = 44 << 20
 BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
+# what a member's tar header and padding, the index and the parts' ends may add beyond the
+# sizes measured before a member goes in (a 44 MiB bundle came out 10 kB over without it)
+BUNDLE_CLOSE_SLACK = 64 << 10
 STUDY_FILE = "study.json"
 # Conservative minimum seconds a stage needs to be worth starting (compile plus some progress);
 # training and relay evaluation stop inside when time is up, so this is not their full length.
@@ -668,7 +671,7 @@ def write_bundle(
         size = f.stat().st_size
         new_part = parts[-1].n > 0 and parts[-1].size() + size > part_bytes
         if f in optional and (
-            closed + parts[-1].size(exact=True) + size > total_bytes
+            closed + parts[-1].size(exact=True) + size + BUNDLE_CLOSE_SLACK > total_bytes
             or (new_part and len(parts) >= BUNDLE_MAX_PARTS)
         ):
             left_out.append(f)

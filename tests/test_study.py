@@ -403,9 +403,10 @@ def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp
         (tree / rel).write_bytes(data)
         os.utime(tree / rel, (1e9 + k, 1e9 + k))  # the cache's jit_f5 is its newest entry
     notes: list[str] = []
-    kw = dict(part_bytes=120_000, total_bytes=250_000, cache=cache)
+    # 62 kB of study files, 64 KiB of slack for the parts' ends: room for 3 entries of 50 kB
+    kw = dict(part_bytes=120_000, total_bytes=320_000, cache=cache)
     parts = study.write_bundle(tree, tmp_path / "b.tar.gz", notes.append, **kw)
-    assert sum(p.stat().st_size for p in parts) <= 250_000
+    assert sum(p.stat().st_size for p in parts) <= 320_000 - 50_000
     fresh = tmp_path / "fresh"
     study.unpack_bundle(tmp_path / "b.tar.gz", fresh, print)
     # every study file, and as many of the newest entries as fit (incompressible: 3 of 50 kB)
