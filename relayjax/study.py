@@ -677,8 +677,8 @@ def write_bundle(
             left_out.append(f)
             continue
         if new_part:
-            closed += parts[-1].size()
             parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
+            closed += parts[-1].tmp.stat().st_size  # what it came to, the held-back bytes too
             nxt = bundle_part(path, len(parts))
             parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
         parts[-1].add(f, str(f.relative_to(out)))
