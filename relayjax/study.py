@@ -1965,8 +1965,7 @@ def tsne_from_matrix(
             p = relay_matrix.states_path(mdir, a, env, protocol)
             if p.is_file():
                 sets.append((a, relay.load_states(p)))
-        sets.sort(key=lambda x: -float(x[1].meta.get("mean_episode_return") or -math.inf))
-        chosen += [x for x in sets[:per_group] if len(x[1])]
+        chosen += best_strangers(sets, per_group)
     if not chosen:
         raise ValueError(f"no stranger states in {mdir / 'states'}")
     smap = tsne.state_map([s for _, s in chosen], [a.label for a, _ in chosen])
@@ -1988,6 +1987,19 @@ def tsne_from_matrix(
             tsne.plot_outcome(smap, failed, out / f"tsne_relay_{m}.png", name, protocol.length)
         )
     return paths
+
+
+def best_strangers(sets: list[tuple[Any, Any]], n: int) -> list[tuple[Any, Any]]:
+    """The `n` best of one algorithm's (agent, state set) pairs for Figure 1: strangers the
+    protocol kept before flagged ones (a flagged stranger's states were never relay-tested, so
+    it would colour nothing in the outcome figures), then by their episodes' mean return;
+    empty sets left out."""
+
+    def key(x: tuple[Any, Any]) -> tuple[bool, float]:
+        ret = x[1].meta.get("mean_episode_return")
+        return x[1].flagged, -(float(ret) if ret is not None else -math.inf)
+
+    return [x for x in sorted(sets, key=key) if len(x[1])][:n]
 
 
 def _eval_return(policy_file: Path) -> float:

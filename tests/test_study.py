@@ -424,6 +424,31 @@ def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp
     assert study.unpack_bundle(tmp_path / "all.tar.gz", tmp_path / "f2", print) == len(files)
 
 
+def test_figure_1_takes_kept_strangers_before_flagged_ones_then_the_best_returns():
+    @dataclasses.dataclass
+    class States:  # what best_strangers reads of a relay.StateSet
+        meta: dict
+        n: int
+
+        @property
+        def flagged(self):
+            return self.meta.get("flagged", False)
+
+        def __len__(self):
+            return self.n
+
+    sets = [
+        ("td3_s100", States({"mean_episode_return": 3933.0, "flagged": True}, 500)),
+        ("td3_s101", States({"mean_episode_return": 4677.0}, 500)),
+        ("td3_s102", States({"mean_episode_return": 1516.0}, 500)),
+        ("td3_s103", States({"mean_episode_return": 9999.0}, 0)),  # no state kept
+        ("td3_s104", States({"mean_episode_return": None}, 500)),
+    ]
+    names = [a for a, _ in study.best_strangers(sets, 2)]
+    assert names == ["td3_s101", "td3_s102"]  # the flagged s100 only after every kept one
+    assert [a for a, _ in study.best_strangers(sets, 4)] == [*names, "td3_s104", "td3_s100"]
+
+
 def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_path):
     tree, rng = tmp_path / "tree", np.random.default_rng(0)
     files = {f"matrix/pairs/p{i}.npz": rng.bytes(100_000) for i in range(7)}  # incompressible
