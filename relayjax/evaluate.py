@@ -245,14 +245,10 @@ def _reusable(
     got = tuple(summary.get(k) for k in ("env", "episodes", "steps", "seed"))
     if got != (env, episodes, steps, seed):
         return {}
-    ep = np.load(e)
+    with np.load(e) as ep:  # each key read once: an NpzFile reads its zip member per access
+        returns, lengths, terminated = ep["returns"], ep["lengths"], ep["terminated"]
     return {
-        row["sha256"]: (
-            ep["returns"][i],
-            ep["lengths"][i],
-            ep["terminated"][i],
-            str(row.get("device", "")),
-        )
+        row["sha256"]: (returns[i], lengths[i], terminated[i], str(row.get("device", "")))
         for i, row in enumerate(summary["agents"])
     }
 
@@ -286,9 +282,9 @@ def evaluate(
         else []
     )
     device = jax.devices()[0].device_kind
-    new = {a.sha256: (*e[:3], device) for a, e in zip(todo, played, strict=True)}
+    episodes_of = old | {a.sha256: (*e[:3], device) for a, e in zip(todo, played, strict=True)}
     results = [
-        AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *(old | new)[a.sha256])
+        AgentEval(a.label, a.group, str(a.path), a.sha256, a.policy.meta, *episodes_of[a.sha256])
         for a in agents
     ]
     rows, methods = [r.row() for r in results], by_method(results)

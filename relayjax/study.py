@@ -633,8 +633,10 @@ def _cache_last(members: list[Path], cache: Path | None) -> tuple[list[Path], li
     if cache is None:
         return members, []
     root = cache.resolve()
-    entries = [f for f in members if root in f.resolve().parents]
-    rest = [f for f in members if root not in f.resolve().parents]
+    entries: list[Path] = []
+    rest: list[Path] = []
+    for f in members:
+        (entries if root in f.resolve().parents else rest).append(f)
     return rest, sorted(entries, key=lambda f: f.stat().st_mtime_ns, reverse=True)
 
 
