@@ -52,14 +52,19 @@ VARIANTS = {
 
 
 def chunk_times(run_dir: Path, seed: int) -> dict[str, Any]:
-    """Median seconds of a chunk without / with an evaluation, from one run's metrics."""
+    """Median seconds of a chunk without / with an evaluation, from one run's metrics.
+
+    `train` stamps a chunk's `wall_s` before it plays the evaluation that the chunk's row
+    reports, so that evaluation's seconds fall in the interval to the next row: the interval
+    after a row with an `eval_return` is the one with an evaluation in it (the final
+    evaluation, after the last row, is in none)."""
     rows = sorted(
         (r for r in read_metrics(run_dir) if r["seed"] == seed and r.get("wall_s") is not None),
         key=lambda r: r["chunk"],
     )
     plain, with_eval = [], []
     for prev, r in zip(rows, rows[1:], strict=False):  # the first chunk compiled: left out
-        (with_eval if r.get("eval_return") is not None else plain).append(
+        (with_eval if prev.get("eval_return") is not None else plain).append(
             (r["wall_s"] - prev["wall_s"], r["step"] - prev["step"])
         )
     if not plain:

@@ -38,16 +38,20 @@ def test_steady_rate_spans_first_to_last_training_chunk(tmp_path):
 def test_xla_flags_bench_splits_chunks_with_and_without_an_evaluation(tmp_path):
     import bench_xla_flags
 
-    walls = {1: 40.0, 2: 43.0, 3: 46.0, 4: 64.0, 5: 67.0, 6: 85.0}  # 3 s chunks, 15 s evaluations
+    # 3 s chunks, 15 s evaluations; as in `train`, a row's wall_s is stamped before the
+    # evaluation it reports is played, so chunk 3's evaluation lands in the interval 3 -> 4,
+    # chunk 5's in 5 -> 6, and chunk 6's (the final one) in none
+    walls = {1: 40.0, 2: 43.0, 3: 46.0, 4: 64.0, 5: 67.0, 6: 85.0}
     rows = [
         {"seed": 0, "step": 1000 * c, "chunk": c, "wall_s": w}
-        | ({"eval_return": 5.0} if c in (4, 6) else {})
+        | ({"eval_return": 5.0} if c in (3, 5, 6) else {})
         for c, w in walls.items()
     ]
     rows.append({"seed": 1, "step": 1000, "chunk": 1, "wall_s": 99.0})  # another seed: not read
     (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     got = bench_xla_flags.chunk_times(tmp_path, seed=0)
-    # chunk 1 (40 s: the compile) left out; chunks 2, 3, 5 plain; 4 and 6 with an evaluation
+    # chunk 1 (40 s: the compile) left out; intervals to chunks 2, 3, 5 plain; to 4 and 6 with
+    # an evaluation
     assert got == {"chunk_s": 3.0, "steps_per_chunk": 1000, "eval_s": 15.0}
     (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]))
     with pytest.raises(ValueError, match="no timed chunk without an evaluation"):
