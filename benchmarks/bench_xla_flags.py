@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -41,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_jobs import seed_evaluations, train_cmd, train_parser  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
 
-from relayjax.train import read_metrics  # noqa: E402
+from relayjax.train import chunk_times  # noqa: E402
 
 SCRIPT = "benchmarks/bench_xla_flags.py"
 VARIANTS = {
@@ -49,32 +48,6 @@ VARIANTS = {
     "no_graphs": "--xla_gpu_enable_command_buffer=",
     "graphs_loops": "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL",
 }
-
-
-def chunk_times(run_dir: Path, seed: int) -> dict[str, Any]:
-    """Median seconds of a chunk without / with an evaluation, from one run's metrics.
-
-    `train` stamps a chunk's `wall_s` before it plays the evaluation that the chunk's row
-    reports, so that evaluation's seconds fall in the interval to the next row: the interval
-    after a row with an `eval_return` is the one with an evaluation in it (the final
-    evaluation, after the last row, is in none)."""
-    rows = sorted(
-        (r for r in read_metrics(run_dir) if r["seed"] == seed and r.get("wall_s") is not None),
-        key=lambda r: r["chunk"],
-    )
-    plain, with_eval = [], []
-    for prev, r in zip(rows, rows[1:], strict=False):  # the first chunk compiled: left out
-        (with_eval if prev.get("eval_return") is not None else plain).append(
-            (r["wall_s"] - prev["wall_s"], r["step"] - prev["step"])
-        )
-    if not plain:
-        raise ValueError(f"{run_dir}: no timed chunk without an evaluation; raise --steps")
-    chunk_s = statistics.median(t for t, _ in plain)
-    return {
-        "chunk_s": chunk_s,
-        "steps_per_chunk": statistics.median(n for _, n in plain),
-        "eval_s": statistics.median(t - chunk_s for t, _ in with_eval) if with_eval else None,
-    }
 
 
 def run_variant(a: argparse.Namespace, root: Path, name: str, flags: str) -> dict[str, Any]:

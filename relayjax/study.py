@@ -176,6 +176,13 @@ STATES_S = 5.0
 ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
 # claim 2's steady-agent check: test agents falling in at most this share of ordinary episodes
 STEADY_MAX_FAILURE = 0.10
+# What the claims' words ask of the numbers. Claim 1, "far more often": relay failure at least
+# this many times the reference over the stranger groups (and above it in every row). Claim 2,
+# "by a large factor" (the paper: about 3x): STA's cut at least this, the return kept, and no
+# worse among the steady test agents where both methods have some.
+CLAIM1_MIN_RATIO = 2.0
+CLAIM2_MIN_CUT = 2.0
+VERDICTS = ("holds", "holds in part", "does not hold")
 RESERVE_S = 15.0  # kept back at the end for tables, study.md and the bundle
 CALL_SHARE = 0.8  # of a call's --budget-s: the most one stage is expected to use of a call
 
@@ -1032,11 +1039,50 @@ def plot_agents(env: str, rows: list[dict[str, Any]], path: Path) -> Path:
     )
 
 
+def claim1_verdict(ratio: float, every_row: bool) -> str:
+    """Claim 1 from the relay / reference ratio over stranger groups and whether relay failure
+    is above the reference in every row: 'holds' (every row, ratio >= CLAIM1_MIN_RATIO), 'holds
+    in part' (above overall, but not in every row or by less), else 'does not hold'."""
+    if not ratio > 1.0:  # nan too
+        return VERDICTS[2]
+    return VERDICTS[0] if every_row and ratio >= CLAIM1_MIN_RATIO else VERDICTS[1]
+
+
+def claim2_verdict(cut: float, keeps_return: bool, steady_cut: float = math.nan) -> str:
+    """Claim 2 from SAC / STA relay failure (`cut`), whether STA kept the ordinary return, and
+    the same cut among steady test agents (nan where either method has none): 'holds' (cut >=
+    CLAIM2_MIN_CUT, return kept, steady cut > 1 or unknown), 'holds in part' (a cut > 1 with
+    the return kept, short of that), else 'does not hold'."""
+    if not (cut > 1.0 and keeps_return):  # nan compares False
+        return VERDICTS[2]
+    steady_ok = math.isnan(steady_cut) or steady_cut > 1.0
+    return VERDICTS[0] if cut >= CLAIM2_MIN_CUT and steady_ok else VERDICTS[1]
+
+
+def training_cost(runs: dict[str, Path]) -> dict[str, dict[str, Any]]:
+    """Per method of sac / naive / sta in `runs`: what its training chunks cost
+    (`train.chunk_times` of its first seed) and `s_per_kstep`, seconds per 1,000 env steps of
+    a seed; methods whose metrics time no plain chunk are left out."""
+    from relayjax import train
+
+    out = {}
+    for m in ("sac", "naive", "sta"):
+        if m not in runs:
+            continue
+        try:
+            t = train.chunk_times(runs[m])
+        except (ValueError, FileNotFoundError):
+            continue
+        out[m] = t | {"s_per_kstep": 1000.0 * t["chunk_s"] / t["steps_per_chunk"]}
+    return out
+
+
 def claim_numbers(
     pairs: list[dict[str, Any]],
     t4: Table4 | None,
     populations: Sequence[str],
     evaluation: dict[str, Any] | None = None,
+    cost: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The paper's two claims in this run's numbers (fractions; nan where there is no data).
 
@@ -1044,7 +1090,9 @@ def claim_numbers(
       the populations' test agents on its states (different agents only).
     claim 2: SAC / STA relay failure (mean over stranger groups of the table-4 cells) and the
       ordinary returns of both; with `evaluation` (the ordinary stage's summary.json) also
-      the same among steady test agents only (`steady_relay`)."""
+      the same among steady test agents only (`steady_relay`); with `cost` (`training_cost`)
+      STA's training seconds per env step over SAC's (reported, not part of the verdict:
+      runs split over calls may have trained on different machines)."""
     truthy = ablations._truthy
     f = ablations._float
     rows = []
@@ -1061,17 +1109,21 @@ def claim_numbers(
         rows.append({"stranger": g, "reference": ref, "relay": relay})
     ref_all = _stats([r["reference"][0] for r in rows])
     relay_all = _stats([r["relay"][0] for r in rows])
+    ratio1 = _ratio(relay_all[0], ref_all[0])
+    every_row = bool(rows) and all(r["relay"][0] > r["reference"][0] for r in rows if r["relay"][2])
+    v1 = claim1_verdict(ratio1, every_row)
     out: dict[str, Any] = {
         "claim1": {
             "rows": rows,
             "reference": ref_all[0],
             "relay": relay_all[0],
-            "ratio": _ratio(relay_all[0], ref_all[0]),
-            "holds": bool(rows)
-            and all(r["relay"][0] > r["reference"][0] for r in rows if r["relay"][2]),
+            "ratio": ratio1,
+            "every_row": every_row,
+            "verdict": v1,
+            "holds": v1 == VERDICTS[0],
         }
     }
-    c2: dict[str, Any] = {"holds": False}
+    c2: dict[str, Any] = {"holds": False, "verdict": VERDICTS[2]}
     if t4 is not None and "sac" in t4.cols and "sta" in t4.cols:
         sac = _stats([t4.relay_cell(r, "sac")[0] for r in t4.relay.rows])
         sta = _stats([t4.relay_cell(r, "sta")[0] for r in t4.relay.rows])
@@ -1086,10 +1138,19 @@ def claim_numbers(
             "sac_return": ret_sac,
             "sta_return": ret_sta,
             "keeps_return": bool(keeps),
-            "holds": bool(math.isfinite(ratio) and ratio > 1.0 and keeps),
         }
+        steady_cut = math.nan
         if evaluation is not None:
             c2["steady"] = steady_relay(pairs, evaluation)
+            steady_cut = c2["steady"]["ratio"]
+        if cost and "sac" in cost and "sta" in cost:
+            c2["cost"] = {
+                "sac": cost["sac"]["s_per_kstep"],
+                "sta": cost["sta"]["s_per_kstep"],
+                "ratio": cost["sta"]["s_per_kstep"] / cost["sac"]["s_per_kstep"],
+            }
+        c2["verdict"] = claim2_verdict(ratio, bool(keeps), steady_cut)
+        c2["holds"] = c2["verdict"] == VERDICTS[0]
     out["claim2"] = c2
     return out
 
@@ -1122,7 +1183,8 @@ def claims_markdown(c: dict[str, Any]) -> str:
         "",
         f"Here: relay {pct(c1['relay'])} vs reference {pct(c1['reference'])} (mean over stranger "
         f"groups, {ratio(c1['ratio'])}); relay > reference in every row: "
-        f"**{'yes' if c1['holds'] else 'no'}**.",
+        f"{'yes' if c1['every_row'] else 'no'}. Claim 1 (every row, and at least "
+        f"{CLAIM1_MIN_RATIO:g}x over the groups): **{c1['verdict']}**.",
         "",
         "**Claim 2** (paper sec. 3.3, Table 4): STA cuts SAC's relay failure rate, about 3x in "
         "most settings, without lowering the ordinary return.",
@@ -1136,8 +1198,7 @@ def claims_markdown(c: dict[str, Any]) -> str:
             f"Here: relay failure SAC {pct(c2['sac_relay'])} vs STA {pct(c2['sta_relay'])} (mean "
             f"over stranger groups): STA cuts it **{ratio(c2['ratio'])}** (paper ~3x); ordinary "
             f"return SAC {_pm(rs[0], rs[1])} vs STA {_pm(rt[0], rt[1])} (STA not below SAC by "
-            f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}). Claim holds here "
-            f"(cut > 1x and return kept): **{'yes' if c2['holds'] else 'no'}**.",
+            f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}).",
         ]
         st = c2.get("steady")
         if st is not None:
@@ -1149,6 +1210,22 @@ def claims_markdown(c: dict[str, Any]) -> str:
                 f"from strangers' states too): relay failure SAC {pct(st['sac']['relay'])} vs "
                 f"STA {pct(st['sta']['relay'])}, a **{ratio(st['ratio'])}** cut.",
             ]
+        co = c2.get("cost")
+        if co is not None:
+            lines += [
+                "",
+                f"Training cost (the paper: nearly the same): a training chunk without an "
+                f"evaluation takes SAC {co['sac']:.3f} s and STA {co['sta']:.3f} s per 1,000 env "
+                f"steps of a seed (median over chunks, from the runs' metrics), STA "
+                f"**{co['ratio']:.2f}x** SAC's; runs split over calls compare as they ran, on "
+                "whichever machines those were.",
+            ]
+        lines += [
+            "",
+            f"Claim 2 (a cut of at least {CLAIM2_MIN_CUT:g}x with the return kept, and a cut "
+            "among the steady agents where both methods have some; a smaller cut holds it in "
+            f"part): **{c2['verdict']}**.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -1222,14 +1299,13 @@ def claims_text(c: dict[str, Any]) -> str:
     c1, c2 = c["claim1"], c["claim2"]
     s = (
         f"claim 1: relay failure {_pct(c1['relay'])} vs reference {_pct(c1['reference'])} "
-        f"({_x(c1['ratio'])}) -> {'holds' if c1['holds'] else 'does not hold here'}"
+        f"({_x(c1['ratio'])}) -> {c1['verdict']}"
     )
     if "ratio" in c2:
         s += (
             f"\nclaim 2: relay failure SAC {_pct(c2['sac_relay'])} vs STA {_pct(c2['sta_relay'])} "
             f"({_x(c2['ratio'])} cut, paper ~3x); ordinary return SAC "
-            f"{c2['sac_return'][0]:.1f} vs STA {c2['sta_return'][0]:.1f} -> "
-            f"{'holds' if c2['holds'] else 'does not hold here'}"
+            f"{c2['sac_return'][0]:.1f} vs STA {c2['sta_return'][0]:.1f}"
         )
         st = c2.get("steady")
         if st is not None:
@@ -1237,6 +1313,9 @@ def claims_text(c: dict[str, Any]) -> str:
                 f"; steady agents only: SAC {_pct(st['sac']['relay'])} vs STA "
                 f"{_pct(st['sta']['relay'])} ({_x(st['ratio'])} cut)"
             )
+        if "cost" in c2:
+            s += f"; training cost STA {c2['cost']['ratio']:.2f}x SAC's"
+        s += f" -> {c2['verdict']}"
     else:
         s += "\nclaim 2: not measured (no SAC or STA relay results)"
     return s
@@ -1897,7 +1976,7 @@ class Study:
                     "is in-distribution for it."
                 )
                 lines.append("")
-            claims = claim_numbers(pairs, t4, self.algos, evaluation)
+            claims = claim_numbers(pairs, t4, self.algos, evaluation, training_cost(self.runs()))
             lines.append(claims_markdown(claims))
             if evaluation is not None:
                 rows = agent_rows(pairs, evaluation)

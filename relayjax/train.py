@@ -34,6 +34,7 @@ import functools
 import json
 import math
 import os
+import statistics
 import sys
 import time
 import uuid
@@ -590,6 +591,37 @@ def chunk_rows(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[st
 def read_metrics(run_dir: str | os.PathLike) -> list[dict[str, Any]]:
     path = Path(run_dir) / METRICS_FILE
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def chunk_times(run_dir: str | os.PathLike, seed: int | None = None) -> dict[str, Any]:
+    """What one seed's training chunks cost, from a run's metrics.jsonl: the median seconds of a
+    chunk without an evaluation (`chunk_s`), its env steps (`steps_per_chunk`, the seed's), the
+    median extra seconds of one with an evaluation (`eval_s`, None without any) and how many
+    plain intervals were timed (`chunks`). `seed`: the run's first seed by default.
+
+    A chunk's `wall_s` is stamped before the evaluation its row reports is played, so that
+    evaluation's seconds fall in the interval to the next row: the interval after a row with an
+    `eval_return` is the one with an evaluation in it (the final one is in none). The first
+    chunk's time (compilation) has no interval; intervals across a resume (compilation, a
+    replay refill) are outliers that the median passes over."""
+    rows = [r for r in read_metrics(run_dir) if r.get("wall_s") is not None]
+    if seed is None and rows:
+        seed = min(int(r["seed"]) for r in rows)
+    rows = sorted((r for r in rows if r["seed"] == seed), key=lambda r: r["chunk"])
+    plain, with_eval = [], []
+    for prev, r in zip(rows, rows[1:], strict=False):
+        (with_eval if prev.get("eval_return") is not None else plain).append(
+            (r["wall_s"] - prev["wall_s"], r["step"] - prev["step"])
+        )
+    if not plain:
+        raise ValueError(f"{run_dir}: no timed chunk without an evaluation; raise --steps")
+    chunk_s = statistics.median(t for t, _ in plain)
+    return {
+        "chunk_s": chunk_s,
+        "steps_per_chunk": statistics.median(n for _, n in plain),
+        "eval_s": statistics.median(t - chunk_s for t, _ in with_eval) if with_eval else None,
+        "chunks": len(plain),
+    }
 
 
 def plot_learning_curve(run_dir: str | os.PathLike, path: str | os.PathLike | None = None) -> Path:

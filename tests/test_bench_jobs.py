@@ -52,7 +52,7 @@ def test_xla_flags_bench_splits_chunks_with_and_without_an_evaluation(tmp_path):
     got = bench_xla_flags.chunk_times(tmp_path, seed=0)
     # chunk 1 (40 s: the compile) left out; intervals to chunks 2, 3, 5 plain; to 4 and 6 with
     # an evaluation
-    assert got == {"chunk_s": 3.0, "steps_per_chunk": 1000, "eval_s": 15.0}
+    assert got == {"chunk_s": 3.0, "steps_per_chunk": 1000, "eval_s": 15.0, "chunks": 3}
     (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]))
     with pytest.raises(ValueError, match="no timed chunk without an evaluation"):
         bench_xla_flags.chunk_times(tmp_path, seed=0)

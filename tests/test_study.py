@@ -393,6 +393,85 @@ def test_steady_relay_counts_only_test_agents_that_stand_from_d0():
     assert np.isnan(none["ratio"])
 
 
+def test_claim_verdicts_read_what_the_claims_words_ask():
+    holds, part, no = study.VERDICTS
+    # claim 1: above the reference in every row, and "far more often" (>= 2x over the groups)
+    assert study.claim1_verdict(13.36, every_row=True) == holds  # Walker2d's study
+    assert study.claim1_verdict(np.inf, every_row=True) == holds  # references of 0%
+    assert study.claim1_verdict(1.5, every_row=True) == part
+    assert study.claim1_verdict(3.0, every_row=False) == part
+    assert study.claim1_verdict(0.9, every_row=True) == no
+    assert study.claim1_verdict(np.nan, every_row=True) == no
+    # claim 2: "a large factor" (>= 2x) with the return kept, and no worse among steady agents
+    assert study.claim2_verdict(2.34, True, 4.00) == holds  # Hopper's study
+    assert study.claim2_verdict(1.23, True, 0.86) == part  # Walker2d's study
+    assert study.claim2_verdict(2.5, True, 0.86) == part  # the cut is the fragile agents'
+    assert study.claim2_verdict(2.5, True, np.nan) == holds  # no steady agents to ask
+    assert study.claim2_verdict(2.5, False, 3.0) == no  # the return was lowered
+    assert study.claim2_verdict(0.9, True, 2.0) == no
+    assert study.claim2_verdict(np.nan, True) == no
+
+
+def test_training_cost_times_each_methods_plain_chunks(tmp_path):
+    def run(name, walls, evals=()):
+        d = tmp_path / name
+        d.mkdir()
+        rows = [
+            {"seed": 7, "step": 500 * c, "chunk": c, "wall_s": w}
+            | ({"eval_return": 1.0} if c in evals else {})
+            for c, w in enumerate(walls, start=1)
+        ]
+        rows.append({"seed": 8, "step": 500, "chunk": 1, "wall_s": 0.0})  # a later seed: not read
+        (d / train.METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return d
+
+    runs = {
+        "sac": run("sac", [30.0, 32.0, 34.0, 36.0]),  # 2 s a chunk of 500 steps
+        "sta": run("sta", [30.0, 32.5, 45.0, 47.5], evals=(2,)),  # 2.5 s; the 10 s evaluation
+        "naive": run("naive", [30.0]),  # one chunk: nothing to time, left out
+        "td3": run("td3", [30.0, 31.0, 32.0]),  # not a Table 4 method
+    }
+    cost = study.training_cost(runs)
+    assert sorted(cost) == ["sac", "sta"]
+    assert cost["sac"]["s_per_kstep"] == pytest.approx(4.0)
+    assert cost["sta"]["s_per_kstep"] == pytest.approx(5.0)
+    assert cost["sta"]["eval_s"] == pytest.approx(10.0) and cost["sta"]["chunks"] == 2
+
+
+def test_claim_numbers_weigh_stranger_groups_and_give_verdicts():
+    pairs, evaluation = _hand_made_pairs()
+    cols = ["sac", "sta"]
+    relay_table = ablations.table_from_pairs(
+        "table4",
+        "relay failure rate (%)",
+        pairs,
+        [(study.LABELS[c], lambda p, c=c: p["test_group"] == c, "failure_rate") for c in cols],
+        row_order=["ppo", "td3"],
+    )
+    same = {"return": (100.0, 10.0, 2), "failure": (0.0, 0.0, 2)}
+    t4 = study.Table4(cols, {"sac": same, "sta": same}, relay_table)
+    cost = {"sac": {"s_per_kstep": 0.5}, "sta": {"s_per_kstep": 0.55}}
+    c = study.claim_numbers(pairs, t4, ["sac"], evaluation, cost)
+    c1, c2 = c["claim1"], c["claim2"]
+    # SAC test agents: PPO stranger (0.4, 0.9, 1.0), TD3 strangers (0.2, 0.8, 1.0, 0.6); the
+    # one reference (sac_s0 on its own states, 0.9) is above both groups' relay failure
+    assert c1["relay"] == pytest.approx((2.3 / 3 + 2.6 / 4) / 2)
+    assert c1["reference"] == pytest.approx(0.9)
+    assert not c1["every_row"] and c1["verdict"] == study.VERDICTS[2] and not c1["holds"]
+    # STA: 0.2 from the PPO stranger, 0.1 from the TD3 one; steady agents 0.4 vs 0.15
+    assert c2["sac_relay"] == pytest.approx(c1["relay"]) and c2["sta_relay"] == pytest.approx(0.15)
+    assert c2["steady"]["ratio"] == pytest.approx(0.4 / 0.15)
+    assert c2["verdict"] == study.VERDICTS[0] and c2["holds"]
+    md, text = study.claims_markdown(c), study.claims_text(c)
+    assert "Claim 1 (every row, and at least 2x over the groups): **does not hold**" in md
+    assert "**holds**." in md and text.endswith("training cost STA 1.10x SAC's -> holds")
+    assert c2["cost"]["ratio"] == pytest.approx(1.1) and "STA **1.10x** SAC's" in md
+    lowered = {"return": (50.0, 10.0, 2), "failure": (0.0, 0.0, 2)}  # STA below SAC by > std
+    t4 = study.Table4(cols, {"sac": same, "sta": lowered}, relay_table)
+    c2 = study.claim_numbers(pairs, t4, ["sac"], evaluation)["claim2"]
+    assert not c2["keeps_return"] and c2["verdict"] == study.VERDICTS[2]
+
+
 def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp_path):
     tree, rng = tmp_path / "tree", np.random.default_rng(1)
     files = {"study.json": rng.bytes(1000), "matrix/pairs/p.npz": rng.bytes(60_000)}
