@@ -19,10 +19,15 @@ afresh autotunes again.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import jax
+from jax import monitoring
 
 ENV_VAR = "RELAYJAX_JAX_CACHE"
 MIN_COMPILE_SECONDS = 1.0  # cheaper programs are not worth a disk read
@@ -60,3 +65,55 @@ def enable(path: str | os.PathLike) -> bool:
     # no XLA sub-caches: their paths would go into every entry's key (see the module docstring)
     jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     return True
+
+
+# JAX's monitoring events for the persistent cache (jax._src.compiler / compilation_cache): a
+# compile that consulted the cache, a program loaded from it, a program compiled and written
+_EVENTS = {
+    "/jax/compilation_cache/compile_requests_use_cache": "requests",
+    "/jax/compilation_cache/cache_hits": "hits",
+    "/jax/compilation_cache/cache_misses": "writes",
+}
+_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
+
+
+@dataclasses.dataclass
+class CacheUse:
+    """What the persistent cache did while `counting` was open."""
+
+    requests: int = 0  # compiles that consulted the cache
+    hits: int = 0  # programs loaded from it instead of compiled
+    writes: int = 0  # programs compiled and written (those under MIN_COMPILE_SECONDS are not)
+    saved_s: float = 0.0  # compile seconds the hits saved, as JAX estimates them
+
+    def summary(self) -> str:
+        return (
+            f"compile cache: {self.hits} of {self.requests} programs loaded from it (about "
+            f"{self.saved_s:.0f} s of compiling saved), {self.requests - self.hits} compiled, "
+            f"{self.writes} of them written"
+        )
+
+
+@contextlib.contextmanager
+def counting() -> Iterator[CacheUse]:
+    """Count the persistent cache's hits and writes in this process while the block runs (a
+    CLI prints `summary()` at its end: whether a carried cache served a fresh machine is
+    otherwise invisible). Programs compiled in child processes are not counted."""
+    use = CacheUse()
+
+    def on_event(event: str, **_: Any) -> None:
+        field = _EVENTS.get(event)
+        if field is not None:
+            setattr(use, field, getattr(use, field) + 1)
+
+    def on_duration(event: str, duration_secs: float, **_: Any) -> None:
+        if event == _SAVED_EVENT:
+            use.saved_s += duration_secs
+
+    monitoring.register_event_listener(on_event)
+    monitoring.register_event_duration_secs_listener(on_duration)
+    try:
+        yield use
+    finally:
+        monitoring.unregister_event_listener(on_event)
+        monitoring.unregister_event_duration_listener(on_duration)

@@ -903,20 +903,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = protocol_from_args(args, base)
         if args.max_batch < 1:
             raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
-        result = relay_matrix(
-            args.agents,
-            args.out,
-            protocol,
-            test_only=args.test_only,
-            group_by=parse_group_by(args.group_by),
-            keep_bad_strangers=args.keep_bad_strangers,
-            max_batch=args.max_batch,
-            agents_per_call=args.agents_per_call,
-            progress=not args.no_progress,
-        )
+        with compile_cache.counting() as cache_use:
+            result = relay_matrix(
+                args.agents,
+                args.out,
+                protocol,
+                test_only=args.test_only,
+                group_by=parse_group_by(args.group_by),
+                keep_bad_strangers=args.keep_bad_strangers,
+                max_batch=args.max_batch,
+                agents_per_call=args.agents_per_call,
+                progress=not args.no_progress,
+            )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    if compile_cache.current_dir() is not None:
+        print(cache_use.summary())
     print(result.failure.markdown())
     print(f"wrote {args.out}/pairs.csv, matrix_*.md/.tex/.csv, heatmap_failure.png")
     return 0

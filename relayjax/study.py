@@ -2269,10 +2269,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         if args.from_bundle:
             unpack_bundle(bundle_head(bundle_paths(args.from_bundle)), Path(args.out), study.log)
-        res = study.run()
+        with compile_cache.counting() as cache_use:
+            res = study.run()
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    if compile_cache.current_dir() is not None:
+        print(cache_use.summary())
     if res.claims is not None:
         print(claims_text(res.claims))
     if res.report is not None:

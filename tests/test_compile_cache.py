@@ -84,19 +84,27 @@ from relayjax import compile_cache
 compile_cache.enable(sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-jax.jit(lambda x: jnp.sin(x) @ x.T + 1.0)(jnp.ones((8, 8))).block_until_ready()
+with compile_cache.counting() as use:
+    jax.jit(lambda x: jnp.sin(x) @ x.T + 1.0)(jnp.ones((8, 8))).block_until_ready()
+print((use.requests, use.hits, use.writes))
 print(sorted(p.name for p in Path(sys.argv[1]).glob("jit_*")))
 """
 
 
-def _entries(cache: Path) -> list[str]:
+def _run_child(cache: Path) -> tuple[tuple[int, int, int], list[str]]:
+    """(requests, hits, writes) that `counting` saw, and the cache's entries after."""
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, str(cache)],
         check=True,
         capture_output=True,
         text=True,
     ).stdout
-    return ast.literal_eval(out.strip().splitlines()[-1])
+    counts, entries = out.strip().splitlines()[-2:]
+    return ast.literal_eval(counts), ast.literal_eval(entries)
+
+
+def _entries(cache: Path) -> list[str]:
+    return _run_child(cache)[1]
 
 
 def test_a_cache_moved_elsewhere_still_hits(tmp_path):
@@ -108,3 +116,18 @@ def test_a_cache_moved_elsewhere_still_hits(tmp_path):
     assert any(e.startswith("jit__lambda-") for e in first)
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     assert _entries(tmp_path / "b") == first  # a hit writes no new entry
+
+
+def test_counting_tells_a_hit_from_a_compile(tmp_path):
+    """What a CLI prints at its end: a cold cache compiles and writes the program, a warm one
+    (here a copy, as a bundle carries it) loads it."""
+    (requests, hits, writes), _ = _run_child(tmp_path / "a")
+    assert requests >= 1 and hits == 0 and writes >= 1
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    (requests, hits, writes), _ = _run_child(tmp_path / "b")
+    assert hits == requests >= 1 and writes == 0
+    use = compile_cache.CacheUse(requests=3, hits=2, writes=1, saved_s=41.6)
+    assert use.summary() == (
+        "compile cache: 2 of 3 programs loaded from it (about 42 s of compiling saved), "
+        "1 compiled, 1 of them written"
+    )
