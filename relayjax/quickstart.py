@@ -25,8 +25,11 @@ from typing import Any
 
 from relayjax import compile_cache, relay_matrix, sharding, train
 from relayjax.relay import Protocol
+from relayjax.sources import SMALL_STA_ARGS
 
-METHODS = (("sac", {}), ("sta", {"sta": True}))
+# STA at the sizes of a CPU run (sources.SMALL_STA_ARGS): with the paper's it would not restart
+# from its pool within the quick start's 20k steps
+METHODS = (("sac", {}), ("sta", {"sta": True, **SMALL_STA_ARGS}))
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

@@ -15,7 +15,7 @@ from relayjax import zoo
 from relayjax.envs import Env
 from relayjax.naive import NaiveSource
 from relayjax.rollout import D0Source, ResetSource
-from relayjax.sta import CHOICES, SCORES, STASource
+from relayjax.sta import CHOICES, EVICTIONS, SCORES, STASource
 
 # gamma (candidates need score * gamma >= omega_max): the paper's 1.0 for Humanoid and 1.6 for
 # Walker2d / Hopper (appendix A, Table C). Ant was not tried by the paper; ours is 1.6: Ant
@@ -30,13 +30,26 @@ _STA_FLAGS: dict[str, tuple[Any, str]] = {
     "sta_eta": (0.75, "eta"),
     "sta_candidates": (5, "num_candidates"),
     "sta_gamma": (None, "gamma"),
-    "sta_min_pool": (1000, "min_pool"),
-    "sta_choice": ("q", "choice"),
+    "sta_min_pool": (2000, "min_pool"),
+    "sta_choice": ("q_rate", "choice"),
     "sta_score": ("sum", "score"),
     "sta_epoch_env_steps": (4000, "epoch_env_steps"),
     "sta_history": (65536, "history"),
     "sta_stride": (1, "stride"),
     "sta_avg_horizon": (None, "avg_horizon"),
+    "sta_sample_prob": (None, "sample_prob"),
+    "sta_skip_first": (10, "skip_first"),
+    "sta_evict": ("reservoir", "evict"),
+    "sta_rescore": (None, "rescore"),
+}
+# STA constants scaled down for the 'tiny' / 'cpu' presets: with the paper's (2000 eligible rows,
+# 4000-step epochs, about one state in 50 kept) a run of a few thousand steps would never
+# restart from the pool.
+SMALL_STA_ARGS = {
+    "sta_min_pool": 32,
+    "sta_epoch_env_steps": 200,
+    "sta_capacity": 8192,
+    "sta_sample_prob": 1.0,
 }
 _POOL_FLAGS = {"pool_p0": 0.9, "pool_steps": 100}
 _NAIVE_FLAGS = {"naive_eta": 0.75}
@@ -81,8 +94,8 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="STA pool rows per seed, a FIFO ring (default 100000; a Humanoid state is 1.6 KB, "
-        "so 164 MB per seed, Hopper 25 MB)",
+        help="STA pool rows per seed (default 100000; a Humanoid state is 1.6 KB, so 164 MB per "
+        "seed, Hopper 25 MB); see --sta-evict for a full pool",
     )
     g.add_argument(
         "--sta-lambda",
@@ -104,7 +117,7 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N_C",
-        help="STA: candidates drawn per restart, the one with the lowest value is used (default 5)",
+        help="STA: candidates drawn per restart, one of them chosen by --sta-choice (default 5)",
     )
     g.add_argument(
         "--sta-gamma",
@@ -119,14 +132,15 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="STA: no pool restart until N rows are candidates (default 1000)",
+        help="STA: no pool restart until N rows are candidates (default 2000, the authors' "
+        "code: half of its 4000-state trajectory buffer)",
     )
     g.add_argument(
         "--sta-choice",
         choices=CHOICES,
         default=None,
-        help="STA: pick the candidate with the lowest value (q, default) or the lowest value "
-        "divided by its score rate (q_rate, the original code's variant)",
+        help="STA: pick the candidate with the lowest value divided by its score rate (q_rate, "
+        "default: the authors' code, their rule 3) or the lowest value (q, the paper's text)",
     )
     g.add_argument(
         "--sta-score",
@@ -167,6 +181,37 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         metavar="H",
         help="STA --sta-score avg: a state is scored at its segment's end or after H steps "
         "(default the episode length, which never binds)",
+    )
+    g.add_argument(
+        "--sta-sample-prob",
+        type=float,
+        default=None,
+        metavar="P",
+        help="STA: chance that a scored state may enter the pool (default 1/lambda: the authors "
+        "keep about one random state per lambda steps, so the pool spans the whole run; 1 keeps "
+        "every state)",
+    )
+    g.add_argument(
+        "--sta-skip-first",
+        type=int,
+        default=None,
+        metavar="N",
+        help="STA: the first N states of every episode or pool segment never enter the pool "
+        "(default 10, the authors' code)",
+    )
+    g.add_argument(
+        "--sta-evict",
+        choices=EVICTIONS,
+        default=None,
+        help="STA, a full pool: reservoir (default: dead rows first, then reservoir sampling, so "
+        "old states stay represented) or fifo (overwrite the oldest row)",
+    )
+    g.add_argument(
+        "--sta-rescore",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="STA: after a pool segment, raise its row's score to what the segment earned "
+        "(default on for --sta-score sum, the authors' code; off for avg)",
     )
     g.add_argument(
         "--naive-eta",
@@ -213,6 +258,8 @@ def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
                 kw[key] = default if value is None else value
             if kw["gamma"] is None:
                 kw["gamma"] = DEFAULT_GAMMA.get(env.name, 1.0)
+            if kw["rescore"] is None:
+                kw["rescore"] = kw["score"] == "sum"
             src = STASource.for_env(
                 env,
                 p0=pool["pool_p0"],

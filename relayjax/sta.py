@@ -14,13 +14,15 @@ plan (before the env step), for every env, whether or not it will end:
   1. eligible pool rows: score * gamma >= omega_max (omega_max = largest omega seen so far);
   2. draw N_c candidates uniformly among them (with replacement: the eligible set is normally far
      larger than N_c, and sampling with replacement is one cumsum + searchsorted over the pool);
-  3. evaluate value_fn on the B * N_c candidate observations and keep the lowest ('q'), or the
-     lowest value divided by the candidate's score rate ('q_rate', the original code's variant);
+  3. evaluate value_fn on the B * N_c candidate observations and keep the lowest value divided
+     by the candidate's score rate ('q_rate', the default: the authors' rule 3), or the lowest
+     value ('q', the paper's text);
   4. use the pool with probability p0, once at least `min_pool` rows are eligible; the segment
      then lasts L_r steps and its cut is a truncation (bootstrapped by the learner, see resets).
 observe (after the env step): every k-th state of every env enters the history; once lambda
-rewards after it are known it gets its score, and it is admitted to the pool if score > omega. At
-the end of each epoch omega is recomputed from that epoch's scores.
+rewards after it are known it gets its score, and, if drawn (probability keep_prob, default
+1 / lambda), it is admitted to the pool when score > omega. A segment started from the pool
+re-scores its row. At the end of each epoch omega is recomputed from that epoch's scores.
 
 Design choices
 --------------
@@ -52,12 +54,21 @@ Epoch. `epoch_env_steps` env steps (Spinning Up's 4000), i.e. ceil(4000 / B) col
   the first ones), so that a fraction eta of them lies above it; omega_max = the largest omega so
   far. During the first epoch there is no omega yet and nothing is admitted. An epoch that scored
   no state leaves omega unchanged.
-Replacement: FIFO ring. Once the pool is full each admitted state overwrites the oldest row. omega
-  rises as the agent improves, so the oldest rows are mostly the ones that fell below
-  omega_max / gamma and can no longer be candidates anyway; the pool stays a window over the
-  agent's recent own trajectories; and insertion costs one scatter of the admitted rows, where
-  replace-lowest-score would need a top-k over the whole pool every step and would keep stale,
-  easy, high-score states forever.
+Sampling and replacement. A scored state is drawn for admission with probability keep_prob
+  (default 1 / lambda: the authors store int(len / lambda) random states of each episode or pool
+  segment), and the first `skip_first` = 10 states of every segment are never candidates (their
+  draws start at index 10). So the pool fills slowly and spans the whole run: about 1.5% of a
+  run's states pass both draws, 30k rows for Walker2d's 2M steps, well inside the default
+  capacity. Once it is full, 'reservoir' (default) writes over dead rows first (score * gamma <
+  omega_max: omega_max never falls, so these can never be candidates again; the authors replace
+  such a row when they find one) and otherwise keeps the n-th admitted state with probability
+  C / n at a uniform row, so that old states stay represented. 'fifo' (the earlier default)
+  overwrites the oldest row: with every state admitted the pool was a window over the latest
+  few percent of training. `metrics` report the admission step of the oldest and the median row.
+Re-scoring ('sum' only). Once a segment started from pool row i has lasted lambda - 1 steps, the
+  row's score becomes max(its score, the segment's first lambda - 1 rewards), as the authors do
+  after each pool segment; a row replaced in the meantime is left alone (its admission step no
+  longer matches).
 Statistics (`metrics`) are those of the latest completed epoch: the fraction of segment starts
   that came from the pool (starts are seen at their first step), states scored / admitted, and the
   mean value of the chosen candidates vs all candidates, over the plans made for every env while
@@ -65,6 +76,29 @@ Statistics (`metrics`) are those of the latest completed epoch: the fraction of 
   distribution as over the pool starts alone). `plan` returns only a ResetPlan and cannot record
   anything: the collector calls `plan_and_update`, the optional extension of the reset-source
   protocol documented in `relayjax.rollout`.
+
+Where the paper's text and the authors' code differ
+---------------------------------------------------
+Defaults follow the code that produced the paper's tables: lan-lc/spinningup,
+spinup/algos/pytorch/gsac/gsac2.py, run as `launcher_gsac2.py` with the names its evaluation
+notebook (eval_gsac.ipynb) reads, e.g. `Walker2d-v3_gsac3_tttr75_sn5_sr3_owr16` (eta 0.75,
+N_c 5, choice rule 3, gamma 1.6).
+- Choice (paper sec. 3.2: "the lowest Q(s, pi(s))"; gsac2.py `CheckPoint.get_sample_score`,
+  rule 3, the largest -Q / (100 * score / lambda)): 'q_rate', the lowest Q / (score / lambda),
+  the same order for positive scores; 'q' is the text's rule.
+- Pool contents (the paper leaves it open; gsac2.py `update_check_points`): int(len / lambda)
+  random states per segment, from its 10th state on, kept for the whole run; see above.
+- Re-scoring (not in the paper; gsac2.py `update_check_points` on `old_id`): see above.
+- Start of pool restarts: the code waits for 0.5 * 4000 = 2000 stored states
+  (`start_sample_ratio`, `traj_buf_size`); `min_pool` = 2000 counts eligible rows.
+- Kept from our earlier reading, not the code (stated so that a reader can weigh them):
+  omega is the (1 - eta) quantile of the latest epoch's state scores, where the code compares a
+  state's mean reward over lambda steps with the 25% quantile of the mean reward of the latest
+  40 episodes or segments (and starts omega_max at 2.0 reward per step); candidates are N_c
+  draws among eligible rows, where the code makes 3 * N_c draws from the whole pool and keeps
+  the eligible ones, up to N_c; p0 = 0.9, the code's 1000 / (1000 + L_r) = 0.909. The code reads
+  Q at the observation one step before the stored state (its `trajs` pair a state with the
+  observation the step was taken from); we read it at the state's own observation.
 """
 
 from __future__ import annotations
@@ -86,31 +120,42 @@ ValueFn = Callable[[jax.Array], jax.Array]
 Layout = tuple[tuple[str, tuple[int, ...], str], ...]
 
 SCORES = ("sum", "avg")
-CHOICES = ("q", "q_rate")
+CHOICES = ("q_rate", "q")
+EVICTIONS = ("reservoir", "fifo")
 SNAPSHOT_FIELDS = tuple(f.name for f in dataclasses.fields(Snapshot))
 
 
 @struct.dataclass
 class Pool:
-    """The state pool S_STA, capacity C. Row i is in use iff i < size (FIFO ring, write at ptr)."""
+    """The state pool S_STA, capacity C. Row i is in use iff i < size (rows fill in order; once
+    full, admitted states replace rows as `STASource.evict` says)."""
 
     snap: Snapshot  # [C] (snap.obs [C, obs_size] is what value_fn sees)
     score: jax.Array  # [C] float32
     epoch: jax.Array  # [C] int32: epoch in which the row was admitted
-    step: jax.Array  # [C] int32: collector step at which the row was admitted
+    step: jax.Array  # [C] int32: the seed's env steps (all its envs) when the row was admitted
     size: jax.Array  # [] int32
-    ptr: jax.Array  # [] int32: next row to write
+    ptr: jax.Array  # [] int32: next row to write ('fifo')
+    seen: jax.Array  # [] float32: states admitted so far, kept or not ('reservoir')
 
 
 @struct.dataclass
 class History:
     """States waiting for their score, P rows; with B envs, block j = rows [j*B, (j+1)*B) holds
-    one state of each env (env = row % B), written at collector step t0."""
+    one state of each env (env = row % B), written at collector step t0.
+
+    The last five arrays are per-env slots for re-scoring, indexed by env in their first B rows
+    (P >= B always holds, see `STASource.geometry`), so that no array's size depends on B."""
 
     snap: Snapshot  # [P]
     acc: jax.Array  # [P] float32: sum of rewards since the state (its own reward included)
     alive: jax.Array  # [P] bool: still waiting (its segment has not ended, not yet scored)
     t0: jax.Array  # [P] int32: collector step at which the row was written
+    origin: jax.Array  # [P] int32: 1 + the pool row the env's segment started from, 0: none
+    stamp: jax.Array  # [P] int32: that row's `Pool.step` then (a row replaced since differs)
+    racc: jax.Array  # [P] float32: rewards of the env's segment so far
+    next_origin: jax.Array  # [P] int32: `origin` of the env's next segment if it ends now
+    next_stamp: jax.Array  # [P] int32
 
 
 @struct.dataclass
@@ -123,7 +168,9 @@ class Stats:
     value_chosen: jax.Array  # sum over those plans of the chosen candidate's value
     value_candidates: jax.Array  # sum over those plans of the mean value of the N_c candidates
     scored: jax.Array  # states that received a score
+    sampled: jax.Array  # of which drawn for admission (`sample_prob`)
     admitted: jax.Array  # of which admitted to the pool
+    rescored: jax.Array  # pool rows whose score a pool segment raised
     dropped: jax.Array  # scored states beyond what one step can admit ('avg' bursts)
 
 
@@ -145,6 +192,7 @@ class STAState:
     cur: Stats  # current epoch
     last: Stats  # latest completed epoch (what metrics() reports)
     plan_token: jax.Array  # [] float32: made from what the latest plan read (see observe)
+    key: jax.Array  # PRNG key of the admission draws and of reservoir replacement
 
 
 def snapshot_layout(env: Env) -> Layout:
@@ -191,13 +239,17 @@ class STASource:
     num_candidates: int = 5  # N_c
     gamma: float = 1.0  # candidates need score * gamma >= omega_max
     segment_steps: int = 100  # L_r: length of a segment started from the pool
-    min_pool: int = 1000  # least number of eligible rows before any pool start
-    choice: str = "q"  # 'q' lowest value, 'q_rate' lowest value / score rate
+    min_pool: int = 2000  # least number of eligible rows before any pool start
+    choice: str = "q_rate"  # 'q_rate' lowest value / score rate (the code), 'q' lowest value
     score: str = "sum"  # 'sum' next-lambda reward sum, 'avg' average reward to segment end
     epoch_env_steps: int = 4000  # env steps (all envs together) per epoch
     history: int = 65536  # P: rows of states waiting for their score
     stride: int = 1  # least k (raised at trace time so that the history fits)
     horizon: int = 50  # steps a state waits at most: lambda ('sum'), avg_horizon ('avg')
+    sample_prob: float | None = None  # chance that a scored state may be admitted; None: 1/lambda
+    skip_first: int = 10  # the first states of every segment are never candidates
+    evict: str = "reservoir"  # a full pool: 'reservoir' (dead rows first) or 'fifo'
+    rescore: bool = True  # raise a row's score by what its pool segment earned ('sum' only)
 
     @classmethod
     def for_env(cls, env: Env, *, avg_horizon: int | None = None, **kwargs: Any) -> STASource:
@@ -205,6 +257,7 @@ class STASource:
         score = kwargs.get("score", "sum")
         if score == "avg":
             horizon = int(avg_horizon or env.episode_length)
+            kwargs.setdefault("rescore", False)  # re-scoring is defined for the 'sum' score
         else:
             _check(avg_horizon is None, "avg_horizon applies only to score 'avg'")
             horizon = int(kwargs.get("lam", 50))
@@ -234,6 +287,19 @@ class STASource:
         _check(self.horizon >= 1, f"horizon must be >= 1, got {self.horizon}")
         if self.score == "sum":
             _check(self.horizon == self.lam, f"score 'sum' needs horizon == lambda ({self.lam})")
+        _check(
+            self.evict in EVICTIONS,
+            f"evict {self.evict!r}; choose one of {', '.join(EVICTIONS)}",
+        )
+        _check(
+            self.sample_prob is None or 0.0 < self.sample_prob <= 1.0,
+            f"sample_prob must be in (0, 1], got {self.sample_prob}",
+        )
+        _check(self.skip_first >= 0, f"skip_first must be >= 0, got {self.skip_first}")
+        _check(
+            not (self.rescore and self.score != "sum"),
+            "rescore needs score 'sum' (the authors re-score the lambda-step sum)",
+        )
         names = tuple(n for n, _, _ in self.layout)
         _check(names == SNAPSHOT_FIELDS, f"layout fields {names}, expected {SNAPSHOT_FIELDS}")
 
@@ -281,7 +347,9 @@ class STASource:
             f"{self.history} rows = {mib(m['history'])} per seed; score {self.score} (horizon "
             f"{self.horizon}), eta {self.eta}, gamma {self.gamma}, N_c {self.num_candidates}, "
             f"choice {self.choice}, p0 {self.p0}, L_r {self.segment_steps}, min {self.min_pool}, "
-            f"epoch {self.epoch_env_steps} env steps"
+            f"epoch {self.epoch_env_steps} env steps; admits 1 in {1 / self.keep_prob:.3g} scored "
+            f"states, skipping each segment's first {self.skip_first}; eviction {self.evict}; "
+            f"re-scoring {'on' if self.rescore else 'off'}"
         )
         if num_envs is not None:
             g = self.geometry(num_envs)
@@ -294,14 +362,23 @@ class STASource:
         return Snapshot(**{n: jnp.zeros(lead + s, d) for n, s, d in self.layout})
 
     def init(self, key: jax.Array) -> STAState:
-        """An empty pool and history (the key is unused: STA starts deterministic)."""
-        del key
+        """An empty pool and history; `key` drives admission sampling and replacement."""
         c, p = self.capacity, self.history
         zf = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
         zi = lambda *shape: jnp.zeros(shape, jnp.int32)  # noqa: E731
         return STAState(
-            pool=Pool(self._zeros((c,)), zf(c), zi(c), zi(c), zi(), zi()),
-            hist=History(self._zeros((p,)), zf(p), jnp.zeros((p,), bool), zi(p)),
+            pool=Pool(self._zeros((c,)), zf(c), zi(c), zi(c), zi(), zi(), zf()),
+            hist=History(
+                self._zeros((p,)),
+                zf(p),
+                jnp.zeros((p,), bool),
+                zi(p),
+                zi(p),
+                zi(p),
+                zf(p),
+                zi(p),
+                zi(p),
+            ),  # fmt: skip
             step=zi(),
             epoch=zi(),
             omega=jnp.asarray(jnp.inf, jnp.float32),
@@ -311,7 +388,13 @@ class STASource:
             cur=_zero_stats(),
             last=_zero_stats(),
             plan_token=zf(),
+            key=key,
         )
+
+    @property
+    def keep_prob(self) -> float:
+        """Chance that a scored state is drawn for admission: `sample_prob`, or 1 / lambda."""
+        return float(self.sample_prob) if self.sample_prob is not None else 1.0 / self.lam
 
     def eligible(self, state: STAState) -> jax.Array:
         """[C] bool: pool rows that may be candidates (in use and score * gamma >= omega_max)."""
@@ -344,10 +427,7 @@ class STASource:
         obs = pool.snap.obs[idx]  # [B, N_c, O]
         values = value_fn(obs.reshape((b * nc,) + obs.shape[2:])).reshape(b, nc)
         values = jnp.where(jnp.isnan(values), jnp.inf, values).astype(jnp.float32)
-        rank = values
-        if self.choice == "q_rate":
-            rate = pool.score[idx] / (self.lam if self.score == "sum" else 1.0)
-            rank = jnp.where(rate > 0, values / jnp.where(rate > 0, rate, 1.0), jnp.inf)
+        rank = choice_rank(self.choice, values, pool.score[idx], self.lam, self.score)
         best = jnp.argmin(rank, axis=1)
         rows = jnp.arange(b)
         chosen = idx[rows, best]
@@ -375,9 +455,17 @@ class STASource:
         # Humanoid; an optimization_barrier does not help, XLA removes it before). The token is
         # computed from everything read here; observe() makes its writes depend on it.
         token = jnp.sum(jnp.where(jnp.isfinite(v_best), v_best, 0.0))
-        for leaf in jax.tree.leaves(plan.snapshot):
+        # where each env's next segment comes from, if it ends at this step (for re-scoring)
+        stamps = pool.step[chosen]
+        for leaf in [*jax.tree.leaves(plan.snapshot), stamps]:
             token = token + jnp.sum(leaf.astype(jnp.float32))
-        return plan, state.replace(cur=cur, plan_token=token)
+        hist = state.hist
+        put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
+        hist = hist.replace(
+            next_origin=put(hist.next_origin, jnp.where(use, chosen + 1, 0).astype(jnp.int32)),
+            next_stamp=put(hist.next_stamp, stamps),
+        )
+        return plan, state.replace(cur=cur, plan_token=token, hist=hist)
 
     def observe(self, source_state: STAState, prev: Snapshot, trans: Transition) -> STAState:
         """Take in one vectorised step: prev = snapshots [B] of the states the actions were taken
@@ -392,10 +480,11 @@ class STASource:
         reward = trans.reward.astype(jnp.float32)
 
         # 1. every k-th step each env's state enters block j of the history; the first state of
-        # a pool segment is a copy of a pool row, so it waits for nothing
+        # a pool segment is a copy of a pool row, so it waits for nothing, and no segment's first
+        # `skip_first` states are candidates (prev is the segment's state ep_length - 1)
         write = (c % k) == 0
         j = (c // k) % s
-        fresh = ~(trans.from_pool & (trans.ep_length == 1))
+        fresh = ~(trans.from_pool & (trans.ep_length == 1)) & (trans.ep_length > self.skip_first)
 
         def put(buf: jax.Array, x: jax.Array) -> jax.Array:
             x = x.astype(buf.dtype)
@@ -444,10 +533,18 @@ class STASource:
             cand_score = (acc_b / jnp.maximum(n, 1.0)).reshape(-1)[sel]
             cand_snap = jax.tree.map(lambda x: x[sel], snap)
 
-        # 4. admission to the pool (FIFO ring), after this step's plan has read it
-        admit = cand_mask & (cand_score > state.omega)
-        admit = _after(admit, state.plan_token)
-        pool = self._insert(state.pool, cand_snap, cand_score, admit, state.epoch, c)
+        # 4. admission to the pool, after this step's plan has read it: a scored state is drawn
+        # with probability keep_prob (the authors keep about one state per lambda steps)
+        key, k_draw, k_evict = jax.random.split(state.key, 3)
+        drawn = cand_mask & (jax.random.uniform(k_draw, cand_mask.shape) < self.keep_prob)
+        admit = _after(drawn & (cand_score > state.omega), state.plan_token)
+        hist_slots, pool, rescored, read = self._rescore(
+            hist, state.pool, reward, trans, _after(jnp.ones((), bool), state.plan_token)
+        )
+        admit = _after(admit, read)  # the pool's writes after the re-scoring's reads too
+        pool = self._insert(
+            pool, cand_snap, cand_score, admit, state.epoch, c * b, state.omega_max, k_evict
+        )
 
         # 5. scores of this epoch, for the next omega
         scores, count = _append(state.epoch_scores, state.epoch_count, cand_score, cand_mask)
@@ -460,23 +557,60 @@ class STASource:
             starts=cur.starts + f(start),
             pool_starts=cur.pool_starts + f(start & trans.from_pool),
             scored=cur.scored + f(cand_mask),
+            sampled=cur.sampled + f(drawn),
             admitted=cur.admitted + f(admit),
+            rescored=cur.rescored + rescored,
             dropped=cur.dropped + dropped,
         )
         state = state.replace(
             pool=pool,
-            hist=History(
-                snap,
-                unblock(hist.acc, acc_b),
-                unblock(hist.alive, alive_b),
-                unblock(hist.t0, t0_b),
+            hist=hist_slots.replace(
+                snap=snap,
+                acc=unblock(hist.acc, acc_b),
+                alive=unblock(hist.alive, alive_b),
+                t0=unblock(hist.t0, t0_b),
             ),
             epoch_scores=scores,
             epoch_count=count,
             cur=cur,
             step=c + 1,
+            key=key,
         )
         return self._maybe_close_epoch(state, g.epoch_steps)
+
+    def _rescore(
+        self, hist: History, pool: Pool, reward: jax.Array, trans: Transition, gate: jax.Array
+    ) -> tuple[History, Pool, jax.Array, jax.Array]:
+        """The authors' re-scoring: once a segment started from pool row i has lasted
+        lambda - 1 steps, score_i = max(score_i, its first lambda - 1 rewards) (gsac2.py's
+        `update_check_points` sums the segment's first lambda rewards of which the first, the
+        restored state's own, is recorded as 0). Unless `rescore`, only the slots move on."""
+        b, cap = int(reward.shape[0]), self.capacity
+        first = lambda x: x[:b]  # noqa: E731
+        origin, stamp = first(hist.origin), first(hist.stamp)
+        racc = first(hist.racc) + reward
+        rescored = read = jnp.zeros((), jnp.float32)
+        if self.rescore and self.lam >= 2:
+            row = jnp.maximum(origin - 1, 0)
+            row_step, row_score = pool.step[row], pool.score[row]
+            read = jnp.sum(row_step.astype(jnp.float32)) + jnp.sum(
+                jnp.where(jnp.isfinite(row_score), row_score, 0.0)
+            )
+            hit = (origin > 0) & (trans.ep_length == self.lam - 1) & (row_step == stamp)
+            hit = _after(hit & gate, read)  # the scatter after its own gathers (see plan)
+            raised = hit & (racc > row_score)
+            pos = _unique_rows(jnp.where(raised, row, cap), cap)
+            new = jnp.maximum(racc, row_score)
+            pool = pool.replace(score=pool.score.at[pos].set(new, mode="drop"))
+            rescored = jnp.sum(raised.astype(jnp.float32))
+        done = trans.done
+        put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
+        hist = hist.replace(
+            origin=put(hist.origin, jnp.where(done, first(hist.next_origin), origin)),
+            stamp=put(hist.stamp, jnp.where(done, first(hist.next_stamp), stamp)),
+            racc=put(hist.racc, jnp.where(done, 0.0, racc)),
+        )
+        return hist, pool, rescored, read
 
     def _insert(
         self,
@@ -486,21 +620,56 @@ class STASource:
         admit: jax.Array,
         epoch: jax.Array,
         step: jax.Array,
+        omega_max: jax.Array,
+        key: jax.Array,
     ) -> Pool:
+        """Write the admitted states [M] into the pool: free rows first; once full, 'fifo'
+        overwrites the oldest rows, 'reservoir' first the dead rows (score * gamma < omega_max:
+        omega_max never falls, so they can never be candidates again), then, for the n-th state
+        admitted in the run, a uniform row with probability C / n (reservoir sampling: every
+        state admitted so far is equally likely to be in the pool, old ones too)."""
         cap = self.capacity
         rank = jnp.cumsum(admit.astype(jnp.int32)) - 1
-        keep = admit & (rank < cap)  # more admissions than rows in one step: keep the first C
-        n_new = jnp.sum(keep.astype(jnp.int32))
-        pos = jnp.where(keep, (pool.ptr + rank) % cap, cap)  # index cap = out of bounds: dropped
+        n_adm = jnp.sum(admit.astype(jnp.int32))
+        if self.evict == "fifo":
+            keep = admit & (rank < cap)  # more admissions than rows in one step: keep the first C
+            n_new = jnp.sum(keep.astype(jnp.int32))
+            pos = jnp.where(keep, (pool.ptr + rank) % cap, cap)  # cap = out of bounds: dropped
+            ptr = (pool.ptr + n_new) % cap
+        else:
+            pos = self._reservoir_rows(pool, admit, rank, omega_max, key)
+            ptr = pool.ptr
         put = lambda buf, x: buf.at[pos].set(x.astype(buf.dtype), mode="drop")  # noqa: E731
         return Pool(
             snap=jax.tree.map(put, pool.snap, snap),
             score=put(pool.score, score),
             epoch=put(pool.epoch, jnp.broadcast_to(epoch, score.shape)),
             step=put(pool.step, jnp.broadcast_to(step, score.shape)),
-            size=jnp.minimum(pool.size + n_new, cap),
-            ptr=(pool.ptr + n_new) % cap,
+            size=jnp.minimum(pool.size + n_adm, cap),
+            ptr=ptr,
+            seen=pool.seen + n_adm.astype(jnp.float32),
         )
+
+    def _reservoir_rows(
+        self, pool: Pool, admit: jax.Array, rank: jax.Array, omega_max: jax.Array, key: jax.Array
+    ) -> jax.Array:
+        """Target row of each admitted state [M] for 'reservoir' (cap = not written)."""
+        cap = self.capacity
+        free = cap - pool.size
+        in_use = jnp.arange(cap) < pool.size
+        dead = in_use & (pool.score * self.gamma < omega_max)
+        dcum = jnp.cumsum(dead.astype(jnp.int32))
+        r_dead = rank - free  # rank among the states that find no free row
+        to_dead = admit & (r_dead >= 0) & (r_dead < dcum[-1])
+        dead_row = jnp.searchsorted(dcum, r_dead + 1, side="left").astype(jnp.int32)
+        n = pool.seen + rank.astype(jnp.float32) + 1.0  # this state is the n-th admitted
+        u = jax.random.uniform(key, admit.shape)
+        j = jnp.floor(u * n).astype(jnp.int32)  # uniform in [0, n): kept iff j < C
+        to_res = admit & (r_dead >= dcum[-1]) & (j < cap)
+        pos = jnp.where(admit & (rank < free), pool.size + rank, cap)
+        pos = jnp.where(to_dead, jnp.clip(dead_row, 0, cap - 1), pos)
+        pos = jnp.where(to_res, jnp.clip(j, 0, cap - 1), pos)
+        return _unique_rows(pos, cap)  # two states aiming at one row: the later one wins
 
     def _maybe_close_epoch(self, state: STAState, epoch_steps: int) -> STAState:
         end = (state.step % epoch_steps) == 0
@@ -544,7 +713,27 @@ class STASource:
             "sta_value_candidates": ratio(last.value_candidates, last.plans),
             "sta_admit_frac": ratio(last.admitted, last.scored),
             "sta_scored": last.scored,
+            "sta_sampled": last.sampled,
+            "sta_rescored": last.rescored,
             "sta_dropped": last.dropped,
+            "sta_pool_seen": st.pool.seen,
+            **self.age_metrics(st),
+        }
+
+    def age_metrics(self, source_state: STAState) -> dict[str, jax.Array]:
+        """When the pool's rows were admitted, in the seed's env steps: the oldest row and the
+        median row (NaN while the pool is empty). A window of recent states has both near the
+        current step; a whole-run pool spreads them over training."""
+        pool = source_state.pool
+        when = pool.step.astype(jnp.float32)
+        in_use = jnp.arange(self.capacity) < pool.size
+        oldest = jnp.min(jnp.where(in_use, when, jnp.inf))
+        srt = jnp.sort(jnp.where(in_use, when, jnp.inf))
+        median = srt[jnp.maximum(pool.size - 1, 0) // 2]
+        empty = pool.size == 0
+        return {
+            "sta_pool_oldest_step": jnp.where(empty, jnp.nan, oldest),
+            "sta_pool_median_step": jnp.where(empty, jnp.nan, median),
         }
 
     # ---------------------------------------------------------------- host-side helpers
@@ -562,10 +751,33 @@ class STASource:
         return out
 
 
+def choice_rank(
+    choice: str, values: jax.Array, scores: jax.Array, lam: int, score: str = "sum"
+) -> jax.Array:
+    """Rank of candidates (lower = chosen) from their values and pool scores, same shapes.
+
+    'q': the value itself (the paper's text). 'q_rate': value / rate, rate = score / lambda
+    for the 'sum' score (reward per step), the score itself for 'avg'; a candidate whose rate
+    is not positive ranks last. For positive rates this orders candidates as the authors' rule
+    3 does, which takes the largest -Q / (100 * score / lambda)."""
+    if choice == "q":
+        return values
+    rate = scores / (lam if score == "sum" else 1.0)
+    return jnp.where(rate > 0, values / jnp.where(rate > 0, rate, 1.0), jnp.inf)
+
+
 def _after(mask: jax.Array, token: jax.Array) -> jax.Array:
     """mask, made data-dependent on `token` (see plan_and_update): |token| < -1 is never true,
     also for NaN, but XLA cannot fold it away."""
     return mask & ~(jnp.abs(token) < -1.0)
+
+
+def _unique_rows(pos: jax.Array, cap: int) -> jax.Array:
+    """Target rows [M] (cap = none) with every duplicate but the last one set to cap, so that
+    a scatter writes each row once (duplicate indices make a scatter's result unspecified)."""
+    order = jnp.arange(pos.shape[0], dtype=jnp.int32)
+    last = jnp.full((cap + 1,), -1, jnp.int32).at[pos].max(order)
+    return jnp.where(last[pos] == order, pos, cap)
 
 
 def _bcast(mask: jax.Array, x: jax.Array) -> jax.Array:

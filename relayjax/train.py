@@ -804,6 +804,7 @@ def _run(
     bufs = checkpoint.TrainCheckpointer(run_dir / BUFFERS_DIR, keep=1) if save_local else None
     info: dict[str, Any] = {}
     restored = resuming and ckpt.latest_step() is not None
+    buffers_back = False  # the restored state holds its buffers (replay, STA's pool)
     if restored:
         template = checkpoint_payload(abstract, save_replay)
         payload, info = ckpt.restore(_with_sharding(template, pop.sharding))
@@ -814,6 +815,7 @@ def _run(
             b_payload, b_info = bufs.restore(b_template)
             if b_info.get("token") == token:  # saved with this very checkpoint
                 state = with_buffers(state, abstract, b_payload, pop.sharding)
+                buffers_back = True
                 if progress:
                     print(f"note: resumed with the buffers kept in {BUFFERS_DIR}/", file=sys.stderr)
     else:
@@ -823,6 +825,18 @@ def _run(
         info = {}
 
     chunks = int(info.get("chunks", 0))
+    # env steps at which this run went on with empty buffers: its agents learnt from a refilled
+    # replay (and pool), unlike an uninterrupted run's; exported with the policies
+    buffers_lost = [int(x) for x in info.get("buffers_lost", [])]
+    lost_now = bool(restored and rb and not save_replay and not buffers_back)
+    if lost_now:
+        buffers_lost.append(int(min(info.get("env_steps", [0]))))
+        if progress:
+            print(
+                f"note: resumed at {buffers_lost[-1]:,} env steps WITHOUT the buffers; the run's "
+                "policies record it (meta buffers_lost)",
+                file=sys.stderr,
+            )
     # evaluations whose results are logged; `evals_started` counts one still playing on the
     # host too (a checkpoint waits for it, so a run stopped before its next checkpoint plays
     # it again on resume, on the same starts)
@@ -922,6 +936,7 @@ def _run(
                 "evals_done": evals_done,
                 "wall_s": wall_before + time.time() - t_start,
                 "replay_saved": save_replay,
+                "buffers_lost": buffers_lost,
                 "last_eval": last_eval,
             },
         )
@@ -948,6 +963,10 @@ def _run(
             before = int(steps_now.min())
             steps_now = np.asarray(pop.env_steps(state))
             rows = chunk_rows(metrics, seeds)
+            if lost_now:  # the first chunk after a resume without buffers says so
+                for r in rows:
+                    r["resumed_without_buffers"] = True
+                lost_now = False
             for i, r in enumerate(rows):
                 r["step"], r["chunk"] = int(steps_now[i]), chunks
                 r["wall_s"] = wall_before + time.time() - t_start
@@ -984,7 +1003,7 @@ def _run(
         if bufs is not None:
             bufs.close()
 
-    _export(run_dir, spec, pop, state, steps_now, last_eval)
+    _export(run_dir, spec, pop, state, steps_now, last_eval, buffers_lost)
     plot_learning_curve(run_dir)
     return run_dir
 
@@ -996,6 +1015,7 @@ def _export(
     state: Any,
     steps_now: np.ndarray,
     last_eval: dict[str, list[float]],
+    buffers_lost: list[int] = (),
 ) -> None:
     summary = []
     source_name = type(pop.source).__name__
@@ -1018,6 +1038,7 @@ def _export(
             source_args=spec.source_args,
             config=spec.config,
             run_dir=str(run_dir),
+            buffers_lost=list(buffers_lost),
         )
         for k, v in last_eval.items():
             meta[k] = v[i]
@@ -1034,6 +1055,7 @@ def _export(
                 "seed": s,
                 "policy": str(path),
                 "env_steps": int(steps_now[i]),
+                "buffers_lost": list(buffers_lost),
                 **{k: v[i] for k, v in last_eval.items()},
             }
         )

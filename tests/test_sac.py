@@ -205,13 +205,6 @@ def test_bad_config_values_are_named():
         sac.AGENT.default_config("hopper", "huge")
 
 
-def test_paper_preset_is_spinning_up():
-    cfg = sac.AGENT.default_config("humanoid", "paper")
-    assert (cfg.num_envs, cfg.updates_per_step, cfg.batch_size) == (1, 1, 256)
-    assert (cfg.actor_lr, cfg.gamma, cfg.polyak, cfg.hidden) == (1e-3, 0.99, 0.995, (256, 256))
-    assert (cfg.learn_alpha, cfg.alpha, cfg.buffer_size) == (False, 0.2, 1_000_000)
-
-
 # --------------------------------------------------------------------------------------------
 # Learning (the whole loop through relayjax.train, 2 seeds in one program)
 
@@ -251,3 +244,27 @@ def test_population_seeds_are_different_agents(sac_run):
     act = checkpoint.act_fn(p0.meta)
     obs = jax.random.normal(jax.random.PRNGKey(0), (8, p0.meta["obs_size"]))
     assert not np.allclose(act(p0.params, p0.normalizer, obs), act(p1.params, p1.normalizer, obs))
+
+
+def test_paper_preset_is_spinning_up_point_by_point():
+    """The 'paper' preset is Spinning Up's SAC (the authors' base), number by number."""
+    cfg = sac.AGENT.default_config("walker2d", "paper")
+    spinning_up = {
+        "num_envs": 1,
+        "updates_per_step": 1,
+        "batch_size": 100,
+        "actor_lr": 1e-3,
+        "critic_lr": 1e-3,
+        "gamma": 0.99,
+        "polyak": 0.995,
+        "buffer_size": 1_000_000,
+        "random_steps": 10_000,
+        "learning_starts": 1000,
+        "hidden": (256, 256),
+        "activation": "relu",
+        "normalize_obs": False,
+        "learn_alpha": False,
+        "alpha": 0.2,
+        "total_steps": 3_000_000,
+    }
+    assert {k: getattr(cfg, k) for k in spinning_up} == spinning_up

@@ -29,8 +29,15 @@ LAYOUT = (
 )
 
 
+# the pool's earlier rules (every state a candidate from a segment's second state on, a FIFO
+# ring, no re-scoring, the text's lowest-Q choice): the tests of scores, thresholds and choice
+# read best with them; the authors' rules have tests of their own below
+DENSE = dict(sample_prob=1.0, skip_first=0, evict="fifo", rescore=False, choice="q")
+
+
 def source(**kw) -> STASource:
     base = dict(layout=LAYOUT, capacity=64, lam=3, horizon=3, min_pool=1, epoch_env_steps=10**6)
+    base.update(DENSE)
     base.update(kw)
     if base.get("score") != "avg":
         base["horizon"] = base["lam"]
@@ -255,7 +262,7 @@ def test_fifo_replacement_when_full():
     assert int(st.pool.size) == 4 and int(st.pool.ptr) == 2
     # the two oldest (0, 1) were overwritten by the two newest (20, 21), in place
     assert p["obs"][:, 0].tolist() == [20.0, 21.0, 10.0, 11.0]
-    assert p["step"].tolist() == [2, 2, 1, 1]
+    assert p["step"].tolist() == [4, 4, 2, 2]  # env steps of the seed (2 envs) at admission
     # one step admitting more than the capacity keeps the first C rows, never duplicates
     src2 = source(lam=1, capacity=3)
     st2 = open_gate(src2.init(jax.random.PRNGKey(0)))
@@ -382,20 +389,23 @@ def test_config_errors_name_the_bad_value():
         source(min_pool=1000, capacity=10)
 
 
-def test_pool_is_updated_in_place_not_copied_every_step():
+@pytest.mark.parametrize("rules", ["dense", "authors"])
+def test_pool_is_updated_in_place_not_copied_every_step(rules):
     """plan reads (gathers) the pool and observe writes into it in the same step; unless the
     write depends on the reads, XLA copies the whole pool each step (164 MB for Humanoid)."""
     import re
 
     cap, b = 4099, 8  # a capacity no other array of the program has
-    src = source(capacity=cap, history=64, lam=2)
+    authors = dict(sample_prob=0.5, skip_first=1, evict="reservoir", rescore=True)
+    src = source(capacity=cap, history=64, lam=2, **(authors if rules == "authors" else {}))
 
     def body(carry, k):
         st, obs = carry
         k1, k2 = jax.random.split(k)
         plan, st = src.plan_and_update(st, fake_env_state(b), k1, value_of_marker)
         r = jax.random.uniform(k2, (b,))
-        tr = trans(r, terminated=r < 0.1, truncated=r > 0.9)
+        # segment lengths vary, so that re-scoring (at ep_length = lambda - 1) is not folded away
+        tr = trans(r, terminated=r < 0.1, truncated=r > 0.9, ep_length=(4 * r).astype(jnp.int32))
         # as resets.step: the plan's rows become the next states of the ended envs
         obs = jnp.where(tr.done[:, None], plan.snapshot.obs, obs + r[:, None])
         prev = snaps(obs[:, 0])
@@ -421,7 +431,7 @@ def hopper_run(hopper):
 
     b, n_steps = 3, 11
     src = STASource.for_env(
-        hopper, capacity=64, history=64, lam=2, p0=1.0, min_pool=1, segment_steps=5
+        hopper, capacity=64, history=64, lam=2, p0=1.0, min_pool=1, segment_steps=5, **DENSE
     )
     d0 = jax.jit(lambda k: resets.d0_bank(hopper, k, 4))(jax.random.PRNGKey(1))
     st = src.init(jax.random.PRNGKey(0))
@@ -517,17 +527,19 @@ def test_cli_builds_sta_with_paper_defaults(hopper):
         0.9,
         5,
     )
-    assert (src.gamma, src.segment_steps, src.choice, src.score) == (1.6, 100, "q", "sum")
+    assert (src.gamma, src.segment_steps, src.choice, src.score) == (1.6, 100, "q_rate", "sum")
+    assert (src.evict, src.rescore, src.skip_first, src.min_pool) == ("reservoir", True, 10, 2000)
     g = src.geometry(128)
     assert (g.epoch_steps, g.stride, g.slots) == (32, 1, 50)
     assert src.geometry(4096).stride == 4  # 65536 history rows: every 4th state of 4096 envs
     assert "default 100000" in parser.format_help()
-    _, args = parse("--sta", "--sta-score", "avg", "--sta-choice", "q_rate", "--pool-p0", "0.5")
+    _, args = parse("--sta", "--sta-score", "avg", "--sta-choice", "q", "--pool-p0", "0.5")
     src = sources.build_source(hopper, args)
     assert src.geometry(128).stride == 2  # a 1000-step horizon in 512 blocks
+    assert not src.rescore  # defined for the 'sum' score only
     assert (src.score, src.choice, src.p0, src.horizon, src.stride) == (
         "avg",
-        "q_rate",
+        "q",
         0.5,
         1000,
         1,
@@ -636,3 +648,136 @@ def test_sac_training_chunk_with_sta_makes_no_host_transfer():
         jax.block_until_ready((state, metrics))
     assert isinstance(pop.source, STASource)
     assert float(metrics["source_sta_epoch"][0]) >= 2
+
+
+# ------------------------------------------------------------------------------ the authors' rules
+
+
+def test_rule_3_ranks_as_a_plain_python_reference():
+    """choice_rank('q_rate') picks what gsac2.py's rule 3 picks: the largest -Q / x with
+    x = 100 * score / lambda (written here from its description, in plain Python)."""
+    from relayjax.sta import choice_rank
+
+    rng = np.random.default_rng(0)
+    lam = 50
+    values = rng.normal(300.0, 100.0, (200, 5)).astype(np.float32)
+    scores = rng.uniform(20.0, 300.0, (200, 5)).astype(np.float32)
+    rank = np.asarray(choice_rank("q_rate", jnp.asarray(values), jnp.asarray(scores), lam))
+    for v_row, s_row, r_row in zip(values, scores, rank, strict=True):
+        rule3 = [-float(v) / (float(s) * 100.0 / lam) for v, s in zip(v_row, s_row, strict=True)]
+        assert int(np.argmin(r_row)) == int(np.argmax(rule3))
+    # the text's rule: the lowest value; non-positive rates rank last under q_rate
+    assert np.array_equal(np.asarray(choice_rank("q", jnp.asarray(values), scores, lam)), values)
+    bad = choice_rank("q_rate", jnp.asarray([[1.0, 5.0]]), jnp.asarray([[0.0, 10.0]]), lam)
+    assert int(jnp.argmin(bad)) == 1
+
+
+def test_sampling_density_and_first_states_of_a_segment():
+    """About keep_prob of the scored states are admitted; none of a segment's first
+    skip_first states (prev is the segment's state ep_length - 1)."""
+    b, lam = 256, 2
+    src = source(lam=lam, capacity=1 << 15, sample_prob=0.1, skip_first=3)
+    st = open_gate(src.init(jax.random.PRNGKey(0)))
+    obs = jax.jit(src.observe)
+    steps = 40
+    for c in range(steps):  # every env's segment started at step 0: ep_length = c + 1
+        markers = np.full((b,), 1000 * c) + np.arange(b)
+        st = obs(st, snaps(markers), trans([1.0] * b, ep_length=[c + 1] * b))
+    p = src.pool_contents(st)
+    step_of = (p["obs"][:, 0] // 1000).astype(int)
+    assert step_of.min() >= 3  # states 0, 1, 2 of the segment never
+    scored = b * (steps - lam + 1 - 3)  # windows complete for states 3 .. steps - lam
+    assert abs(len(step_of) / scored - 0.1) < 0.02
+    m = src.metrics(st)
+    assert float(m["sta_pool_seen"]) == len(step_of)
+
+
+def test_reservoir_keeps_old_states_and_replaces_dead_rows_first():
+    cap, b, steps = 64, 4, 400
+    ages = {}
+    for evict in ("fifo", "reservoir"):
+        src = source(lam=1, capacity=cap, evict=evict)
+        st = open_gate(src.init(jax.random.PRNGKey(1)))
+        obs = jax.jit(src.observe)
+        for c in range(steps):
+            st = obs(st, snaps([c] * b), trans([1.0] * b))
+        m = src.metrics(st)
+        assert int(st.pool.size) == cap and float(m["sta_pool_seen"]) == b * steps
+        ages[evict] = (float(m["sta_pool_oldest_step"]), float(m["sta_pool_median_step"]))
+    # FIFO keeps the latest cap / b = 16 steps; the reservoir a sample of the whole run
+    assert ages["fifo"][0] >= b * (steps - cap // b)
+    assert ages["reservoir"][0] < b * 50 and ages["reservoir"][1] < b * steps * 0.75
+    # a dead row (score * gamma < omega_max) goes before any live one
+    src = source(lam=1, capacity=4, evict="reservoir", gamma=1.0)
+    st = fill_pool(src, src.init(jax.random.PRNGKey(0)), [1, 2, 3, 4], [5.0, 0.5, 5.0, 5.0], 1.0)
+    st = st.replace(omega=jnp.asarray(-jnp.inf, jnp.float32))
+    st = jax.jit(src.observe)(st, snaps([9]), trans([7.0]))
+    assert sorted(pool_rows(src, st)) == [1, 3, 4, 9]
+
+
+def test_age_metrics_of_a_hand_made_pool():
+    src = source(capacity=8)
+    st = src.init(jax.random.PRNGKey(0))
+    m = src.age_metrics(st)
+    assert np.isnan(float(m["sta_pool_oldest_step"]))
+    st = fill_pool(src, st, [1, 2, 3, 4, 5], [1.0] * 5, 0.0)
+    st = st.replace(
+        pool=st.pool.replace(step=st.pool.step.at[:5].set(jnp.array([50, 10, 40, 20, 30])))
+    )
+    m = src.age_metrics(st)
+    assert (float(m["sta_pool_oldest_step"]), float(m["sta_pool_median_step"])) == (10.0, 30.0)
+
+
+def _pool_segment(src, st, rewards, replaced=False):
+    """One env: the plan picks pool row 0, the env's segment ends (truncated) so it restarts
+    there, then plays len(rewards) steps of its pool segment."""
+    env = fake_env_state(1)
+    plan_up = jax.jit(src.plan_and_update, static_argnums=3)
+    obs = jax.jit(src.observe)
+    plan, st = plan_up(st, env, jax.random.PRNGKey(0), value_of_marker)
+    assert bool(plan.use_pool[0])
+    st = obs(st, snaps([0]), trans([0.0], truncated=[True]))
+    if replaced:  # row 0 written over by a later state
+        st = st.replace(pool=st.pool.replace(step=st.pool.step.at[0].set(77)))
+    for i, r in enumerate(rewards):
+        _, st = plan_up(st, env, jax.random.PRNGKey(i + 1), value_of_marker)
+        st = obs(st, snaps([50 + i]), trans([r], ep_length=[i + 1], from_pool=[True]))
+    return st
+
+
+def test_rescoring_raises_the_row_by_its_segment_first_lambda_minus_1_rewards():
+    lam = 4
+    src = source(lam=lam, p0=1.0, rescore=True, capacity=8)
+    base = fill_pool(src, src.init(jax.random.PRNGKey(0)), [5], [10.0], omega_max=0.0)
+    # the segment's first lam - 1 = 3 rewards sum to 12 > 10: raised; the 4th reward is not in
+    st = _pool_segment(src, base, [4.0, 4.0, 4.0, 100.0])
+    assert float(st.pool.score[0]) == pytest.approx(12.0)
+    assert float(st.cur.rescored) == 1.0
+    # a poorer segment never lowers it; a row replaced since is left alone
+    assert float(_pool_segment(src, base, [1.0, 1.0, 1.0]).pool.score[0]) == pytest.approx(10.0)
+    st = _pool_segment(src, base, [9.0, 9.0, 9.0], replaced=True)
+    assert float(st.pool.score[0]) == pytest.approx(10.0)
+    # a segment that ends before lambda - 1 steps: nothing
+    assert float(_pool_segment(src, base, [9.0, 9.0]).pool.score[0]) == pytest.approx(10.0)
+    # off: the score stays
+    off = source(lam=lam, p0=1.0, rescore=False, capacity=8)
+    base_off = fill_pool(off, off.init(jax.random.PRNGKey(0)), [5], [10.0], omega_max=0.0)
+    assert float(_pool_segment(off, base_off, [9.0] * 3).pool.score[0]) == pytest.approx(10.0)
+
+
+def test_authors_rules_are_the_defaults():
+    src = STASource(layout=LAYOUT)
+    assert (src.choice, src.evict, src.rescore, src.skip_first, src.min_pool) == (
+        "q_rate",
+        "reservoir",
+        True,
+        10,
+        2000,
+    )
+    assert src.keep_prob == pytest.approx(1 / 50)
+    with pytest.raises(ValueError, match="rescore needs score 'sum'"):
+        STASource(layout=LAYOUT, score="avg", horizon=100)
+    with pytest.raises(ValueError, match="evict 'lifo'"):
+        source(evict="lifo")
+    with pytest.raises(ValueError, match=r"sample_prob must be in \(0, 1\], got 0.0"):
+        source(sample_prob=0.0)

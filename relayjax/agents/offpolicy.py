@@ -388,11 +388,18 @@ def common_presets(env_name: str, preset: str) -> dict[str, Any]:
         # 64 updates per vectorised step) with the paper's gamma.
         return {"total_steps": DEFAULT_STEPS.get(env_name, 1_000_000)}
     if preset == "paper":
-        # Spinning Up (the paper's code): one env, one update per env step, (256, 256) ReLU.
+        # Spinning Up's SAC / TD3 (spinup/algos/pytorch/sac/sac.py, the base of the authors'
+        # gsac2.py), point by point: one env, one update per env step (Spinning Up runs them in
+        # bursts of update_every = 50 every 50 steps; here they interleave, the same ratio),
+        # batch 100, lr 1e-3 for actor and critics, gamma 0.99, polyak 0.995, a 1M replay,
+        # 10k uniform-random steps, updates after 1k, (256, 256) ReLU, no observation
+        # normalisation; SAC adds a fixed alpha 0.2 (sac.py). 3M steps: the paper's text (the
+        # authors' STA launcher runs 900 epochs of 4000 steps, 3.6M). A population (--seeds N)
+        # is N such one-env agents in one program.
         return {
             "num_envs": 1,
             "updates_per_step": 1,
-            "batch_size": 256,
+            "batch_size": 100,
             "chunk_iters": 1000,
             "total_steps": 3_000_000,
             "buffer_size": 1_000_000,

@@ -45,11 +45,8 @@ import numpy as np
 
 from relayjax import compile_cache
 from relayjax.relay import Protocol
+from relayjax.sources import SMALL_STA_ARGS
 from relayjax.tables import Table, read_csv, write_csv
-
-# STA constants scaled down for the 'tiny' / 'cpu' presets: with the paper's (a 1000-row minimum
-# pool, 4000-step epochs) a run of a few thousand steps would never restart from the pool.
-SMALL_STA_ARGS = {"sta_min_pool": 32, "sta_epoch_env_steps": 200, "sta_capacity": 8192}
 
 # A relay protocol small enough for CPU runs of the tiny preset (the paper's is Protocol()).
 TINY_PROTOCOL = Protocol(
