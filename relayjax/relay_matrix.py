@@ -199,7 +199,9 @@ def _save_pair(
     relay._atomic_savez(path, arrays)
 
 
-def _load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
+def load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
+    """A cached pair file: the stranger's state indices the test agent played [S] and its
+    relay results on them."""
     with np.load(path, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(str(arrays["meta"]))
@@ -669,7 +671,7 @@ def _collect(
         inc = s in included
         ref = pair_metrics(st.reference, protocol)
         selfp = pair_path(out, s, s, env, protocol)
-        recheck = pair_metrics(_load_pair(selfp)[1], protocol) if selfp.is_file() else None
+        recheck = pair_metrics(load_pair(selfp)[1], protocol) if selfp.is_file() else None
         stranger_rows.append(
             {
                 "stranger": s.label,
@@ -696,7 +698,7 @@ def _collect(
             if t is s:
                 continue
             path = pair_path(out, s, t, env, protocol)
-            res = _load_pair(path)[1] if path.is_file() else None
+            res = load_pair(path)[1] if path.is_file() else None
             pairs.append(_pair_row(s, t, False, pair_metrics(res, protocol)))
     groups = sorted({a.group for a in agents}, key=group_sort_key)
     tab = lambda metric, title, scale=1.0: aggregate(  # noqa: E731

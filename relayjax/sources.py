@@ -23,6 +23,10 @@ from relayjax.sta import CHOICES, SCORES, STASource
 # its score mostly measures speed, and a narrow band (1.0) would keep only its fastest states.
 DEFAULT_GAMMA = {"humanoid": 1.0, "walker2d": 1.6, "hopper": 1.6, "ant": 1.6}
 
+# STA flags scaled down for the 'tiny' / 'cpu' presets: with the paper's (a 1000-row minimum
+# pool, 4000-step epochs) a run of a few thousand steps would never restart from the pool.
+SMALL_STA_ARGS = {"sta_min_pool": 32, "sta_epoch_env_steps": 200, "sta_capacity": 8192}
+
 # flag -> (default, keyword of STASource.for_env); None defaults are resolved in build_source
 _STA_FLAGS: dict[str, tuple[Any, str]] = {
     "sta_capacity": (100_000, "capacity"),

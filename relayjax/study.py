@@ -12,7 +12,7 @@ continues where it stopped when the same command is run again:
              `--steps-off-policy`, PPO / SA-PPO / ATLA-PPO `--steps-on-policy`. Defaults: the
              preset's own run lengths (`relayjax.agents` presets: off-policy = SAC's
              `total_steps`, on-policy = PPO's; Hopper: default 1M / 20M, cpu 50k / 1M, tiny
-             800 / 2000). STA uses the paper's constants, or ablations.SMALL_STA_ARGS with the
+             800 / 2000). STA uses the paper's constants, or sources.SMALL_STA_ARGS with the
              tiny / cpu presets (a short run would otherwise never restart from its pool).
              `--preset-off-policy` / `--preset-on-policy` give a family another preset than
              `--preset` (e.g. `--preset-on-policy paper`: the paper's PPO shape, 16 envs, which
@@ -136,6 +136,8 @@ import numpy as np
 from relayjax import compile_cache
 from relayjax.analysis import ablations
 from relayjax.relay import Protocol
+from relayjax.sources import SMALL_STA_ARGS
+from relayjax.tables import csv_bool, csv_float
 from relayjax.train import BUFFERS_DIR, RUN_FILE, StopTraining, is_finished, jsonable
 
 PRESETS = ("default", "cpu", "tiny")
@@ -472,7 +474,7 @@ def _train_run(
     """Train (or resume) the run in `run_dir` with train.train's `kwargs`."""
     from relayjax import train
 
-    return ablations._train_once(
+    return ablations.train_once(
         train.train,
         run_dir,
         **kwargs,
@@ -967,7 +969,7 @@ def relay_of(pairs: list[dict[str, Any]], tests: Collection[str]) -> tuple[float
     """The relay failure of the test agents `tests`: the mean over stranger groups of the mean
     over their pairs (self pairs left out), as Table 4's cells and the claims weigh groups; and
     how many strangers those pairs came from."""
-    truthy, f = ablations._truthy, ablations._float
+    truthy, f = csv_bool, csv_float
     mine = [p for p in pairs if p["test"] in tests and not truthy(p["self"])]
     means = [
         float(np.mean([f(p["failure_rate"]) for p in mine if p["stranger_group"] == sg]))
@@ -1093,8 +1095,7 @@ def claim_numbers(
       the same among steady test agents only (`steady_relay`); with `cost` (`training_cost`)
       STA's training seconds per env step over SAC's (reported, not part of the verdict:
       runs split over calls may have trained on different machines)."""
-    truthy = ablations._truthy
-    f = ablations._float
+    truthy, f = csv_bool, csv_float
     rows = []
     for g in dict.fromkeys(p["stranger_group"] for p in pairs):
         mine = [p for p in pairs if p["stranger_group"] == g]
@@ -1615,7 +1616,7 @@ class Study:
         if m.name != "sta":
             return {}
         small = self.presets["off"] in ("tiny", "cpu")
-        return {"sta": True, **(ablations.SMALL_STA_ARGS if small else {})}
+        return {"sta": True, **(SMALL_STA_ARGS if small else {})}
 
     def _policy_files(self, methods: Sequence[str]) -> list[Path]:
         from relayjax import checkpoint
@@ -2059,7 +2060,7 @@ def tsne_from_matrix(
             p = relay_matrix.pair_path(mdir, a, t, env, protocol)
             if a is t or not p.is_file():
                 continue
-            idx, res = relay_matrix._load_pair(p)
+            idx, res = relay_matrix.load_pair(p)
             outcome = dict(zip(idx.tolist(), res.failed().astype(float).tolist(), strict=True))
             mask = smap.group == g
             failed[mask] = [outcome.get(int(r), np.nan) for r in smap.row[mask]]

@@ -96,3 +96,16 @@ def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]]) -> Pat
 def read_csv(path: str | os.PathLike) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def csv_float(cell: Any) -> float:
+    """A CSV cell as a float; NaN for an empty or non-numeric one."""
+    try:
+        return float(cell)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def csv_bool(cell: Any) -> bool:
+    """A CSV cell (or a bool) as a bool: True, 'true', '1' or 'yes' in any case."""
+    return cell is True or str(cell).strip().lower() in ("true", "1", "yes")

@@ -185,8 +185,8 @@ def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatc
     assert study.main([*ARGS, "--out", str(out), "--eval-on-host", "on"]) == 3
     assert seen == [("train", True)]
     # the next call resumes it (the study hands its train.train arguments to ablations'
-    # _train_once, which takes train.resume for a started run)
-    ablations._train_once(train.train, out / "runs" / "sac", eval_on_host=True)
+    # train_once, which takes train.resume for a started run)
+    ablations.train_once(train.train, out / "runs" / "sac", eval_on_host=True)
     assert seen[-1] == ("resume", True)
     assert study.build_parser().parse_args([*ARGS, "--out", "x"]).eval_on_host == "off"
 

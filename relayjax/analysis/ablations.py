@@ -45,11 +45,8 @@ import numpy as np
 
 from relayjax import compile_cache
 from relayjax.relay import Protocol
-from relayjax.tables import Table, read_csv, write_csv
-
-# STA constants scaled down for the 'tiny' / 'cpu' presets: with the paper's (a 1000-row minimum
-# pool, 4000-step epochs) a run of a few thousand steps would never restart from the pool.
-SMALL_STA_ARGS = {"sta_min_pool": 32, "sta_epoch_env_steps": 200, "sta_capacity": 8192}
+from relayjax.sources import SMALL_STA_ARGS
+from relayjax.tables import Table, csv_bool, csv_float, read_csv, write_csv
 
 # A relay protocol small enough for CPU runs of the tiny preset (the paper's is Protocol()).
 TINY_PROTOCOL = Protocol(
@@ -215,7 +212,7 @@ def table_from_pairs(
     columns: (label, which pairs belong to it, which metric of the pair to use); self pairs
     (the reference) are never counted. Rows: the pairs' stranger groups (row_order first).
     """
-    pairs = [p for p in pairs if not _truthy(p.get("self", False))]
+    pairs = [p for p in pairs if not csv_bool(p.get("self", False))]
     groups = list(row_order or [])
     for p in pairs:
         if p["stranger_group"] not in groups:
@@ -224,7 +221,7 @@ def table_from_pairs(
     mean, std, n = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, int)
     for j, (_, belongs, metric) in enumerate(columns):
         for i, g in enumerate(groups):
-            vals = [_float(p[metric]) for p in pairs if p["stranger_group"] == g and belongs(p)]
+            vals = [csv_float(p[metric]) for p in pairs if p["stranger_group"] == g and belongs(p)]
             vals = [v for v in vals if math.isfinite(v)]
             if vals:
                 mean[i, j], std[i, j], n[i, j] = np.mean(vals), np.std(vals), len(vals)
@@ -239,17 +236,6 @@ def table_from_pairs(
         n=n[keep],
         name=name,
     )
-
-
-def _float(x: Any) -> float:
-    try:
-        return float(x)
-    except (TypeError, ValueError):
-        return float("nan")
-
-
-def _truthy(x: Any) -> bool:
-    return x is True or str(x).strip().lower() in ("true", "1", "yes")
 
 
 def failure_definition_tables(
@@ -314,7 +300,7 @@ class AblationResult:
     paths: dict[str, Path]
 
 
-def _train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
+def train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
     """Train into run_dir unless it already holds a finished run; resume a started one."""
     from relayjax import train
 
@@ -398,7 +384,7 @@ def run_ablation(
             log(f"[{name}] stranger {algo}: {d}")
             # stranger seeds far from the test agents' so that no test agent is a stranger's twin
             stranger_dirs.append(
-                _train_once(
+                train_once(
                     train_fn,
                     d,
                     algo=algo,
@@ -416,7 +402,7 @@ def run_ablation(
         n_a = max(v.num_pretrained if v.num_pretrained > 0 else num_pretrained for v in need)
         d = out / "pretrained"
         log(f"[{name}] {n_a} pretrained SAC agents for the naive method: {d}")
-        _train_once(train_fn, d, algo="sac", seeds=n_a, overrides=base_over, seed=2000, **common)
+        train_once(train_fn, d, algo="sac", seeds=n_a, overrides=base_over, seed=2000, **common)
         from relayjax import checkpoint
 
         files = sorted((d / "policies").glob("*.policy"))[:n_a]
@@ -437,7 +423,7 @@ def run_ablation(
         cols.append(
             (
                 "SAC",
-                _train_once(train_fn, d, algo="sac", seeds=seeds, overrides=base_over, **common),
+                train_once(train_fn, d, algo="sac", seeds=seeds, overrides=base_over, **common),
             )
         )
     for v in variants:
@@ -449,7 +435,7 @@ def run_ablation(
             k = v.num_pretrained if v.num_pretrained > 0 else num_pretrained
             src["init_states"] = [str(f) for f in state_files[:k]]
         log(f"[{name}] {v.label}: {d}")
-        run = _train_once(
+        run = train_once(
             train_fn,
             d,
             algo=v.algo,
