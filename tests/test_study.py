@@ -153,7 +153,7 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
         return kw["out"]
 
     monkeypatch.setattr(train, "train", fake_train)
-    monkeypatch.setattr(study, "is_finished", lambda d: (d / "summary.json").is_file())
+    monkeypatch.setattr(study.pipeline, "is_finished", lambda d: (d / "summary.json").is_file())
     out = tmp_path / "s"
     args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(out)]
     assert study.main([*args, "--train-only", "on"]) == 0 and seen == ["ppo"]
@@ -647,7 +647,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
 
 
 def _side_by_side(tmp_path, jobs, outcome, notes):
-    """A tiny study of SAC, TD3, PPO and STA whose `_train_job` is `outcome(name)`, in
+    """A tiny study of SAC, TD3, PPO and STA whose `train_job` is `outcome(name)`, in
     threads; its off-policy runs (--train-only off)."""
     import concurrent.futures
     import threading
@@ -687,7 +687,7 @@ def test_jobs_train_runs_side_by_side_at_most_n_at_once(tmp_path, monkeypatch):
         return "done"
 
     s, methods, fake_job, seen = _side_by_side(tmp_path, 2, outcome, notes)
-    monkeypatch.setattr(study, "_train_job", fake_job)
+    monkeypatch.setattr(study.pipeline, "train_job", fake_job)
     assert [m.name for m in methods] == ["sac", "td3", "sta"]
     s._train_side_by_side(methods)
     assert seen["max"] == 2 and sorted(seen["started"]) == ["train:sac", "train:sta", "train:td3"]
@@ -713,7 +713,7 @@ def test_jobs_a_budget_stop_or_an_error_starts_no_more_runs_and_is_raised(tmp_pa
     ):
         notes = []
         s, methods, fake_job, seen = _side_by_side(tmp_path / mode, 2, outcome, notes)
-        monkeypatch.setattr(study, "_train_job", fake_job)
+        monkeypatch.setattr(study.pipeline, "train_job", fake_job)
         with pytest.raises(err, match=match):
             s._train_side_by_side(methods)
         assert seen["started"] == ["train:sac", "train:td3"]  # sta never started

@@ -1,0 +1,291 @@
+"""Bundles: the study directory packed into tar.gz parts for a later call elsewhere."""
+
+from __future__ import annotations
+
+import glob
+import gzip
+import hashlib
+import io
+import json
+import os
+import re
+import tarfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from relayjax.train import BUFFERS_DIR, is_finished
+
+BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
+BUNDLE_PART_BYTES = BUNDLE_LIMIT - (2 << 20)  # stops short of it: a member may be big
+BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
+# what can travel there (64 MiB in all) beside the code (~5 MiB) and the wheels (~11 MiB),
+# with room for the code to grow
+BUNDLE_TOTAL_BYTES = 44 << 20
+BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
+# what a member's tar header and padding, the index and the parts' ends may add beyond the
+# sizes measured before a member goes in (a 44 MiB bundle came out 10 kB over without it)
+BUNDLE_CLOSE_SLACK = 64 << 10
+
+
+def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    steps = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit()]
+    return max(steps, key=lambda p: int(p.name)) if steps else None
+
+
+def bundle_members(out: Path, exclude: Sequence[Path] = ()) -> list[Path]:
+    """Files of `out` that a later call needs: everything but TensorBoard logs, temporary files,
+    the replay buffers kept beside checkpoints (train's BUFFERS_DIR: for this machine only),
+    the checkpoints of finished runs and all but the latest checkpoint of unfinished ones."""
+    skip = {p.resolve() for p in exclude}
+    files: list[Path] = []
+    for root, dirs, names in os.walk(out):
+        r = Path(root)
+        if r.name == "checkpoints" and (r.parent / "run.json").is_file():
+            latest = None if is_finished(r.parent) else _latest_checkpoint(r)
+            dirs[:] = [latest.name] if latest is not None else []
+            continue
+        dirs[:] = sorted(d for d in dirs if d not in ("tb", BUFFERS_DIR))
+        for n in sorted(names):
+            p = r / n
+            if n.endswith(".tmp") or p.resolve() in skip or not p.is_file():
+                continue
+            files.append(p)
+    return files
+
+
+def bundle_part(path: Path, k: int) -> Path:
+    """Part k of the bundle `path`: the path itself for k = 0, `NAME.K.tar.gz` after it."""
+    if k == 0:
+        return path
+    name = path.name
+    if name.endswith(".tar.gz"):
+        return path.with_name(f"{name[: -len('.tar.gz')]}.{k}.tar.gz")
+    return path.with_name(f"{name}.{k}")
+
+
+def bundle_paths(args: Sequence[str]) -> list[Path]:
+    """--from-bundle's arguments as paths, a glob among them expanded here: a quoted glob
+    (`'bundle/walker2d*.tar.gz'`) reaches us unexpanded, and read as one missing file it would
+    start the study afresh beside its bundle. A glob that matches nothing stays as it is, as in
+    a shell (the first call of a loop, before any bundle exists)."""
+    paths: list[Path] = []
+    for a in args:
+        hits = sorted(glob.glob(a)) if any(c in a for c in "*?[") else []
+        paths += [Path(h) for h in hits] or [Path(a)]
+    return paths
+
+
+def bundle_head(paths: Sequence[Path]) -> Path:
+    """Part 0 of the bundle whose parts `paths` name (a shell glob's expansion, such as
+    `bundle/hopper*.tar.gz`, in any order); a lone path is returned as it is."""
+    if len(paths) == 1:
+        return paths[0]
+    names = sorted({p.name for p in paths})
+    heads = [p for p in paths if not re.fullmatch(r".+\.\d+\.tar\.gz", p.name)]
+    if len({h.resolve() for h in heads}) != 1:
+        raise ValueError(
+            f"--from-bundle got {names}: give one bundle's part 0 (NAME.tar.gz), alone or with "
+            "its parts NAME.1.tar.gz, ..."
+        )
+    head = heads[0]
+    stem = head.name.removesuffix(".tar.gz")
+    for p in paths:
+        part = re.fullmatch(re.escape(stem) + r"\.\d+\.tar\.gz", p.name)
+        beside = p.resolve().parent == head.resolve().parent
+        if p.resolve() != head.resolve() and not (part and beside):
+            raise ValueError(f"--from-bundle got {p}, which is not a part of the bundle {head}")
+    return head
+
+
+def _bundle_id(members: Sequence[Path]) -> str:
+    h = hashlib.sha256()
+    for f in members:
+        st = f.stat()
+        h.update(f"{f}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+class _PartWriter:
+    """One part of a bundle: a tar inside a gzip stream whose compressed size is known as
+    members go in (gzip and zlib hold back up to ~128 KiB; `BUNDLE_PART_BYTES` leaves 2 MiB),
+    so the next member can go elsewhere."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.raw = open(tmp, "wb")  # noqa: SIM115 (closed in close())
+        self.gz = gzip.GzipFile(fileobj=self.raw, mode="wb", compresslevel=6, mtime=0)
+        self.tar = tarfile.open(fileobj=self.gz, mode="w")  # noqa: SIM115
+        self.n = 0
+
+    def size(self, exact: bool = False) -> int:
+        """Compressed bytes written; `exact` flushes what gzip and zlib hold back first (up to
+        ~128 KiB: without it the size runs behind) at a small cost in compression."""
+        if exact:
+            self.gz.flush()
+        return self.raw.tell()
+
+    def add(self, f: Path, arcname: str) -> None:
+        self.tar.add(f, arcname=arcname, recursive=False)
+        self.n += 1
+
+    def close(self, index: dict[str, Any]) -> None:
+        data = json.dumps(index, sort_keys=True).encode()
+        info = tarfile.TarInfo(BUNDLE_INDEX)
+        info.size, info.mtime = len(data), int(time.time())
+        self.tar.addfile(info, io.BytesIO(data))
+        self.tar.close()
+        self.gz.close()
+        self.raw.close()
+
+
+def _cache_last(members: list[Path], cache: Path | None) -> tuple[list[Path], list[Path]]:
+    """`members` split into (the study's files, the compile cache's entries newest first)."""
+    if cache is None:
+        return members, []
+    root = cache.resolve()
+    entries: list[Path] = []
+    rest: list[Path] = []
+    for f in members:
+        (entries if root in f.resolve().parents else rest).append(f)
+    return rest, sorted(entries, key=lambda f: f.stat().st_mtime_ns, reverse=True)
+
+
+def write_bundle(
+    out: Path,
+    path: Path,
+    log: Callable[[str], None],
+    part_bytes: int = BUNDLE_PART_BYTES,
+    total_bytes: int = BUNDLE_TOTAL_BYTES,
+    cache: Path | None = None,
+) -> list[Path]:
+    """Pack `bundle_members(out)` into the tar.gz `path`, going on in `bundle_part(path, k)`
+    for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (a GPU sandbox returns
+    files of at most 16 MiB each). Each part ends with a `BUNDLE_INDEX` member, {id, part,
+    last}, the same id in every part, so `unpack_bundle` takes exactly this bundle's parts.
+    Parts are written to temporary names and renamed at the end, and the parts of an older,
+    longer bundle at the same place are deleted. Returns the parts' paths.
+
+    The entries of a JAX compile cache `cache` (`--compile-cache`) inside `out` go last,
+    newest first, and only while the bundle stays within `total_bytes`: a program missing from
+    the cache only compiles again, while every other file is the study itself. The newest are
+    the ones a next call most likely reads (the stage this call stopped in); the cache does
+    not compress, so on a different card it is only weight."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    old = _existing_parts(path)
+    skip = [p.with_name(p.name + s) for p in [path, *old] for s in ("", ".tmp")]
+    study_files, cached = _cache_last(bundle_members(out, exclude=skip), cache)
+    bundle_id = _bundle_id(study_files + cached)
+    parts = [_PartWriter(bundle_part(path, 0).with_name(path.name + ".tmp"))]
+    closed = 0  # compressed bytes of the parts closed so far
+    left_out: list[Path] = []
+    optional = set(cached)
+    for f in study_files + cached:
+        size = f.stat().st_size
+        new_part = parts[-1].n > 0 and parts[-1].size() + size > part_bytes
+        if f in optional and (
+            closed + parts[-1].size(exact=True) + size + BUNDLE_CLOSE_SLACK > total_bytes
+            or (new_part and len(parts) >= BUNDLE_MAX_PARTS)
+        ):
+            left_out.append(f)
+            continue
+        if new_part:
+            parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
+            closed += parts[-1].tmp.stat().st_size  # what it came to, the held-back bytes too
+            nxt = bundle_part(path, len(parts))
+            parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
+        parts[-1].add(f, str(f.relative_to(out)))
+    parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": True})
+    written = [bundle_part(path, k) for k in range(len(parts))]
+    for w, dst in zip(parts, written, strict=True):
+        os.replace(w.tmp, dst)
+    for p in old[len(written) - 1 :]:
+        p.unlink(missing_ok=True)
+    sizes = [p.stat().st_size for p in written]
+    names = ", ".join(p.name for p in written[1:])
+    more = f" in {len(written)} parts (also {names})" if len(written) > 1 else ""
+    log(f"bundle {path}: {sum(sizes) / 2**20:.1f} MiB{more}")
+    if left_out:
+        mib = sum(f.stat().st_size for f in left_out) / 2**20
+        log(
+            f"bundle: left out the {len(left_out)} oldest of the compile cache's "
+            f"{len(cached)} entries ({mib:.1f} MiB) to stay within {total_bytes / 2**20:.0f} MiB; "
+            "their programs compile again where they are needed"
+        )
+    if len(written) > BUNDLE_MAX_PARTS or sum(sizes) > total_bytes:
+        log(
+            f"warning: the bundle is {sum(sizes) / 2**20:.1f} MiB in {len(written)} parts; a GPU "
+            f"sandbox returns at most 8 files and 64 MiB, and the working tree that travels to it "
+            f"(the bundle included) is limited too; fewer --seeds, or a budget that lets runs "
+            f"finish within one call (their checkpoints are then left out), make it smaller"
+        )
+    return written
+
+
+def _existing_parts(path: Path) -> list[Path]:
+    """Parts 1, 2, ... found beside `path` (whichever bundle they belong to)."""
+    found, k = [], 1
+    while bundle_part(path, k).is_file():
+        found.append(bundle_part(path, k))
+        k += 1
+    return found
+
+
+def _read_part(path: Path, out: Path, root: Path) -> tuple[dict[str, Any] | None, int]:
+    """Unpack one part into `out` (keeping files already there); returns its index (None for
+    a bundle written before bundles had parts) and the files written."""
+    index, n = None, 0
+    with tarfile.open(path, "r:gz") as tar:
+        for m in tar.getmembers():
+            if m.name == BUNDLE_INDEX:
+                src = tar.extractfile(m)
+                assert src is not None
+                index = json.loads(src.read())
+                continue
+            target = (out / m.name).resolve()
+            if root not in target.parents or not m.isfile():
+                raise ValueError(f"{path}: member {m.name!r} is not a file inside the bundle root")
+            if target.exists():
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            src = tar.extractfile(m)
+            assert src is not None
+            tmp = target.with_name(target.name + ".tmp")
+            tmp.write_bytes(src.read())
+            os.utime(tmp, (m.mtime, m.mtime))
+            os.replace(tmp, target)
+            n += 1
+    return index, n
+
+
+def unpack_bundle(path: Path, out: Path, log: Callable[[str], None]) -> int:
+    """Unpack the bundle `path` and its further parts into `out`, keeping files already
+    there; returns the files written. A missing or foreign part is an error naming it (copy
+    every part a call returned)."""
+    if not path.is_file():
+        log(f"note: no bundle at {path} yet; starting from what {out} holds")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    root = out.resolve()
+    index, n = _read_part(path, out, root)
+    first_id = index["id"] if index is not None else None
+    k = 0
+    while index is not None and not index.get("last", True):
+        k += 1
+        part = bundle_part(path, k)
+        if not part.is_file():
+            raise FileNotFoundError(
+                f"{path} is part 0 of a bundle of more parts, but {part} is missing; "
+                "copy every part the call returned"
+            )
+        index, m = _read_part(part, out, root)
+        if index is None or index.get("id") != first_id or index.get("part") != k:
+            raise ValueError(
+                f"{part} is not part {k} of the bundle {path} (another call's?); "
+                "copy every part of one call"
+            )
+        n += m
+    parts = f" ({k + 1} parts)" if k else ""
+    log(f"unpacked {n} file(s) from {path}{parts} into {out}")
+    return n

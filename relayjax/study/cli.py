@@ -1,0 +1,215 @@
+"""The command line: `python -m relayjax.study`."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from relayjax import compile_cache
+from relayjax.study.budget import BUDGET_MESSAGE, EXIT_BUDGET
+from relayjax.study.bundle import bundle_head, bundle_paths, unpack_bundle
+from relayjax.study.claims import claims_text
+from relayjax.study.config import (
+    ALGOS,
+    FAMILY_NAMES,
+    FAMILY_PRESETS,
+    PRESETS,
+    family_presets,
+    parse_family_overrides,
+    study_algos,
+)
+from relayjax.study.pipeline import Study
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m relayjax.study",
+        description="The paper's reproduction study for one env, resumable: train every "
+        "algorithm, STA and the naive method, relay-evaluate them, write the tables and study.md. "
+        "Rerun the same command to continue a stopped study.",
+        epilog="exit codes: 0 done (with --train-only: that family's runs), 2 bad input, "
+        "3 budget reached (rerun to continue). "
+        "See the module docstring (python -c 'import relayjax.study; help(relayjax.study)') for "
+        "running it in 10-minute GPU calls with --budget-s and --bundle.",
+    )
+    p.add_argument("--env", default="hopper", help="environment (default hopper)")
+    p.add_argument("--out", required=True, help="study directory (runs/, matrix/, study.md, ...)")
+    p.add_argument(
+        "--preset",
+        default="default",
+        choices=PRESETS,
+        help="training preset: default (GPU-sized), cpu (a 2-core CPU), tiny (tests)",
+    )
+    paper_of = {"off": "one env, 3M steps", "on": "16 envs: the PPO that learns Hopper in 1M steps"}
+    for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
+        p.add_argument(
+            f"--preset-{family}-policy",
+            dest=f"preset_{family}",
+            default=None,
+            choices=FAMILY_PRESETS,
+            help=f"training preset of the {who} runs instead of --preset; also paper "
+            f"({paper_of[family]})",
+        )
+    p.add_argument("--seeds", type=int, default=5, help="agents per algorithm (default 5)")
+    p.add_argument(
+        "--algos",
+        default=",".join(ALGOS),
+        help=f"comma-separated populations (default {','.join(ALGOS)}); STA and the naive "
+        "method are always added, SAC too",
+    )
+    p.add_argument(
+        "--steps-off-policy",
+        type=float,
+        default=None,
+        help="env steps per SAC / TD3 / STA / naive agent (default: the preset's SAC run length)",
+    )
+    p.add_argument(
+        "--steps-on-policy",
+        type=float,
+        default=None,
+        help="env steps per PPO / SA-PPO / ATLA-PPO agent (default: the preset's PPO run length)",
+    )
+    for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
+        p.add_argument(
+            f"--set-{family}-policy",
+            dest=f"set_{family}",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"config override for every {who} run whose config has the field "
+            "(repeatable), as train.py's --set",
+        )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
+    g.add_argument(
+        "--tiny-protocol", action="store_true", help="a tiny one (M=8, T=100, K=2, L=20)"
+    )
+    p.add_argument(
+        "--naive-agents", type=int, default=None, help="N_a: SAC strangers' state files (all)"
+    )
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        help="stop cleanly (exit 3) before this many seconds of wall time",
+    )
+    p.add_argument(
+        "--bundle",
+        default=None,
+        metavar="FILE.tar.gz",
+        help="pack the study at the end (FILE, then FILE.1.tar.gz, ... past 14 MiB)",
+    )
+    p.add_argument(
+        "--from-bundle",
+        default=None,
+        nargs="+",
+        metavar="FILE.tar.gz",
+        help="unpack FILE and its further parts into --out first (FILE's parts may follow it, "
+        "as a glob like bundle/hopper*.tar.gz gives them)",
+    )
+    p.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
+    p.add_argument(
+        "--agents-per-call",
+        type=int,
+        default=None,
+        help="test agents per relay call (default: all of an architecture; 1 with --preset tiny)",
+    )
+    p.add_argument(
+        "--ordinary-episodes",
+        type=int,
+        default=None,
+        help="Table 4's ordinary rows: relayjax.evaluate episodes per agent (100; 4 with --preset "
+        "tiny; 0: the training runs' own last evaluation)",
+    )
+    p.add_argument(
+        "--train-only",
+        default=None,
+        choices=tuple(FAMILY_NAMES),
+        help="train only this family's runs (off: SAC, TD3, STA; on: PPO, SA-PPO, ATLA), e.g. "
+        "the paper's 16-env PPO on a CPU, then stop; a later call without it does the rest",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="training runs side by side, each in its own process on the same device "
+        "(default 1; the naive method still waits for the relay matrix)",
+    )
+    p.add_argument(
+        "--eval-on-host",
+        choices=("on", "off"),
+        default="off",
+        help="play the training runs' evaluations on the host CPU beside the accelerator's "
+        "training (train.py's flag); off (default): on the device",
+    )
+    p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    compile_cache.add_argument(p)
+    return p
+
+
+def _steps(x: float | None, flag: str) -> int | None:
+    if x is None:
+        return None
+    if x != int(x) or x < 1:
+        raise ValueError(f"{flag} must be a positive whole number, got {x}")
+    return int(x)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    compile_cache.enable(args.compile_cache)
+    command = "python -m relayjax.study " + shlex.join(argv)
+    try:
+        algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+        texts = {"off": args.set_off, "on": args.set_on}
+        study = Study(
+            args.env,
+            args.out,
+            preset=args.preset,
+            seeds=args.seeds,
+            algos=algos,
+            steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
+            steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
+            preset_off_policy=args.preset_off,
+            preset_on_policy=args.preset_on,
+            protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
+            naive_agents=args.naive_agents,
+            budget_s=args.budget_s,
+            bundle=args.bundle,
+            max_batch=args.max_batch,
+            agents_per_call=args.agents_per_call,
+            tsne=not args.no_tsne,
+            ordinary_episodes=args.ordinary_episodes,
+            train_only=args.train_only,
+            jobs=args.jobs,
+            eval_on_host=args.eval_on_host == "on",
+            overrides=parse_family_overrides(
+                args.env,
+                family_presets(args.preset, args.preset_off, args.preset_on),
+                study_algos(algos),
+                texts,
+            ),
+            progress=not args.quiet,
+            command=command,
+        )
+        if args.from_bundle:
+            unpack_bundle(bundle_head(bundle_paths(args.from_bundle)), Path(args.out), study.log)
+        with compile_cache.counting() as cache_use:
+            res = study.run()
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    if compile_cache.current_dir() is not None:
+        print(cache_use.summary())
+    if res.claims is not None:
+        print(claims_text(res.claims))
+    if res.report is not None:
+        print(f"wrote {res.report}")
+    if res.exit_code == EXIT_BUDGET:
+        print(BUDGET_MESSAGE)
+    return res.exit_code
