@@ -70,8 +70,35 @@ def test_sac_joins_every_study_once(tmp_path):
     assert study.study_algos(["td3", "ppo", "td3"]) == ["sac", "td3", "ppo"]
     assert study.study_algos(["ppo", "sac"]) == ["ppo", "sac"]
     notes = []
-    s = study.Study("hopper", tmp_path, preset="tiny", algos=["td3"], log=notes.append)
-    assert s.algos == ("sac", "td3") and "adding sac" in notes[0]
+    config = study.StudyConfig("hopper", tmp_path, preset="tiny", algos=("td3",))
+    s = study.Study(config, log=notes.append)
+    assert s.config.algos == ("sac", "td3") and "adding sac" in notes[0]
+
+
+def test_a_study_config_is_frozen_hashable_and_resolves_its_defaults(tmp_path):
+    config = study.StudyConfig(
+        "hopper", str(tmp_path), preset="tiny", algos=["td3"], overrides_off={"hidden": [32, 32]}
+    )
+    assert config.out == tmp_path and config.algos == ("td3",)
+    assert config.overrides_off == (("hidden", (32, 32)),)  # a list frozen as the config holds it
+    assert hash(config) == hash(dataclasses.replace(config)) and config == dataclasses.replace(
+        config
+    )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.seeds = 3
+    full = config.resolved()
+    assert full != config and full.algos == ("sac", "td3")
+    off = study.default_config("hopper", "tiny", "sac").total_steps
+    on = study.default_config("hopper", "tiny", "ppo").total_steps
+    assert full.steps == {"off": off, "on": on} and config.steps == {"off": None, "on": None}
+    assert (full.protocol, full.ordinary_episodes, full.agents_per_call) == ("tiny", 4, 1)
+    assert full.relay_protocol == (study.TINY_PROTOCOL, True)
+    assert full.overrides == {"off": {"hidden": (32, 32)}, "on": {}}
+    assert full.resolved() == full
+    with pytest.raises(ValueError, match="--jobs must be >= 1, got 0"):
+        study.StudyConfig("hopper", tmp_path, jobs=0)
+    with pytest.raises(ValueError, match=r"unknown config field\(s\) \['hiden'\] for sac, td3"):
+        study.StudyConfig("hopper", tmp_path, preset="tiny", overrides_off={"hiden": 1}).resolved()
 
 
 def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
@@ -163,7 +190,7 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
     seen.clear()
     assert study.main([*args, "--train-only", "off"]) == 0 and seen == ["sac", "sac+sta"]
     with pytest.raises(ValueError, match="unknown --train-only family 'both'"):
-        study.Study("hopper", tmp_path, preset="tiny", train_only="both")
+        study.StudyConfig("hopper", tmp_path, preset="tiny", train_only="both")
 
 
 def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatch):
@@ -193,7 +220,8 @@ def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatc
 
 def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
     def estimate(method, bundle=True, started=False):
-        s = study.Study("hopper", tmp_path, preset="tiny", bundle="b.tar.gz" if bundle else None)
+        config = study.StudyConfig("hopper", tmp_path, preset="tiny", bundle=bundle and "b.tar.gz")
+        s = study.Study(config)
         s.state["stages"] = {
             "train:sac": {"wall_s": 300.0, "done": True},
             "train:ppo": {"wall_s": 900.0, "done": True},  # not off-policy: not a guide
@@ -297,7 +325,7 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
 
 def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_path):
     notes: list[str] = []
-    s = study.Study("hopper", tmp_path, preset="tiny", log=notes.append)
+    s = study.Study(study.StudyConfig("hopper", tmp_path, preset="tiny"), log=notes.append)
     for m in ("td3", "sac"):
         (s.run_dir(m) / "policies").mkdir(parents=True)
         for f in zoo.policy_files("hopper", m):
@@ -364,7 +392,7 @@ def test_agent_rows_set_own_falls_beside_relay_falls():
 
 
 def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):
-    s = study.Study("hopper", tmp_path, preset="tiny")
+    s = study.Study(study.StudyConfig("hopper", tmp_path, preset="tiny"))
     d = s.run_dir("td3")
     assert study.run_progress(d) is None  # not started
     spec = train.make_spec("hopper", "td3", 2, 800, "tiny")
@@ -652,15 +680,10 @@ def _side_by_side(tmp_path, jobs, outcome, notes):
     import concurrent.futures
     import threading
 
-    s = study.Study(
-        "hopper",
-        tmp_path,
-        preset="tiny",
-        algos=["sac", "td3", "ppo"],
-        train_only="off",
-        jobs=jobs,
-        log=notes.append,
+    config = study.StudyConfig(
+        "hopper", tmp_path, preset="tiny", algos=("sac", "td3", "ppo"), train_only="off", jobs=jobs
     )
+    s = study.Study(config, log=notes.append)
     s.executor = concurrent.futures.ThreadPoolExecutor
     lock, now, seen = threading.Lock(), [0], {"max": 0, "started": []}
 

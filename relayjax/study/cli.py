@@ -17,7 +17,9 @@ from relayjax.study.config import (
     FAMILY_NAMES,
     FAMILY_PRESETS,
     PRESETS,
+    StudyConfig,
     family_presets,
+    freeze_overrides,
     parse_family_overrides,
     study_algos,
 )
@@ -159,44 +161,51 @@ def _steps(x: float | None, flag: str) -> int | None:
     return int(x)
 
 
+def config_from_args(args: argparse.Namespace, command: str) -> StudyConfig:
+    """The study's one config from `build_parser()`'s arguments; the families' overrides are
+    typed and checked here, before anything trains."""
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    overrides = parse_family_overrides(
+        args.env,
+        family_presets(args.preset, args.preset_off, args.preset_on),
+        study_algos(algos),
+        {"off": args.set_off, "on": args.set_on},
+    )
+    return StudyConfig(
+        args.env,
+        Path(args.out),
+        preset=args.preset,
+        seeds=args.seeds,
+        algos=tuple(algos),
+        steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
+        steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
+        preset_off_policy=args.preset_off,
+        preset_on_policy=args.preset_on,
+        overrides_off=freeze_overrides(overrides.get("off", {})),
+        overrides_on=freeze_overrides(overrides.get("on", {})),
+        protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
+        naive_agents=args.naive_agents,
+        budget_s=args.budget_s,
+        bundle=Path(args.bundle) if args.bundle else None,
+        max_batch=args.max_batch,
+        agents_per_call=args.agents_per_call,
+        tsne=not args.no_tsne,
+        ordinary_episodes=args.ordinary_episodes,
+        train_only=args.train_only,
+        jobs=args.jobs,
+        eval_on_host=args.eval_on_host == "on",
+        progress=not args.quiet,
+        command=command,
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     compile_cache.enable(args.compile_cache)
     command = "python -m relayjax.study " + shlex.join(argv)
     try:
-        algos = [a.strip() for a in args.algos.split(",") if a.strip()]
-        texts = {"off": args.set_off, "on": args.set_on}
-        study = Study(
-            args.env,
-            args.out,
-            preset=args.preset,
-            seeds=args.seeds,
-            algos=algos,
-            steps_off_policy=_steps(args.steps_off_policy, "--steps-off-policy"),
-            steps_on_policy=_steps(args.steps_on_policy, "--steps-on-policy"),
-            preset_off_policy=args.preset_off,
-            preset_on_policy=args.preset_on,
-            protocol="paper" if args.paper_protocol else "tiny" if args.tiny_protocol else None,
-            naive_agents=args.naive_agents,
-            budget_s=args.budget_s,
-            bundle=args.bundle,
-            max_batch=args.max_batch,
-            agents_per_call=args.agents_per_call,
-            tsne=not args.no_tsne,
-            ordinary_episodes=args.ordinary_episodes,
-            train_only=args.train_only,
-            jobs=args.jobs,
-            eval_on_host=args.eval_on_host == "on",
-            overrides=parse_family_overrides(
-                args.env,
-                family_presets(args.preset, args.preset_off, args.preset_on),
-                study_algos(algos),
-                texts,
-            ),
-            progress=not args.quiet,
-            command=command,
-        )
+        study = Study(config_from_args(args, command))
         if args.from_bundle:
             unpack_bundle(bundle_head(bundle_paths(args.from_bundle)), Path(args.out), study.log)
         with compile_cache.counting() as cache_use:

@@ -1,12 +1,13 @@
-"""Presets, algorithm families and the relay protocol of the study."""
+"""What a study is asked to do: presets, algorithm families, the relay protocol, and
+`StudyConfig`, the one frozen object that a study run is built from."""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
-from relayjax.analysis import ablations
 from relayjax.relay import Protocol
 
 PRESETS = ("default", "cpu", "tiny")
@@ -183,12 +184,14 @@ def default_steps(env: str, preset: str) -> tuple[int, int]:
     return off, on
 
 
-# ablations.TINY_PROTOCOL, shortened for agents of a few hundred training steps: they fall
-# over within 60 to 90 steps on Hopper, so with L = 100 no stranger would have a single
-# controllable state. Every state and every stranger is kept (see the module docstring).
-TINY_PROTOCOL = dataclasses.replace(
-    ablations.TINY_PROTOCOL,
+# A relay protocol for agents of a few hundred training steps (the tiny preset): they fall over
+# within 60 to 90 steps on Hopper, so with L = 100 no stranger would have a single controllable
+# state. Every state and every stranger is kept (see `relayjax.study`'s docstring).
+TINY_PROTOCOL = Protocol(
+    episodes=8,
     horizon=100,
+    eta=0.5,
+    states_per_episode=2,
     length=20,
     lengths=(5, 10, 20),
     thresholds=(10.0, 20.0, 30.0),
@@ -203,3 +206,165 @@ def study_protocol(preset: str, force: str | None = None) -> tuple[Protocol, boo
     if kind == "paper":
         return Protocol(), False
     return TINY_PROTOCOL, True
+
+
+# A family's config overrides, (field, value) in the order given: a mapping frozen to be hashable.
+Overrides = tuple[tuple[str, Any], ...]
+
+
+def freeze_overrides(overrides: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> Overrides:
+    """`overrides` as an `Overrides` tuple, list values as tuples (as configs hold them)."""
+    items = overrides.items() if isinstance(overrides, Mapping) else overrides
+    return tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in items)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """What one study is asked to do, built once (by the CLI, or by a caller) and checked when
+    built. None means "the preset's default"; `resolved()` fills every one in.
+
+    env, out: the environment and the study directory. preset: default / cpu / tiny, which
+    also picks the relay protocol and the ordinary stage's episodes; preset_off_policy /
+    preset_on_policy: a family's training preset instead (also 'paper'). seeds: agents per
+    algorithm. algos: the populations (SAC is added, with a note, where missing).
+    steps_off_policy / steps_on_policy: env steps per agent of each family.
+    overrides_off / overrides_on: config fields set in every run of the family whose config
+    has them (a mapping is taken too). protocol: 'tiny' / 'paper' (None: tiny with the tiny
+    preset). naive_agents: N_a (None: every SAC stranger). budget_s: stop cleanly before
+    this many seconds of wall time. bundle: the tar.gz to pack the study into at the end.
+    max_batch, agents_per_call: relay evaluation's envs per device call and test agents per
+    call. tsne: draw Figure 1. ordinary_episodes: the ordinary stage's episodes per agent (0
+    skips it). train_only: 'off' / 'on', train that family's runs only. jobs: training runs
+    side by side. eval_on_host: training evaluations on the host CPU. progress: progress
+    bars. command: what study.md names as the command that ran."""
+
+    env: str
+    out: Path
+    preset: str = "default"
+    seeds: int = 5
+    algos: tuple[str, ...] = ALGOS
+    steps_off_policy: int | None = None
+    steps_on_policy: int | None = None
+    preset_off_policy: str | None = None
+    preset_on_policy: str | None = None
+    overrides_off: Overrides = ()
+    overrides_on: Overrides = ()
+    protocol: str | None = None
+    naive_agents: int | None = None
+    budget_s: float | None = None
+    bundle: Path | None = None
+    max_batch: int = 8192
+    agents_per_call: int | None = None
+    tsne: bool = True
+    ordinary_episodes: int | None = None
+    train_only: str | None = None
+    jobs: int = 1
+    eval_on_host: bool = False
+    progress: bool = True
+    command: str | None = None
+
+    def __post_init__(self) -> None:
+        # the types a caller may hand in loosely, as the frozen ones
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        set_("out", Path(self.out))
+        set_("bundle", Path(self.bundle) if self.bundle else None)
+        set_("algos", tuple(self.algos))
+        set_("overrides_off", freeze_overrides(self.overrides_off))
+        set_("overrides_on", freeze_overrides(self.overrides_on))
+        self._check()
+
+    def _check(self) -> None:
+        from relayjax.envs import ENV_NAMES
+
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"unknown env {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
+        family_presets(self.preset, self.preset_off_policy, self.preset_on_policy)
+        bad = [a for a in self.algos if a not in ALGOS]
+        if bad or not self.algos:
+            raise ValueError(
+                f"unknown algorithm(s) {bad or list(self.algos)}; choose from {', '.join(ALGOS)}"
+            )
+        at_least = {
+            "--seeds": (self.seeds, 1),
+            "--steps-off-policy": (self.steps_off_policy, 1),
+            "--steps-on-policy": (self.steps_on_policy, 1),
+            "--budget-s": (self.budget_s, 0),
+            "--naive-agents": (self.naive_agents, 1),
+            "--ordinary-episodes": (self.ordinary_episodes, 0),
+            "--jobs": (self.jobs, 1),
+        }
+        for flag, (value, least) in at_least.items():
+            if value is not None and value < least:
+                raise ValueError(f"{flag} must be >= {least}, got {value}")
+        if self.protocol not in (None, "tiny", "paper"):
+            raise ValueError(f"unknown protocol {self.protocol!r}; choose tiny or paper")
+        if self.train_only not in (None, *FAMILY_NAMES):
+            raise ValueError(f"unknown --train-only family {self.train_only!r}; choose off or on")
+
+    def resolved(self) -> StudyConfig:
+        """This config with every default filled in: SAC among the algorithms, the family
+        presets' run lengths, the protocol, the ordinary stage's episodes, the relay calls' test
+        agents; the overrides checked against every algorithm of their family
+        (`family_overrides`), so that a typo fails before any training."""
+        algos = tuple(study_algos(self.algos))
+        presets = self.presets
+        checked = family_overrides(self.env, presets, algos, self.overrides)
+        tiny = self.preset == "tiny"
+        episodes = self.ordinary_episodes
+        return dataclasses.replace(
+            self,
+            algos=algos,
+            steps_off_policy=self.steps_off_policy or default_steps(self.env, presets["off"])[0],
+            steps_on_policy=self.steps_on_policy or default_steps(self.env, presets["on"])[1],
+            overrides_off=freeze_overrides(checked["off"]),
+            overrides_on=freeze_overrides(checked["on"]),
+            protocol=self.protocol or ("tiny" if tiny else "paper"),
+            # Table 4's ordinary rows: E episodes per agent (0: the runs' own last evaluation)
+            ordinary_episodes=(4 if tiny else 100) if episodes is None else episodes,
+            # tiny: one test agent per relay call, so that adding the naive agent to the matrix
+            # reuses the compiled relay program (shapes stay [1, chunk]) instead of compiling
+            agents_per_call=self.agents_per_call or (1 if tiny else None),
+            command=self.command or "relayjax.study.Study(...).run()",
+        )
+
+    @property
+    def presets(self) -> dict[str, str]:
+        """The training preset per family ('off', 'on'); `preset` alone decides the rest (the
+        protocol, the ordinary stage's episodes)."""
+        return family_presets(self.preset, self.preset_off_policy, self.preset_on_policy)
+
+    @property
+    def steps(self) -> dict[str, int | None]:
+        """Env steps per agent per family (None before `resolved()`: the preset's)."""
+        return {"off": self.steps_off_policy, "on": self.steps_on_policy}
+
+    @property
+    def overrides(self) -> dict[str, dict[str, Any]]:
+        return {"off": dict(self.overrides_off), "on": dict(self.overrides_on)}
+
+    @property
+    def relay_protocol(self) -> tuple[Protocol, bool]:
+        """The relay protocol and keep_bad_strangers (`study_protocol`)."""
+        return study_protocol(self.preset, self.protocol)
+
+    @property
+    def ordinary_steps(self) -> int | None:
+        """Steps per ordinary episode: tiny agents play as many as their training's evaluations
+        did; None: the env's own episode length."""
+        return 200 if self.preset == "tiny" else None
+
+    @property
+    def checkpoint_minutes(self) -> float:
+        """Minutes between a training run's periodic checkpoints. A budget stop checkpoints
+        where it stops (`Clock.train_callback`), so these only bound what a kill loses: a
+        quarter of a call."""
+        return 5.0 if self.budget_s is None else min(5.0, max(0.5, self.budget_s / 240.0))
+
+    @property
+    def checkpoint_replay(self) -> str:
+        """train's checkpoint_replay. With a bundle the replay buffers stay out of the
+        checkpoints (they could not travel) and beside them on this machine ('local'): the next
+        call on a machine still warm goes on with them."""
+        return "local" if self.bundle else "auto"

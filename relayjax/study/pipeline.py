@@ -11,7 +11,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,19 +29,13 @@ from relayjax.study.budget import (
 from relayjax.study.bundle import write_bundle
 from relayjax.study.claims import claim_numbers, claims_markdown, training_cost
 from relayjax.study.config import (
-    ALGOS,
     FAMILY_NAMES,
-    PRESETS,
     SEED_BASE,
     Method,
+    StudyConfig,
     algo_overrides,
-    default_steps,
     family_of,
-    family_overrides,
-    family_presets,
     methods_of,
-    study_algos,
-    study_protocol,
 )
 from relayjax.study.figure1 import tsne_from_matrix
 from relayjax.study.paper_tables import beside_paper_markdown, table4
@@ -67,102 +61,20 @@ class StudyResult:
 
 
 class Study:
-    def __init__(
-        self,
-        env: str,
-        out: str | os.PathLike,
-        *,
-        preset: str = "default",
-        seeds: int = 5,
-        algos: Sequence[str] = ALGOS,
-        steps_off_policy: int | None = None,
-        steps_on_policy: int | None = None,
-        preset_off_policy: str | None = None,
-        preset_on_policy: str | None = None,
-        protocol: str | None = None,
-        naive_agents: int | None = None,
-        budget_s: float | None = None,
-        bundle: str | os.PathLike | None = None,
-        max_batch: int = 8192,
-        agents_per_call: int | None = None,
-        tsne: bool = True,
-        ordinary_episodes: int | None = None,
-        train_only: str | None = None,
-        jobs: int = 1,
-        eval_on_host: bool = False,
-        overrides: Mapping[str, Mapping[str, Any]] | None = None,
-        progress: bool = True,
-        command: str | None = None,
-        log: Callable[[str], None] | None = None,
-    ):
-        from relayjax.envs import ENV_NAMES
+    """The study of one env (`StudyConfig`), resumable: `run()` runs every stage whose output
+    is missing, in order, and writes study.md. `log` takes one line of progress at a time
+    (default: stderr)."""
 
-        if env not in ENV_NAMES:
-            raise ValueError(f"unknown env {env!r}; choose one of {', '.join(ENV_NAMES)}")
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-        bad = [a for a in algos if a not in ALGOS]
-        if bad or not algos:
-            raise ValueError(f"unknown algorithm(s) {bad or algos}; choose from {', '.join(ALGOS)}")
-        if seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {seeds}")
-        if budget_s is not None and budget_s < 0:
-            raise ValueError(f"--budget-s must be >= 0, got {budget_s}")
-        if naive_agents is not None and naive_agents < 1:
-            raise ValueError(f"--naive-agents must be >= 1, got {naive_agents}")
-        if ordinary_episodes is not None and ordinary_episodes < 0:
-            raise ValueError(f"--ordinary-episodes must be >= 0, got {ordinary_episodes}")
-        if protocol not in (None, "tiny", "paper"):
-            raise ValueError(f"unknown protocol {protocol!r}; choose tiny or paper")
-        if train_only not in (None, *FAMILY_NAMES):
-            raise ValueError(f"unknown --train-only family {train_only!r}; choose off or on")
-        if jobs < 1:
-            raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    def __init__(self, config: StudyConfig, log: Callable[[str], None] | None = None):
         self.log = log or (lambda msg: print(f"[study] {msg}", file=sys.stderr, flush=True))
-        if "sac" not in algos:
+        if "sac" not in config.algos:
             self.log("adding sac to --algos: STA and the naive method are compared with SAC")
-        algos = study_algos(algos)
-        self.env, self.out, self.preset, self.seeds = env, Path(out), preset, int(seeds)
-        self.algos = tuple(algos)
-        # the training preset per family; `preset` alone decides the rest (protocol, episodes)
-        self.presets = family_presets(preset, preset_off_policy, preset_on_policy)
-        self.steps = {
-            "off": int(steps_off_policy or default_steps(env, self.presets["off"])[0]),
-            "on": int(steps_on_policy or default_steps(env, self.presets["on"])[1]),
-        }
-        if min(self.steps.values()) < 1:
-            raise ValueError(f"step budgets must be >= 1, got {self.steps}")
-        self.overrides = family_overrides(env, self.presets, self.algos, overrides)
-        self.protocol, self.keep_bad = study_protocol(preset, protocol)
-        self.naive_agents = naive_agents
-        self.budget_s = budget_s
-        # one family's runs only (e.g. the 16-env paper PPO on a CPU, SAC on a GPU); the
-        # relay stages wait for a call without it
-        self.train_only = train_only
-        self.jobs = int(jobs)
-        self.eval_on_host = bool(eval_on_host)
+        self.config = config.resolved()
+        self.out = self.config.out
+        self.protocol, self.keep_bad = self.config.relay_protocol
         # how --jobs > 1 starts its training processes (tests swap in threads)
         self.executor: Callable[[int], concurrent.futures.Executor] = process_pool
-        self.bundle = Path(bundle) if bundle else None
-        self.max_batch, self.tsne, self.progress = max_batch, tsne, progress
-        # Table 4's ordinary rows: E episodes per agent (0: the runs' own last evaluation); tiny
-        # agents play as many steps as their training evaluations did
-        tiny = preset == "tiny"
-        episodes = 4 if tiny else 100
-        self.ordinary_episodes = episodes if ordinary_episodes is None else ordinary_episodes
-        self.ordinary_steps = 200 if tiny else None
-        # tiny: one test agent per relay call, so that adding the naive agent to the matrix
-        # reuses the compiled relay program (shapes stay [1, chunk]) instead of compiling again
-        self.agents_per_call = agents_per_call or (1 if preset == "tiny" else None)
-        self.command = command or "relayjax.study.Study(...).run()"
-        # a budget stop checkpoints where it stops (Clock.train_callback), so the periodic
-        # checkpoints only bound what a kill loses: a quarter of a call. With a bundle the
-        # replay buffers stay out of the checkpoints (they could not travel) and beside them
-        # on this machine ("local"): the next call on a machine still warm goes on with them
-        ckpt_min = 5.0 if budget_s is None else min(5.0, max(0.5, budget_s / 240.0))
-        self.checkpoint_minutes = ckpt_min
-        self.checkpoint_replay = "local" if self.bundle else "auto"
-        self.clock = Clock(budget_s, 60.0 * ckpt_min)
+        self.clock = Clock(self.config.budget_s, 60.0 * self.config.checkpoint_minutes)
         self.mdir = self.out / "matrix"
         self.state: dict[str, Any] = {"stages": {}, "calls": []}
 
@@ -208,7 +120,10 @@ class Study:
     def _train(self, m: Method, source_args: dict[str, Any]) -> Path:
         d = self.run_dir(m.name)
         return train_run(
-            d, self._train_kwargs(m, source_args), self.progress, self.clock.train_callback(d)
+            d,
+            self._train_kwargs(m, source_args),
+            self.config.progress,
+            self.clock.train_callback(d),
         )
 
     def _train_kwargs(self, m: Method, source_args: dict[str, Any]) -> dict[str, Any]:
@@ -216,9 +131,9 @@ class Study:
         from relayjax import train
 
         d = self.run_dir(m.name)
-        steps = self.steps[m.family]
-        preset = self.presets[m.family]
-        overrides = algo_overrides(self.env, preset, m.algo, self.overrides[m.family])
+        steps = self.config.steps[m.family]
+        preset = self.config.presets[m.family]
+        overrides = algo_overrides(self.config.env, preset, m.algo, self.config.overrides[m.family])
         if (d / train.RUN_FILE).is_file():
             had = train.load_spec(d)
             if had.steps != steps:
@@ -228,26 +143,26 @@ class Study:
             if had.overrides != jsonable(overrides):
                 self.log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
         return {
-            "env_name": self.env,
+            "env_name": self.config.env,
             "algo": m.algo,
-            "seeds": self.seeds,
+            "seeds": self.config.seeds,
             "steps": steps,
             "preset": preset,
             "overrides": dict(overrides),
             "source_args": source_args,
             "seed": SEED_BASE[m.name],
             "eval_steps": 200 if preset == "tiny" else None,
-            "checkpoint_minutes": self.checkpoint_minutes,
-            "checkpoint_replay": self.checkpoint_replay,
-            "eval_on_host": self.eval_on_host,
+            "checkpoint_minutes": self.config.checkpoint_minutes,
+            "checkpoint_replay": self.config.checkpoint_replay,
+            "eval_on_host": self.config.eval_on_host,
         }
 
     def independent_runs(self) -> list[Method]:
         """The training runs that wait for no other stage: every population and STA (of
         --train-only's family only, with it), in the order they train one after another."""
-        pops = [m for m in methods_of(self.algos) if not m.test_only]
-        sta = methods_of(self.algos)[-1]
-        return [m for m in [*pops, sta] if self.train_only in (None, m.family)]
+        pops = [m for m in methods_of(self.config.algos) if not m.test_only]
+        sta = methods_of(self.config.algos)[-1]
+        return [m for m in [*pops, sta] if self.config.train_only in (None, m.family)]
 
     def _train_side_by_side(self, methods: Sequence[Method]) -> None:
         """--jobs N: train `methods` (none waiting for another's output) N at a time, each
@@ -265,9 +180,9 @@ class Study:
         cache = jax.config.jax_compilation_cache_dir or None
         stop: BaseException | None = None
         running: dict[concurrent.futures.Future[str], tuple[Method, float]] = {}
-        with self.executor(min(self.jobs, max(1, len(todo)))) as pool:
+        with self.executor(min(self.config.jobs, max(1, len(todo)))) as pool:
             while todo or running:
-                while todo and stop is None and len(running) < self.jobs:
+                while todo and stop is None and len(running) < self.config.jobs:
                     m = todo[0]
                     try:
                         self.clock.check(f"train:{m.name}", self._train_estimate(m))
@@ -281,11 +196,11 @@ class Study:
                         "run_dir": str(self.run_dir(m.name)),
                         "kwargs": self._train_kwargs(m, src),
                         "budget_s": None
-                        if self.budget_s is None
-                        else self.budget_s - self.clock.elapsed(),
+                        if self.config.budget_s is None
+                        else self.config.budget_s - self.clock.elapsed(),
                         "checkpoint_s": self.clock.checkpoint_s,
                         "compile_cache": cache,
-                        "report_s": 60.0 if self.progress else math.inf,
+                        "report_s": 60.0 if self.config.progress else math.inf,
                     }
                     others = ", ".join(r.name for r, _ in running.values())
                     self.log(f"train:{m.name}: running" + (f" beside {others}" if others else ""))
@@ -328,7 +243,7 @@ class Study:
         call's tail where that adds no piece."""
         base = STAGE_ESTIMATE_S["train"]
         # (local buffers outlive a call only on a machine still warm: not to be counted on)
-        if m.family != "off" or self.checkpoint_replay not in ("never", "local"):
+        if m.family != "off" or self.config.checkpoint_replay not in ("never", "local"):
             return base
         if (self.run_dir(m.name) / RUN_FILE).is_file():  # started already: split anyway
             return base
@@ -346,7 +261,7 @@ class Study:
         for nothing: STA's pool (smaller at the CPU presets), d0 for every population."""
         if m.name != "sta":
             return {}
-        small = self.presets["off"] in ("tiny", "cpu")
+        small = self.config.presets["off"] in ("tiny", "cpu")
         return {"sta": True, **(SMALL_STA_ARGS if small else {})}
 
     def _policy_files(self, methods: Sequence[str]) -> list[Path]:
@@ -391,9 +306,9 @@ class Study:
             self.protocol,
             test_only=[str(self.run_dir(m)) for m in tests],
             keep_bad_strangers=self.keep_bad,
-            max_batch=self.max_batch,
-            agents_per_call=self.agents_per_call,
-            progress=self.progress,
+            max_batch=self.config.max_batch,
+            agents_per_call=self.config.agents_per_call,
+            progress=self.config.progress,
             on_pair_done=self.clock.pair_callback(),
             log=self.log,
         )
@@ -434,9 +349,11 @@ class Study:
             raise FileNotFoundError(f"no SAC state files in {self.mdir / 'states'}; run matrix")
         good = [f for f in files if not relay.load_states(f).flagged]
         ranked = good + [f for f in files if f not in good]
-        n = min(self.naive_agents or len(ranked), len(ranked))
-        if self.naive_agents and self.naive_agents > len(ranked):
-            self.log(f"note: --naive-agents {self.naive_agents}, but {len(ranked)} SAC strangers")
+        n = min(self.config.naive_agents or len(ranked), len(ranked))
+        if self.config.naive_agents and self.config.naive_agents > len(ranked):
+            self.log(
+                f"note: --naive-agents {self.config.naive_agents}, but {len(ranked)} SAC strangers"
+            )
         return ranked[:n]
 
     def _fingerprint(self) -> str:
@@ -456,7 +373,9 @@ class Study:
         try:
             # SAC test agents, as the paper's Table 2: each is a stranger too, so its own states
             # are in matrix/ already and nothing is generated
-            res = qd.detect_from_matrix(self.mdir, test_groups=["sac"], max_batch=self.max_batch)
+            res = qd.detect_from_matrix(
+                self.mdir, test_groups=["sac"], max_batch=self.config.max_batch
+            )
             res.write(self.out / "q_detection")
             rec["error"] = None
         except (ImportError, ValueError, FileNotFoundError) as e:
@@ -484,7 +403,7 @@ class Study:
         from relayjax import relay
 
         s = self._ordinary_summary()
-        if s is None or s.get("episodes") != self.ordinary_episodes:
+        if s is None or s.get("episodes") != self.config.ordinary_episodes:
             return False
         files = self._policy_files(list(self.runs()))
         return {a["sha256"] for a in s["agents"]} == {relay.file_sha256(p) for p in files}
@@ -496,11 +415,11 @@ class Study:
         # `relayjax.evaluate --out <study>/ordinary` on another machine) are not played again
         ev = evaluate.evaluate(
             [str(d) for d in self.runs().values()],
-            episodes=self.ordinary_episodes,
-            steps=self.ordinary_steps,
-            max_batch=self.max_batch,
+            episodes=self.config.ordinary_episodes,
+            steps=self.config.ordinary_steps,
+            max_batch=self.config.max_batch,
             out=self.out / ORDINARY_DIR,
-            progress=self.progress,
+            progress=self.config.progress,
             reuse=True,
         )
         if ev.reused:
@@ -508,7 +427,7 @@ class Study:
 
     def runs(self) -> dict[str, Path]:
         """Finished runs by method."""
-        names = [*self.algos, "sta", "naive"]
+        names = [*self.config.algos, "sta", "naive"]
         return {m: self.run_dir(m) for m in names if is_finished(self.run_dir(m))}
 
     # ---------------------------------------------------------------- the pipeline
@@ -517,31 +436,31 @@ class Study:
         import jax
 
         t_call = time.time()
-        if self.jobs > 1:
+        if self.config.jobs > 1:
             # each of the --jobs processes would otherwise take 75% of the GPU's memory at start
             # (children inherit the environment; this process's own backend starts just below)
             pre = os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
             if pre.lower() not in ("false", "0"):
                 self.log(
-                    f"warning: XLA_PYTHON_CLIENT_PREALLOCATE={pre} with --jobs {self.jobs}: "
+                    f"warning: XLA_PYTHON_CLIENT_PREALLOCATE={pre} with --jobs {self.config.jobs}: "
                     "each process takes its share of the GPU's memory up front"
                 )
         self._load_state()
         call = {
-            "command": self.command,
+            "command": self.config.command,
             "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(t_call)),
             "device": jax.devices()[0].device_kind,
             "backend": jax.default_backend(),
         }
         self.state["calls"].append(call)
         self.state["settings"] = {
-            "env": self.env,
-            "preset": self.preset,
-            "presets": self.presets,
-            "seeds": self.seeds,
-            "algos": list(self.algos),
-            "steps": self.steps,
-            "overrides": self.overrides,
+            "env": self.config.env,
+            "preset": self.config.preset,
+            "presets": self.config.presets,
+            "seeds": self.config.seeds,
+            "algos": list(self.config.algos),
+            "steps": self.config.steps,
+            "overrides": self.config.overrides,
             "protocol": self.protocol.to_dict(),
             "keep_bad_strangers": self.keep_bad,
         }
@@ -556,38 +475,42 @@ class Study:
             # a crash (or a kill by KeyboardInterrupt) still hands on what this call finished
             call.update(wall_s=time.time() - t_call, exit_code="error")
             self._save_state()
-            if self.bundle is not None:
-                write_bundle(self.out, self.bundle, self.log, cache=compile_cache.current_dir())
+            if self.config.bundle is not None:
+                write_bundle(
+                    self.out, self.config.bundle, self.log, cache=compile_cache.current_dir()
+                )
             raise
         call["wall_s"] = time.time() - t_call
         call["exit_code"] = code
         self._save_state()
         report, claims = None, None
-        final = code == 0 and self.train_only is None
+        final = code == 0 and self.config.train_only is None
         try:
             report, claims = self.report(final=final)
         except Exception as e:  # the report of a partial study must not hide the stop itself
             if final:
                 raise
             self.log(f"note: no study.md yet ({type(e).__name__}: {e})")
-        if self.bundle is not None:
-            write_bundle(self.out, self.bundle, self.log, cache=compile_cache.current_dir())
+        if self.config.bundle is not None:
+            write_bundle(self.out, self.config.bundle, self.log, cache=compile_cache.current_dir())
         return StudyResult(code, self.out, report, claims, self.state["stages"])
 
     def _pipeline(self) -> None:
         est = STAGE_ESTIMATE_S
-        pops = [m for m in methods_of(self.algos) if not m.test_only]
+        pops = [m for m in methods_of(self.config.algos) if not m.test_only]
         first = self.independent_runs()
-        if self.jobs > 1:
+        if self.config.jobs > 1:
             self._train_side_by_side(first)
-        for m in first if self.jobs == 1 else ():
+        for m in first if self.config.jobs == 1 else ():
             src = self._source_args(m)
             done = is_finished(self.run_dir(m.name))
             run = functools.partial(self._train, m, src)
             self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
             self._drop_unread_critics(m.name)
-        if self.train_only is not None:
-            self.log(f"--train-only {self.train_only}: its runs are trained; rerun without it")
+        if self.config.train_only is not None:
+            self.log(
+                f"--train-only {self.config.train_only}: its runs are trained; rerun without it"
+            )
             return
 
         strangers = [m.name for m in pops]
@@ -612,12 +535,12 @@ class Study:
         both = ["sta", "naive"]
         self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))
 
-        if self.ordinary_episodes:
+        if self.config.ordinary_episodes:
             done = self._ordinary_current()
             self._stage("ordinary", est["analysis"], done, self._ordinary)
 
         for name, fn in (("q_detection", self._q_detection), ("tsne", self._tsne)):
-            if name == "tsne" and not self.tsne:
+            if name == "tsne" and not self.config.tsne:
                 continue
             done = self._analysis_done(name, self.out / name)
             self._stage(name, est["analysis"], done, fn)
@@ -629,7 +552,8 @@ class Study:
         from relayjax.tables import read_csv, write_csv
 
         t = time.monotonic()
-        lines = [f"# Relay-race reproduction study: {self.env}", ""]
+        cfg = self.config
+        lines = [f"# Relay-race reproduction study: {cfg.env}", ""]
         calls = self.state["calls"]
         last = calls[-1] if calls else {}
         s = self.state.get("settings", {})
@@ -638,25 +562,25 @@ class Study:
             + (
                 "complete"
                 if final
-                else f"partial (--train-only {self.train_only})"
-                if self.train_only
+                else f"partial (--train-only {cfg.train_only})"
+                if cfg.train_only
                 else "partial (budget reached; rerun the command)"
             )
             + "**",
             f"- device: {last.get('device', '?')} ({last.get('backend', '?')}); "
             f"date: {last.get('started', '?')}",
-            f"- command: `{self.command}`",
-            f"- preset `{self.preset}`"
+            f"- command: `{cfg.command}`",
+            f"- preset `{cfg.preset}`"
             + "".join(
-                f", {FAMILY_NAMES[f]} `{p}`" for f, p in self.presets.items() if p != self.preset
+                f", {FAMILY_NAMES[f]} `{p}`" for f, p in cfg.presets.items() if p != cfg.preset
             )
-            + f"; {self.seeds} seed(s) per algorithm, algorithms "
-            f"{', '.join(self.algos)} + STA + naive",
-            f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {self.steps['off']:,}, "
-            f"on-policy (PPO, SA-PPO, ATLA-PPO) {self.steps['on']:,}",
+            + f"; {cfg.seeds} seed(s) per algorithm, algorithms "
+            f"{', '.join(cfg.algos)} + STA + naive",
+            f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {cfg.steps['off']:,}, "
+            f"on-policy (PPO, SA-PPO, ATLA-PPO) {cfg.steps['on']:,}",
             *(
                 f"- {FAMILY_NAMES[f]} config overrides: `{json.dumps(jsonable(o))}`"
-                for f, o in self.overrides.items()
+                for f, o in cfg.overrides.items()
                 if o
             ),
             f"- relay protocol: {json.dumps(s.get('protocol', self.protocol.to_dict()))}; "
@@ -697,9 +621,13 @@ class Study:
             fail_rows = [r["stranger"] for r in failure_rows]
             evaluation = self._ordinary_summary() if self._ordinary_current() else None
             t4 = table4(pairs, self.runs(), fail_rows, evaluation)
-            (self.out / "table4.md").write_text(t4.markdown(self.env))
+            (self.out / "table4.md").write_text(t4.markdown(cfg.env))
             write_csv(self.out / "table4.csv", t4.csv_rows())
-            lines += ["## Table 4: SAC vs the naive method vs STA", "", t4.markdown(self.env)]
+            lines += [
+                "## Table 4: SAC vs the naive method vs STA",
+                "",
+                t4.markdown(cfg.env),
+            ]
             if "naive" in t4.cols:
                 lines.append(
                     f"The naive method restarts from the state files of "
@@ -708,17 +636,21 @@ class Study:
                     "is in-distribution for it."
                 )
                 lines.append("")
-            claims = claim_numbers(pairs, t4, self.algos, evaluation, training_cost(self.runs()))
+            claims = claim_numbers(pairs, t4, cfg.algos, evaluation, training_cost(self.runs()))
             lines.append(claims_markdown(claims))
             if evaluation is not None:
                 rows = agent_rows(pairs, evaluation)
                 write_csv(self.out / "agents.csv", rows)
-                (self.out / "agents.md").write_text(agents_markdown(self.env, rows))
+                (self.out / "agents.md").write_text(agents_markdown(cfg.env, rows))
                 lines += ["## Test agents: their own falls against their relay falls", ""]
-                lines.append(agents_markdown(self.env, rows))
-                plot_agents(self.env, rows, self.out / "agents.png")
+                lines.append(agents_markdown(cfg.env, rows))
+                plot_agents(cfg.env, rows, self.out / "agents.png")
                 lines += ["![agents](agents.png)", ""]
-            lines += ["## Beside the paper", "", beside_paper_markdown(self.env, failure_rows, t4)]
+            lines += [
+                "## Beside the paper",
+                "",
+                beside_paper_markdown(cfg.env, failure_rows, t4),
+            ]
         else:
             lines += ["No relay matrix yet.", ""]
 
