@@ -46,7 +46,8 @@ def _forbid_work(monkeypatch):
 def done(tmp_path_factory):
     root = tmp_path_factory.mktemp("study")
     out, bundle = root / "hopper", root / "bundle" / "hopper.tar.gz"
-    assert study.main([*ARGS, "--out", str(out), "--bundle", str(bundle)]) == 0
+    limits = ["--bundle-part-mib", "14", "--bundle-max-parts", "7", "--bundle-max-mib", "44"]
+    assert study.main([*ARGS, "--out", str(out), "--bundle", str(bundle), *limits]) == 0
     return out, bundle
 
 
@@ -531,6 +532,26 @@ def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp
     assert study.unpack_bundle(tmp_path / "all.tar.gz", tmp_path / "f2", print) == len(files)
 
 
+def test_bundle_limits_are_the_callers_and_none_by_default(tmp_path):
+    tree, rng = tmp_path / "tree", np.random.default_rng(2)
+    for i in range(4):
+        (tree / f"p{i}.npz").parent.mkdir(parents=True, exist_ok=True)
+        (tree / f"p{i}.npz").write_bytes(rng.bytes(100_000))  # incompressible
+    notes: list[str] = []
+    assert len(study.write_bundle(tree, tmp_path / "one.tar.gz", notes.append)) == 1
+    assert not any("warning" in n for n in notes)
+    parts = study.write_bundle(tree, tmp_path / "b.tar.gz", notes.append, part_bytes=150_000)
+    assert len(parts) == 4
+    study.write_bundle(tree, tmp_path / "c.tar.gz", notes.append, part_bytes=150_000, max_parts=3)
+    assert "past its limits (3 parts)" in notes[-1]  # the study's own files are never left out
+    args = [*ARGS, "--out", "x", "--bundle", "b.tar.gz", "--bundle-part-mib", "14"]
+    args += ["--bundle-max-parts", "7", "--bundle-max-mib", "44"]
+    config = study.config_from_args(study.build_parser().parse_args(args), "cmd")
+    assert config.bundle_limits == study.BundleLimits(14 << 20, 7, 44 << 20)
+    bare = study.config_from_args(study.build_parser().parse_args([*ARGS, "--out", "x"]), "")
+    assert bare.bundle_limits == study.BundleLimits(None, None, None)
+
+
 def test_figure_1_takes_kept_strangers_before_flagged_ones_then_the_best_returns():
     @dataclasses.dataclass
     class States:  # what best_strangers reads of a relay.StateSet
@@ -662,7 +683,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert "claim 1: relay failure" in capsys.readouterr().out
 
     # g) the bundle: small, no checkpoints of finished runs, and enough to finish elsewhere
-    assert 0 < bundle.stat().st_size < study.BUNDLE_LIMIT
+    assert 0 < bundle.stat().st_size < 14 << 20 and not study.bundle_part(bundle, 1).exists()
     with tarfile.open(bundle) as tar:
         names = tar.getnames()
     assert not [n for n in names if "/checkpoints/" in n]

@@ -86,20 +86,23 @@ runs need none); matrix/ (state files, cached pairs, tables); the tables, figure
 study.json. With `--bundle` the training checkpoints leave out the replay buffers and STA's
 pool and history (they could not travel anyway: 0.5 GiB and 0.2 GiB for 5 Hopper seeds), so an
 off-policy run resumed on a fresh machine refills its buffer before updating again, and STA
-its pool before restarting from it. Past 14 MiB compressed the bundle goes on in further parts
-beside FILE, e.g. hopper.1.tar.gz, hopper.2.tar.gz (a GPU sandbox returns files of at most 16
-MiB), each part
-marked as one bundle's; over 7 parts or 48 MiB it warns. `--from-bundle FILE.tar.gz` unpacks
-FILE and its parts into --out first (files already there are kept; a missing FILE only gets a
-note, so the first call and every later one can be the same command; a missing or foreign part
-is an error). FILE's parts may follow it on the command line, so `--from-bundle
-bundle/hopper*.tar.gz` works too.
+its pool before restarting from it. With `--bundle-part-mib M` the bundle goes on in further
+parts beside FILE past M MiB compressed, e.g. hopper.1.tar.gz, hopper.2.tar.gz, each part marked
+as one bundle's; `--bundle-max-parts N` and `--bundle-max-mib T` bound the whole (the compile
+cache's entries are left out to keep within them; past them with the study's own files it
+warns). No limit by default. `--from-bundle FILE.tar.gz` unpacks FILE and its parts into --out
+first (files already there are kept; a missing FILE only gets a note, so the first call and
+every later one can be the same command; a missing or foreign part is an error). FILE's parts
+may follow it on the command line, so `--from-bundle bundle/hopper*.tar.gz` works too.
 
-Running the study on a GPU that allows only 10-minute commands on a machine wiped between
-calls: run, in a loop, the same command
+Running the study on a machine wiped between calls that allows only commands of a few minutes
+and returns only a few files of limited size (e.g. 10-minute calls returning at most 8 files of
+16 MiB, 64 MiB in all with the code and wheels that travel with each call): run, in a loop, the
+same command
 
     python -m relayjax.study --env hopper --out study/hopper --budget-s 540 \\
-        --from-bundle bundle/hopper.tar.gz --bundle $OUT/hopper.tar.gz
+        --from-bundle bundle/hopper.tar.gz --bundle $OUT/hopper.tar.gz \\
+        --bundle-part-mib 14 --bundle-max-parts 7 --bundle-max-mib 44
 
 and, between calls, put every returned $OUT/hopper*.tar.gz into bundle/ in the working tree
 that the next call gets (untracked and not git-ignored, or committed), deleting parts that the
@@ -118,7 +121,7 @@ from relayjax.study.budget import (
     Clock,
 )
 from relayjax.study.bundle import (
-    BUNDLE_LIMIT,
+    BundleLimits,
     bundle_head,
     bundle_members,
     bundle_part,
@@ -136,7 +139,7 @@ from relayjax.study.claims import (
     steady_relay,
     training_cost,
 )
-from relayjax.study.cli import build_parser, main
+from relayjax.study.cli import build_parser, config_from_args, main
 from relayjax.study.config import (
     ALGOS,
     FAMILY_NAMES,
@@ -168,8 +171,8 @@ from relayjax.study.report import run_progress
 __all__ = [
     "ALGOS",
     "BUDGET_MESSAGE",
-    "BUNDLE_LIMIT",
     "BudgetReached",
+    "BundleLimits",
     "Clock",
     "EXIT_BUDGET",
     "FAMILY_NAMES",
@@ -199,6 +202,7 @@ __all__ = [
     "claim_numbers",
     "claims_markdown",
     "claims_text",
+    "config_from_args",
     "default_config",
     "default_steps",
     "family_overrides",

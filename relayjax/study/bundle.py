@@ -1,7 +1,11 @@
-"""Bundles: the study directory packed into tar.gz parts for a later call elsewhere."""
+"""Bundles: the study directory packed into tar.gz parts for a later call elsewhere.
+
+Whatever carries a bundle between calls may limit it (a file size, a number of files, a total):
+`BundleLimits`, given by the caller, none by default."""
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import gzip
 import hashlib
@@ -17,16 +21,44 @@ from typing import Any
 
 from relayjax.train import BUFFERS_DIR, is_finished
 
-BUNDLE_LIMIT = 16 << 20  # what the GPU sandbox returns per file
-BUNDLE_PART_BYTES = BUNDLE_LIMIT - (2 << 20)  # stops short of it: a member may be big
-BUNDLE_MAX_PARTS = 7  # the sandbox returns 8 files: the parts and a log
-# what can travel there (64 MiB in all) beside the code (~5 MiB) and the wheels (~11 MiB),
-# with room for the code to grow
-BUNDLE_TOTAL_BYTES = 44 << 20
 BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
 # what a member's tar header and padding, the index and the parts' ends may add beyond the
 # sizes measured before a member goes in (a 44 MiB bundle came out 10 kB over without it)
 BUNDLE_CLOSE_SLACK = 64 << 10
+
+
+@dataclasses.dataclass(frozen=True)
+class BundleLimits:
+    """What a bundle must keep within, in compressed bytes (None: no limit). part_bytes: a
+    further part starts where the next member would take a part past it (a member larger than
+    it still goes whole into a part of its own, and gzip may hold back up to ~128 KiB, so keep
+    it some MiB under a hard limit). max_parts, total_bytes: the parts at most and their bytes
+    in all; only the compile cache's entries are left out to keep within them, and a bundle
+    past them with the study's own files is written with a warning."""
+
+    part_bytes: int | None = None
+    max_parts: int | None = None
+    total_bytes: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, value in dataclasses.asdict(self).items():
+            if value is not None and value < 1:
+                raise ValueError(f"bundle limit {name} must be >= 1 or None, got {value}")
+
+    def part_over(self, nbytes: int) -> bool:
+        return self.part_bytes is not None and nbytes > self.part_bytes
+
+    def parts_over(self, parts: int) -> bool:
+        return self.max_parts is not None and parts > self.max_parts
+
+    def total_over(self, nbytes: int) -> bool:
+        return self.total_bytes is not None and nbytes > self.total_bytes
+
+    def text(self) -> str:
+        """The limits on the whole bundle, in words."""
+        words = [f"{self.max_parts} parts" if self.max_parts is not None else ""]
+        words.append(f"{self.total_bytes / 2**20:.0f} MiB" if self.total_bytes is not None else "")
+        return " and ".join(w for w in words if w) or "no limit"
 
 
 def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
@@ -109,8 +141,8 @@ def _bundle_id(members: Sequence[Path]) -> str:
 
 class _PartWriter:
     """One part of a bundle: a tar inside a gzip stream whose compressed size is known as
-    members go in (gzip and zlib hold back up to ~128 KiB; `BUNDLE_PART_BYTES` leaves 2 MiB),
-    so the next member can go elsewhere."""
+    members go in (gzip and zlib hold back up to ~128 KiB), so the next member can go
+    elsewhere."""
 
     def __init__(self, tmp: Path):
         self.tmp = tmp
@@ -156,38 +188,61 @@ def write_bundle(
     out: Path,
     path: Path,
     log: Callable[[str], None],
-    part_bytes: int = BUNDLE_PART_BYTES,
-    total_bytes: int = BUNDLE_TOTAL_BYTES,
+    part_bytes: int | None = None,
+    total_bytes: int | None = None,
+    max_parts: int | None = None,
     cache: Path | None = None,
 ) -> list[Path]:
     """Pack `bundle_members(out)` into the tar.gz `path`, going on in `bundle_part(path, k)`
-    for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (a GPU sandbox returns
-    files of at most 16 MiB each). Each part ends with a `BUNDLE_INDEX` member, {id, part,
-    last}, the same id in every part, so `unpack_bundle` takes exactly this bundle's parts.
-    Parts are written to temporary names and renamed at the end, and the parts of an older,
-    longer bundle at the same place are deleted. Returns the parts' paths.
+    for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (`BundleLimits`; None:
+    one part). Each part ends with a `BUNDLE_INDEX` member, {id, part, last}, the same id in
+    every part, so `unpack_bundle` takes exactly this bundle's parts. Parts are written to
+    temporary names and renamed at the end, and the parts of an older, longer bundle at the
+    same place are deleted. Returns the parts' paths.
 
     The entries of a JAX compile cache `cache` (`--compile-cache`) inside `out` go last,
-    newest first, and only while the bundle stays within `total_bytes`: a program missing from
-    the cache only compiles again, while every other file is the study itself. The newest are
-    the ones a next call most likely reads (the stage this call stopped in); the cache does
-    not compress, so on a different card it is only weight."""
+    newest first, and only while the bundle stays within `total_bytes` and `max_parts`: a
+    program missing from the cache only compiles again, while every other file is the study
+    itself. The newest are the ones a next call most likely reads (the stage this call stopped
+    in); the cache does not compress, so on a different card it is only weight."""
+    limits = BundleLimits(part_bytes, max_parts, total_bytes)
     path.parent.mkdir(parents=True, exist_ok=True)
     old = _existing_parts(path)
     skip = [p.with_name(p.name + s) for p in [path, *old] for s in ("", ".tmp")]
     study_files, cached = _cache_last(bundle_members(out, exclude=skip), cache)
+    parts, left_out = _pack(out, path, study_files, cached, limits)
+    written = [bundle_part(path, k) for k in range(len(parts))]
+    for w, dst in zip(parts, written, strict=True):
+        os.replace(w.tmp, dst)
+    for p in old[len(written) - 1 :]:
+        p.unlink(missing_ok=True)
+    _log_bundle(log, path, written, left_out, len(cached), limits)
+    return written
+
+
+def _pack(
+    out: Path, path: Path, study_files: list[Path], cached: list[Path], limits: BundleLimits
+) -> tuple[list[_PartWriter], list[Path]]:
+    """Write the study's files, then the compile cache's entries while they keep within
+    `limits`, into closed parts at temporary names; returns them and the entries left out."""
     bundle_id = _bundle_id(study_files + cached)
-    parts = [_PartWriter(bundle_part(path, 0).with_name(path.name + ".tmp"))]
+    parts = [_PartWriter(path.with_name(path.name + ".tmp"))]
     closed = 0  # compressed bytes of the parts closed so far
     left_out: list[Path] = []
     optional = set(cached)
+
+    def no_room(size: int, new_part: bool) -> bool:
+        # the exact size flushes gzip (a little compression lost): only where a total is set
+        if limits.total_bytes is not None:
+            total = closed + parts[-1].size(exact=True) + size + BUNDLE_CLOSE_SLACK
+            if limits.total_over(total):
+                return True
+        return new_part and limits.parts_over(len(parts) + 1)
+
     for f in study_files + cached:
         size = f.stat().st_size
-        new_part = parts[-1].n > 0 and parts[-1].size() + size > part_bytes
-        if f in optional and (
-            closed + parts[-1].size(exact=True) + size + BUNDLE_CLOSE_SLACK > total_bytes
-            or (new_part and len(parts) >= BUNDLE_MAX_PARTS)
-        ):
+        new_part = parts[-1].n > 0 and limits.part_over(parts[-1].size() + size)
+        if f in optional and no_room(size, new_part):
             left_out.append(f)
             continue
         if new_part:
@@ -197,11 +252,17 @@ def write_bundle(
             parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
         parts[-1].add(f, str(f.relative_to(out)))
     parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": True})
-    written = [bundle_part(path, k) for k in range(len(parts))]
-    for w, dst in zip(parts, written, strict=True):
-        os.replace(w.tmp, dst)
-    for p in old[len(written) - 1 :]:
-        p.unlink(missing_ok=True)
+    return parts, left_out
+
+
+def _log_bundle(
+    log: Callable[[str], None],
+    path: Path,
+    written: list[Path],
+    left_out: list[Path],
+    cached: int,
+    limits: BundleLimits,
+) -> None:
     sizes = [p.stat().st_size for p in written]
     names = ", ".join(p.name for p in written[1:])
     more = f" in {len(written)} parts (also {names})" if len(written) > 1 else ""
@@ -210,17 +271,15 @@ def write_bundle(
         mib = sum(f.stat().st_size for f in left_out) / 2**20
         log(
             f"bundle: left out the {len(left_out)} oldest of the compile cache's "
-            f"{len(cached)} entries ({mib:.1f} MiB) to stay within {total_bytes / 2**20:.0f} MiB; "
+            f"{cached} entries ({mib:.1f} MiB) to stay within {limits.text()}; "
             "their programs compile again where they are needed"
         )
-    if len(written) > BUNDLE_MAX_PARTS or sum(sizes) > total_bytes:
+    if limits.parts_over(len(written)) or limits.total_over(sum(sizes)):
         log(
-            f"warning: the bundle is {sum(sizes) / 2**20:.1f} MiB in {len(written)} parts; a GPU "
-            f"sandbox returns at most 8 files and 64 MiB, and the working tree that travels to it "
-            f"(the bundle included) is limited too; fewer --seeds, or a budget that lets runs "
+            f"warning: the bundle is {sum(sizes) / 2**20:.1f} MiB in {len(written)} parts, "
+            f"past its limits ({limits.text()}); fewer --seeds, or a budget that lets runs "
             f"finish within one call (their checkpoints are then left out), make it smaller"
         )
-    return written
 
 
 def _existing_parts(path: Path) -> list[Path]:

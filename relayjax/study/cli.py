@@ -10,7 +10,7 @@ from pathlib import Path
 
 from relayjax import compile_cache
 from relayjax.study.budget import BUDGET_MESSAGE, EXIT_BUDGET
-from relayjax.study.bundle import bundle_head, bundle_paths, unpack_bundle
+from relayjax.study.bundle import BundleLimits, bundle_head, bundle_paths, unpack_bundle
 from relayjax.study.claims import claims_text
 from relayjax.study.config import (
     ALGOS,
@@ -34,8 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
         "Rerun the same command to continue a stopped study.",
         epilog="exit codes: 0 done (with --train-only: that family's runs), 2 bad input, "
         "3 budget reached (rerun to continue). "
-        "See the module docstring (python -c 'import relayjax.study; help(relayjax.study)') for "
-        "running it in 10-minute GPU calls with --budget-s and --bundle.",
+        "See the package docstring (python -c 'import relayjax.study; help(relayjax.study)') for "
+        "running it in short calls on machines wiped between them, with --budget-s, --bundle "
+        "and the --bundle-* limits.",
     )
     p.add_argument("--env", default="hopper", help="environment (default hopper)")
     p.add_argument("--out", required=True, help="study directory (runs/, matrix/, study.md, ...)")
@@ -102,7 +103,31 @@ def build_parser() -> argparse.ArgumentParser:
         "--bundle",
         default=None,
         metavar="FILE.tar.gz",
-        help="pack the study at the end (FILE, then FILE.1.tar.gz, ... past 14 MiB)",
+        help="pack the study at the end (FILE; past --bundle-part-mib also FILE.1.tar.gz, ...)",
+    )
+    p.add_argument(
+        "--bundle-part-mib",
+        type=float,
+        default=None,
+        metavar="MIB",
+        help="start a further part of the bundle where a part would pass MIB MiB compressed "
+        "(default: one part), for whatever carries it with a per-file limit: some MiB under "
+        "that limit, e.g. 14 for files of at most 16 MiB",
+    )
+    p.add_argument(
+        "--bundle-max-parts",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N parts: compile-cache entries are left out to keep within it, and a "
+        "bundle past it is written with a warning (default: no limit)",
+    )
+    p.add_argument(
+        "--bundle-max-mib",
+        type=float,
+        default=None,
+        metavar="MIB",
+        help="at most MIB MiB compressed in all, as --bundle-max-parts (default: no limit)",
     )
     p.add_argument(
         "--from-bundle",
@@ -161,6 +186,14 @@ def _steps(x: float | None, flag: str) -> int | None:
     return int(x)
 
 
+def _mib(x: float | None, flag: str) -> int | None:
+    if x is None:
+        return None
+    if not x > 0:
+        raise ValueError(f"{flag} must be > 0, got {x}")
+    return int(x * 2**20)
+
+
 def config_from_args(args: argparse.Namespace, command: str) -> StudyConfig:
     """The study's one config from `build_parser()`'s arguments; the families' overrides are
     typed and checked here, before anything trains."""
@@ -187,6 +220,11 @@ def config_from_args(args: argparse.Namespace, command: str) -> StudyConfig:
         naive_agents=args.naive_agents,
         budget_s=args.budget_s,
         bundle=Path(args.bundle) if args.bundle else None,
+        bundle_limits=BundleLimits(
+            part_bytes=_mib(args.bundle_part_mib, "--bundle-part-mib"),
+            max_parts=args.bundle_max_parts,
+            total_bytes=_mib(args.bundle_max_mib, "--bundle-max-mib"),
+        ),
         max_batch=args.max_batch,
         agents_per_call=args.agents_per_call,
         tsne=not args.no_tsne,

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from relayjax.relay import Protocol
+from relayjax.study.bundle import BundleLimits
 
 PRESETS = ("default", "cpu", "tiny")
 # a family's own preset may also be the paper's (its SAC, one env and one update a step for 3M
@@ -231,7 +232,8 @@ class StudyConfig:
     overrides_off / overrides_on: config fields set in every run of the family whose config
     has them (a mapping is taken too). protocol: 'tiny' / 'paper' (None: tiny with the tiny
     preset). naive_agents: N_a (None: every SAC stranger). budget_s: stop cleanly before
-    this many seconds of wall time. bundle: the tar.gz to pack the study into at the end.
+    this many seconds of wall time. bundle: the tar.gz to pack the study into at the end;
+    bundle_limits: what its parts must keep within (none by default).
     max_batch, agents_per_call: relay evaluation's envs per device call and test agents per
     call. tsne: draw Figure 1. ordinary_episodes: the ordinary stage's episodes per agent (0
     skips it). train_only: 'off' / 'on', train that family's runs only. jobs: training runs
@@ -253,6 +255,7 @@ class StudyConfig:
     naive_agents: int | None = None
     budget_s: float | None = None
     bundle: Path | None = None
+    bundle_limits: BundleLimits = BundleLimits()
     max_batch: int = 8192
     agents_per_call: int | None = None
     tsne: bool = True

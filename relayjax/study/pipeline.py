@@ -475,10 +475,7 @@ class Study:
             # a crash (or a kill by KeyboardInterrupt) still hands on what this call finished
             call.update(wall_s=time.time() - t_call, exit_code="error")
             self._save_state()
-            if self.config.bundle is not None:
-                write_bundle(
-                    self.out, self.config.bundle, self.log, cache=compile_cache.current_dir()
-                )
+            self._write_bundle()
             raise
         call["wall_s"] = time.time() - t_call
         call["exit_code"] = code
@@ -491,9 +488,15 @@ class Study:
             if final:
                 raise
             self.log(f"note: no study.md yet ({type(e).__name__}: {e})")
-        if self.config.bundle is not None:
-            write_bundle(self.out, self.config.bundle, self.log, cache=compile_cache.current_dir())
+        self._write_bundle()
         return StudyResult(code, self.out, report, claims, self.state["stages"])
+
+    def _write_bundle(self) -> None:
+        """--bundle: pack the study directory, within the bundle's limits."""
+        if self.config.bundle is not None:
+            limits = dataclasses.asdict(self.config.bundle_limits)
+            cache = compile_cache.current_dir()
+            write_bundle(self.out, self.config.bundle, self.log, cache=cache, **limits)
 
     def _pipeline(self) -> None:
         est = STAGE_ESTIMATE_S
