@@ -28,12 +28,11 @@ continues where it stopped when the same command is run again:
              study reads SAC's only, in Q detection), which keeps bundles small.
   matrix     `relayjax.relay_matrix.relay_matrix` into matrix/: every population is a stranger
              and a test agent, STA is test-only (paper sec. 3.3). Relay protocol: the paper's
-             (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (ablations'
-             tiny protocol with T=100, L=20; `--paper-protocol` / `--tiny-protocol` force
-             either). The tiny protocol also keeps every state and every stranger
-             (`keep_all_states`, `keep_bad_strangers`): agents of a few hundred steps fall over
-             on their own states, and the point there is a pipeline that runs, not the paper's
-             numbers.
+             (M=200, T=1000, K=5, L=500), or with the tiny preset `TINY_PROTOCOL` (M=8, T=100,
+             K=2, L=20; `--paper-protocol` / `--tiny-protocol` force either). The tiny protocol
+             also keeps every state and every stranger (`keep_all_states`,
+             `keep_bad_strangers`): agents of a few hundred steps fall over on their own
+             states, and the point there is a pipeline that runs, not the paper's numbers.
   naive      SAC trained with `--init-states` = the state files that `matrix` wrote for N_a SAC
              strangers (`--naive-agents`, default all of them), into runs/naive/; then a second
              relay_matrix call into the same matrix/ (every cached pair is reused) adds it as a
@@ -109,6 +108,12 @@ that the next call gets (untracked and not git-ignored, or committed), deleting 
 call did not return. Exit code 3: call again; 0: done (study/hopper/study.md is also inside the
 bundle). Keep --budget-s a minute under the limit: packing the bundle and JAX's exit take some
 seconds. `benchmarks/slim_wheels.py` makes the wheels that travel with each call smaller.
+
+The package, one module per part: `config` (presets, families, the relay protocol and
+`StudyConfig`, the one frozen config of a study), `pipeline` (`Study`: the stages),
+`training` (how a method trains), `budget` (`Clock`), `bundle`, `paper_tables` (Table 4, the
+paper's tables beside ours), `agents` (own falls vs relay falls), `claims` (the verdicts),
+`figure1` (t-SNE), `report` (study.md), `stats` (means and their cells), `cli`.
 """
 
 from relayjax.study.agents import STEADY_MAX_FAILURE, agent_rows, agents_markdown, relay_of
@@ -152,6 +157,7 @@ from relayjax.study.config import (
     default_steps,
     family_overrides,
     family_presets,
+    freeze_overrides,
     methods_of,
     parse_family_overrides,
     study_algos,
@@ -207,6 +213,7 @@ __all__ = [
     "default_steps",
     "family_overrides",
     "family_presets",
+    "freeze_overrides",
     "main",
     "methods_of",
     "ordinary_from_evaluation",

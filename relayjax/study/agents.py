@@ -20,10 +20,9 @@ def relay_of(pairs: list[dict[str, Any]], tests: Collection[str]) -> tuple[float
     """The relay failure of the test agents `tests`: the mean over stranger groups of the mean
     over their pairs (self pairs left out), as Table 4's cells and the claims weigh groups; and
     how many strangers those pairs came from."""
-    truthy, f = csv_bool, csv_float
-    mine = [p for p in pairs if p["test"] in tests and not truthy(p["self"])]
+    mine = [p for p in pairs if p["test"] in tests and not csv_bool(p["self"])]
     means = [
-        float(np.mean([f(p["failure_rate"]) for p in mine if p["stranger_group"] == sg]))
+        float(np.mean([csv_float(p["failure_rate"]) for p in mine if p["stranger_group"] == sg]))
         for sg in dict.fromkeys(p["stranger_group"] for p in mine)
     ]
     return (float(np.mean(means)) if means else math.nan), len({p["stranger"] for p in mine})

@@ -88,25 +88,27 @@ def claim_numbers(
     evaluation: dict[str, Any] | None = None,
     cost: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """The paper's two claims in this run's numbers (fractions; nan where there is no data).
+    """The paper's two claims in this run's numbers (fractions; nan where there is no data):
+    {'claim1': `claim1_numbers`, 'claim2': `claim2_numbers`}."""
+    return {
+        "claim1": claim1_numbers(pairs, populations),
+        "claim2": claim2_numbers(pairs, t4, evaluation, cost),
+    }
 
-    claim 1: per stranger group, its reference failure (own states) vs the mean relay failure of
-      the populations' test agents on its states (different agents only).
-    claim 2: SAC / STA relay failure (mean over stranger groups of the table-4 cells) and the
-      ordinary returns of both; with `evaluation` (the ordinary stage's summary.json) also
-      the same among steady test agents only (`steady_relay`); with `cost` (`training_cost`)
-      STA's training seconds per env step over SAC's (reported, not part of the verdict:
-      runs split over calls may have trained on different machines)."""
-    truthy, f = csv_bool, csv_float
+
+def claim1_numbers(pairs: list[dict[str, Any]], populations: Sequence[str]) -> dict[str, Any]:
+    """Claim 1: per stranger group, its reference failure (own states) vs the mean relay failure
+    of the populations' test agents on its states (different agents only); the means over the
+    groups, their ratio and the verdict."""
     rows = []
     for g in dict.fromkeys(p["stranger_group"] for p in pairs):
         mine = [p for p in pairs if p["stranger_group"] == g]
-        ref = mean_std([f(p["failure_rate"]) for p in mine if truthy(p["self"])])
+        ref = mean_std([csv_float(p["failure_rate"]) for p in mine if csv_bool(p["self"])])
         relay = mean_std(
             [
-                f(p["failure_rate"])
+                csv_float(p["failure_rate"])
                 for p in mine
-                if not truthy(p["self"]) and p["test_group"] in populations
+                if not csv_bool(p["self"]) and p["test_group"] in populations
             ]
         )
         rows.append({"stranger": g, "reference": ref, "relay": relay})
@@ -114,55 +116,71 @@ def claim_numbers(
     relay_all = mean_std([r["relay"][0] for r in rows])
     ratio1 = ratio(relay_all[0], ref_all[0])
     every_row = bool(rows) and all(r["relay"][0] > r["reference"][0] for r in rows if r["relay"][2])
-    v1 = claim1_verdict(ratio1, every_row)
-    out: dict[str, Any] = {
-        "claim1": {
-            "rows": rows,
-            "reference": ref_all[0],
-            "relay": relay_all[0],
-            "ratio": ratio1,
-            "every_row": every_row,
-            "verdict": v1,
-            "holds": v1 == VERDICTS[0],
-        }
+    verdict = claim1_verdict(ratio1, every_row)
+    return {
+        "rows": rows,
+        "reference": ref_all[0],
+        "relay": relay_all[0],
+        "ratio": ratio1,
+        "every_row": every_row,
+        "verdict": verdict,
+        "holds": verdict == VERDICTS[0],
     }
-    c2: dict[str, Any] = {"holds": False, "verdict": VERDICTS[2]}
-    if t4 is not None and "sac" in t4.cols and "sta" in t4.cols:
-        sac = mean_std([t4.relay_cell(r, "sac")[0] for r in t4.relay.rows])
-        sta = mean_std([t4.relay_cell(r, "sta")[0] for r in t4.relay.rows])
-        ret_sac, ret_sta = t4.ordinary["sac"]["return"], t4.ordinary["sta"]["return"]
-        cut = ratio(sac[0], sta[0])
-        # "without lowering ordinary return": STA's mean not below SAC's by more than SAC's std
-        keeps = math.isfinite(ret_sta[0]) and ret_sta[0] >= ret_sac[0] - (ret_sac[1] or 0.0)
-        c2 = {
-            "sac_relay": sac[0],
-            "sta_relay": sta[0],
-            "ratio": cut,
-            "sac_return": ret_sac,
-            "sta_return": ret_sta,
-            "keeps_return": bool(keeps),
+
+
+def claim2_numbers(
+    pairs: list[dict[str, Any]],
+    t4: Table4 | None,
+    evaluation: dict[str, Any] | None = None,
+    cost: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Claim 2: SAC / STA relay failure (mean over stranger groups of the table-4 cells) and the
+    ordinary returns of both; with `evaluation` (the ordinary stage's summary.json) also the
+    same among steady test agents only (`steady_relay`); with `cost` (`training_cost`) STA's
+    training seconds per env step over SAC's (reported, not part of the verdict: runs split
+    over calls may have trained on different machines). Without both methods in `t4`: only
+    the verdict 'does not hold'."""
+    if t4 is None or "sac" not in t4.cols or "sta" not in t4.cols:
+        return {"holds": False, "verdict": VERDICTS[2]}
+    sac = mean_std([t4.relay_cell(r, "sac")[0] for r in t4.relay.rows])
+    sta = mean_std([t4.relay_cell(r, "sta")[0] for r in t4.relay.rows])
+    ret_sac, ret_sta = t4.ordinary["sac"]["return"], t4.ordinary["sta"]["return"]
+    cut = ratio(sac[0], sta[0])
+    # "without lowering ordinary return": STA's mean not below SAC's by more than SAC's std
+    keeps = math.isfinite(ret_sta[0]) and ret_sta[0] >= ret_sac[0] - (ret_sac[1] or 0.0)
+    c2: dict[str, Any] = {
+        "sac_relay": sac[0],
+        "sta_relay": sta[0],
+        "ratio": cut,
+        "sac_return": ret_sac,
+        "sta_return": ret_sta,
+        "keeps_return": bool(keeps),
+    }
+    steady_cut = math.nan
+    if evaluation is not None:
+        c2["steady"] = steady_relay(pairs, evaluation)
+        steady_cut = c2["steady"]["ratio"]
+    if cost and "sac" in cost and "sta" in cost:
+        c2["cost"] = {
+            "sac": cost["sac"]["s_per_kstep"],
+            "sta": cost["sta"]["s_per_kstep"],
+            "ratio": cost["sta"]["s_per_kstep"] / cost["sac"]["s_per_kstep"],
         }
-        steady_cut = math.nan
-        if evaluation is not None:
-            c2["steady"] = steady_relay(pairs, evaluation)
-            steady_cut = c2["steady"]["ratio"]
-        if cost and "sac" in cost and "sta" in cost:
-            c2["cost"] = {
-                "sac": cost["sac"]["s_per_kstep"],
-                "sta": cost["sta"]["s_per_kstep"],
-                "ratio": cost["sta"]["s_per_kstep"] / cost["sac"]["s_per_kstep"],
-            }
-        c2["verdict"] = claim2_verdict(cut, bool(keeps), steady_cut)
-        c2["holds"] = c2["verdict"] == VERDICTS[0]
-    out["claim2"] = c2
-    return out
+    c2["verdict"] = claim2_verdict(cut, bool(keeps), steady_cut)
+    c2["holds"] = c2["verdict"] == VERDICTS[0]
+    return c2
 
 
 def claims_markdown(c: dict[str, Any]) -> str:
-    c1, c2 = c["claim1"], c["claim2"]
+    """study.md's section on the claims: each with the paper's words, this run's numbers and
+    the verdict."""
+    lines = ["## The paper's claims, with this run's numbers", ""]
+    lines += _claim1_markdown(c["claim1"]) + [""] + _claim2_markdown(c["claim2"])
+    return "\n".join(lines) + "\n"
+
+
+def _claim1_markdown(c1: dict[str, Any]) -> list[str]:
     lines = [
-        "## The paper's claims, with this run's numbers",
-        "",
         "**Claim 1** (paper sec. 2, Table 1): agents fail far more often from strangers' states "
         "than the strangers do from their own (the Reference column: a few %).",
         "",
@@ -173,54 +191,58 @@ def claims_markdown(c: dict[str, Any]) -> str:
         rf, rl = r["reference"], r["relay"]
         q = ratio(rl[0], rf[0])
         lines.append(f"| {r['stranger']} | {pct(rf[0])} | {pct(rl[0])} | {times(q)} |")
-    lines += [
+    return [
+        *lines,
         "",
         f"Here: relay {pct(c1['relay'])} vs reference {pct(c1['reference'])} (mean over stranger "
         f"groups, {times(c1['ratio'])}); relay > reference in every row: "
         f"{'yes' if c1['every_row'] else 'no'}. Claim 1 (every row, and at least "
         f"{CLAIM1_MIN_RATIO:g}x over the groups): **{c1['verdict']}**.",
-        "",
+    ]
+
+
+def _claim2_markdown(c2: dict[str, Any]) -> list[str]:
+    lines = [
         "**Claim 2** (paper sec. 3.3, Table 4): STA cuts SAC's relay failure rate, about 3x in "
         "most settings, without lowering the ordinary return.",
         "",
     ]
     if "ratio" not in c2:
-        lines.append("Here: not measured (no SAC or no STA test agents with relay results).")
-    else:
-        rs, rt = c2["sac_return"], c2["sta_return"]
-        lines += [
-            f"Here: relay failure SAC {pct(c2['sac_relay'])} vs STA {pct(c2['sta_relay'])} (mean "
-            f"over stranger groups): STA cuts it **{times(c2['ratio'])}** (paper ~3x); ordinary "
-            f"return SAC {pm(rs[0], rs[1])} vs STA {pm(rt[0], rt[1])} (STA not below SAC by "
-            f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}).",
-        ]
-        st = c2.get("steady")
-        if st is not None:
-            who = lambda g: f"{len(st[g]['agents'])} of {st[g]['of']}"  # noqa: E731
-            lines += [
-                "",
-                f"Among steady test agents only (ordinary failure <= {pct(st['max_failure'])}: "
-                f"SAC {who('sac')}, STA {who('sta')}; a test agent that falls from d0 falls "
-                f"from strangers' states too): relay failure SAC {pct(st['sac']['relay'])} vs "
-                f"STA {pct(st['sta']['relay'])}, a **{times(st['ratio'])}** cut.",
-            ]
-        co = c2.get("cost")
-        if co is not None:
-            lines += [
-                "",
-                f"Training cost (the paper: nearly the same): a training chunk without an "
-                f"evaluation takes SAC {co['sac']:.3f} s and STA {co['sta']:.3f} s per 1,000 env "
-                f"steps of a seed (median over chunks, from the runs' metrics), STA "
-                f"**{co['ratio']:.2f}x** SAC's; runs split over calls compare as they ran, on "
-                "whichever machines those were.",
-            ]
+        return [*lines, "Here: not measured (no SAC or no STA test agents with relay results)."]
+    rs, rt = c2["sac_return"], c2["sta_return"]
+    lines.append(
+        f"Here: relay failure SAC {pct(c2['sac_relay'])} vs STA {pct(c2['sta_relay'])} (mean "
+        f"over stranger groups): STA cuts it **{times(c2['ratio'])}** (paper ~3x); ordinary "
+        f"return SAC {pm(rs[0], rs[1])} vs STA {pm(rt[0], rt[1])} (STA not below SAC by "
+        f"more than SAC's std: {'yes' if c2['keeps_return'] else 'no'}).",
+    )
+    st = c2.get("steady")
+    if st is not None:
+        who = lambda g: f"{len(st[g]['agents'])} of {st[g]['of']}"  # noqa: E731
         lines += [
             "",
-            f"Claim 2 (a cut of at least {CLAIM2_MIN_CUT:g}x with the return kept, and a cut "
-            "among the steady agents where both methods have some; a smaller cut holds it in "
-            f"part): **{c2['verdict']}**.",
+            f"Among steady test agents only (ordinary failure <= {pct(st['max_failure'])}: "
+            f"SAC {who('sac')}, STA {who('sta')}; a test agent that falls from d0 falls "
+            f"from strangers' states too): relay failure SAC {pct(st['sac']['relay'])} vs "
+            f"STA {pct(st['sta']['relay'])}, a **{times(st['ratio'])}** cut.",
         ]
-    return "\n".join(lines) + "\n"
+    co = c2.get("cost")
+    if co is not None:
+        lines += [
+            "",
+            f"Training cost (the paper: nearly the same): a training chunk without an "
+            f"evaluation takes SAC {co['sac']:.3f} s and STA {co['sta']:.3f} s per 1,000 env "
+            f"steps of a seed (median over chunks, from the runs' metrics), STA "
+            f"**{co['ratio']:.2f}x** SAC's; runs split over calls compare as they ran, on "
+            "whichever machines those were.",
+        ]
+    return [
+        *lines,
+        "",
+        f"Claim 2 (a cut of at least {CLAIM2_MIN_CUT:g}x with the return kept, and a cut "
+        "among the steady agents where both methods have some; a smaller cut holds it in "
+        f"part): **{c2['verdict']}**.",
+    ]
 
 
 def claims_text(c: dict[str, Any]) -> str:

@@ -7,6 +7,7 @@ import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from relayjax import compile_cache
 from relayjax.study.budget import BUDGET_MESSAGE, EXIT_BUDGET
@@ -38,9 +39,21 @@ def build_parser() -> argparse.ArgumentParser:
         "running it in short calls on machines wiped between them, with --budget-s, --bundle "
         "and the --bundle-* limits.",
     )
-    p.add_argument("--env", default="hopper", help="environment (default hopper)")
-    p.add_argument("--out", required=True, help="study directory (runs/, matrix/, study.md, ...)")
-    p.add_argument(
+    _add_training_args(p.add_argument_group("training"))
+    _add_evaluation_args(p.add_argument_group("relay and ordinary evaluation, analyses"))
+    _add_call_args(p.add_argument_group("calls: budget and bundles"))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    compile_cache.add_argument(p)
+    return p
+
+
+# g below: an argparse argument group (`ArgumentParser.add_argument_group`'s)
+
+
+def _add_training_args(g: Any) -> None:
+    g.add_argument("--env", default="hopper", help="environment (default hopper)")
+    g.add_argument("--out", required=True, help="study directory (runs/, matrix/, study.md, ...)")
+    g.add_argument(
         "--preset",
         default="default",
         choices=PRESETS,
@@ -48,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     paper_of = {"off": "one env, 3M steps", "on": "16 envs: the PPO that learns Hopper in 1M steps"}
     for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
-        p.add_argument(
+        g.add_argument(
             f"--preset-{family}-policy",
             dest=f"preset_{family}",
             default=None,
@@ -56,27 +69,27 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"training preset of the {who} runs instead of --preset; also paper "
             f"({paper_of[family]})",
         )
-    p.add_argument("--seeds", type=int, default=5, help="agents per algorithm (default 5)")
-    p.add_argument(
+    g.add_argument("--seeds", type=int, default=5, help="agents per algorithm (default 5)")
+    g.add_argument(
         "--algos",
         default=",".join(ALGOS),
         help=f"comma-separated populations (default {','.join(ALGOS)}); STA and the naive "
         "method are always added, SAC too",
     )
-    p.add_argument(
+    g.add_argument(
         "--steps-off-policy",
         type=float,
         default=None,
         help="env steps per SAC / TD3 / STA / naive agent (default: the preset's SAC run length)",
     )
-    p.add_argument(
+    g.add_argument(
         "--steps-on-policy",
         type=float,
         default=None,
         help="env steps per PPO / SA-PPO / ATLA-PPO agent (default: the preset's PPO run length)",
     )
     for family, who in (("off", "SAC / TD3 / STA / naive"), ("on", "PPO / SA-PPO / ATLA-PPO")):
-        p.add_argument(
+        g.add_argument(
             f"--set-{family}-policy",
             dest=f"set_{family}",
             action="append",
@@ -85,27 +98,69 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"config override for every {who} run whose config has the field "
             "(repeatable), as train.py's --set",
         )
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
     g.add_argument(
+        "--train-only",
+        default=None,
+        choices=tuple(FAMILY_NAMES),
+        help="train only this family's runs (off: SAC, TD3, STA; on: PPO, SA-PPO, ATLA), e.g. "
+        "the paper's 16-env PPO on a CPU, then stop; a later call without it does the rest",
+    )
+    g.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="training runs side by side, each in its own process on the same device "
+        "(default 1; the naive method still waits for the relay matrix)",
+    )
+    g.add_argument(
+        "--eval-on-host",
+        choices=("on", "off"),
+        default="off",
+        help="play the training runs' evaluations on the host CPU beside the accelerator's "
+        "training (train.py's flag); off (default): on the device",
+    )
+
+
+def _add_evaluation_args(g: Any) -> None:
+    m = g.add_mutually_exclusive_group()
+    m.add_argument("--paper-protocol", action="store_true", help="the paper's relay protocol")
+    m.add_argument(
         "--tiny-protocol", action="store_true", help="a tiny one (M=8, T=100, K=2, L=20)"
     )
-    p.add_argument(
+    g.add_argument(
         "--naive-agents", type=int, default=None, help="N_a: SAC strangers' state files (all)"
     )
-    p.add_argument(
+    g.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
+    g.add_argument(
+        "--agents-per-call",
+        type=int,
+        default=None,
+        help="test agents per relay call (default: all of an architecture; 1 with --preset tiny)",
+    )
+    g.add_argument(
+        "--ordinary-episodes",
+        type=int,
+        default=None,
+        help="Table 4's ordinary rows: relayjax.evaluate episodes per agent (100; 4 with --preset "
+        "tiny; 0: the training runs' own last evaluation)",
+    )
+    g.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
+
+
+def _add_call_args(g: Any) -> None:
+    g.add_argument(
         "--budget-s",
         type=float,
         default=None,
         help="stop cleanly (exit 3) before this many seconds of wall time",
     )
-    p.add_argument(
+    g.add_argument(
         "--bundle",
         default=None,
         metavar="FILE.tar.gz",
         help="pack the study at the end (FILE; past --bundle-part-mib also FILE.1.tar.gz, ...)",
     )
-    p.add_argument(
+    g.add_argument(
         "--bundle-part-mib",
         type=float,
         default=None,
@@ -114,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: one part), for whatever carries it with a per-file limit: some MiB under "
         "that limit, e.g. 14 for files of at most 16 MiB",
     )
-    p.add_argument(
+    g.add_argument(
         "--bundle-max-parts",
         type=int,
         default=None,
@@ -122,14 +177,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="at most N parts: compile-cache entries are left out to keep within it, and a "
         "bundle past it is written with a warning (default: no limit)",
     )
-    p.add_argument(
+    g.add_argument(
         "--bundle-max-mib",
         type=float,
         default=None,
         metavar="MIB",
         help="at most MIB MiB compressed in all, as --bundle-max-parts (default: no limit)",
     )
-    p.add_argument(
+    g.add_argument(
         "--from-bundle",
         default=None,
         nargs="+",
@@ -137,45 +192,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="unpack FILE and its further parts into --out first (FILE's parts may follow it, "
         "as a glob like bundle/hopper*.tar.gz gives them)",
     )
-    p.add_argument("--max-batch", type=int, default=8192, help="envs per relay device call")
-    p.add_argument(
-        "--agents-per-call",
-        type=int,
-        default=None,
-        help="test agents per relay call (default: all of an architecture; 1 with --preset tiny)",
-    )
-    p.add_argument(
-        "--ordinary-episodes",
-        type=int,
-        default=None,
-        help="Table 4's ordinary rows: relayjax.evaluate episodes per agent (100; 4 with --preset "
-        "tiny; 0: the training runs' own last evaluation)",
-    )
-    p.add_argument(
-        "--train-only",
-        default=None,
-        choices=tuple(FAMILY_NAMES),
-        help="train only this family's runs (off: SAC, TD3, STA; on: PPO, SA-PPO, ATLA), e.g. "
-        "the paper's 16-env PPO on a CPU, then stop; a later call without it does the rest",
-    )
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="training runs side by side, each in its own process on the same device "
-        "(default 1; the naive method still waits for the relay matrix)",
-    )
-    p.add_argument(
-        "--eval-on-host",
-        choices=("on", "off"),
-        default="off",
-        help="play the training runs' evaluations on the host CPU beside the accelerator's "
-        "training (train.py's flag); off (default): on the device",
-    )
-    p.add_argument("--no-tsne", action="store_true", help="skip the t-SNE figure")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    compile_cache.add_argument(p)
-    return p
 
 
 def _steps(x: float | None, flag: str) -> int | None:

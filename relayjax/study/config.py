@@ -332,6 +332,15 @@ class StudyConfig:
             command=self.command or "relayjax.study.Study(...).run()",
         )
 
+    def run_dir(self, method: str) -> Path:
+        """The training run directory of `method` (sac, ..., sta, naive)."""
+        return self.out / "runs" / method
+
+    @property
+    def matrix_dir(self) -> Path:
+        """relay_matrix's output directory: state files, cached pairs, Table 1."""
+        return self.out / "matrix"
+
     @property
     def presets(self) -> dict[str, str]:
         """The training preset per family ('off', 'on'); `preset` alone decides the rest (the

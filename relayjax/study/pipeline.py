@@ -1,4 +1,6 @@
-"""The study's stages, in order, each skipped when its output exists."""
+"""The study's stages, in order, each skipped when its output exists (see `relayjax.study`):
+train every population and STA, the relay matrix, the naive method and the matrix again, the
+ordinary evaluation, Q detection and t-SNE; then study.md and, with --bundle, the bundle."""
 
 from __future__ import annotations
 
@@ -16,8 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from relayjax import compile_cache
-from relayjax.sources import SMALL_STA_ARGS
-from relayjax.study.agents import agent_rows, agents_markdown, plot_agents
 from relayjax.study.budget import (
     BUDGET_MESSAGE,
     EXIT_BUDGET,
@@ -27,28 +27,23 @@ from relayjax.study.budget import (
     Clock,
 )
 from relayjax.study.bundle import write_bundle
-from relayjax.study.claims import claim_numbers, claims_markdown, training_cost
-from relayjax.study.config import (
-    FAMILY_NAMES,
-    SEED_BASE,
-    Method,
-    StudyConfig,
-    algo_overrides,
-    family_of,
-    methods_of,
-)
+from relayjax.study.config import Method, StudyConfig, methods_of
 from relayjax.study.figure1 import tsne_from_matrix
-from relayjax.study.paper_tables import beside_paper_markdown, table4
-from relayjax.study.report import progress_cell, run_progress
-from relayjax.study.training import process_pool, train_job, train_run
-from relayjax.train import RUN_FILE, is_finished, jsonable
+from relayjax.study.report import write_report
+from relayjax.study.training import (
+    drop_unread_critics,
+    process_pool,
+    source_args_of,
+    train_estimate,
+    train_job,
+    train_kwargs,
+    train_run,
+)
+from relayjax.train import is_finished, jsonable
 
 STUDY_FILE = "study.json"
-# Methods whose critics the study never reads (Q detection takes SAC's, as the paper's Table 2):
-# their exported policies lose the critic once trained, before a relay cache names their files,
-# which keeps bundles small (a twin-Q critic is 2/3 of a (256, 256) policy file).
-CRITICS_UNREAD = ("td3", "sta", "naive")
 ORDINARY_DIR = "ordinary"  # relayjax.evaluate's output: Table 4's ordinary rows
+NAIVE = Method("naive", "sac", "off", True)
 
 
 @dataclasses.dataclass
@@ -71,11 +66,11 @@ class Study:
             self.log("adding sac to --algos: STA and the naive method are compared with SAC")
         self.config = config.resolved()
         self.out = self.config.out
+        self.mdir = self.config.matrix_dir
         self.protocol, self.keep_bad = self.config.relay_protocol
         # how --jobs > 1 starts its training processes (tests swap in threads)
         self.executor: Callable[[int], concurrent.futures.Executor] = process_pool
         self.clock = Clock(self.config.budget_s, 60.0 * self.config.checkpoint_minutes)
-        self.mdir = self.out / "matrix"
         self.state: dict[str, Any] = {"stages": {}, "calls": []}
 
     # ---------------------------------------------------------------- bookkeeping
@@ -94,8 +89,11 @@ class Study:
         tmp.write_text(json.dumps(jsonable(self.state), indent=1))
         os.replace(tmp, p)
 
+    def _record(self, name: str) -> dict[str, Any]:
+        return self.state["stages"].setdefault(name, {"wall_s": 0.0, "done": False})
+
     def _stage(self, name: str, estimate_s: float, done: bool, fn: Callable[[], Any]) -> Any:
-        rec = self.state["stages"].setdefault(name, {"wall_s": 0.0, "done": False})
+        rec = self._record(name)
         if done:
             rec["done"] = True
             self.log(f"{name}: done already, skipped")
@@ -113,49 +111,30 @@ class Study:
         return result
 
     def run_dir(self, method: str) -> Path:
-        return self.out / "runs" / method
+        return self.config.run_dir(method)
 
-    # ---------------------------------------------------------------- stages
+    def runs(self) -> dict[str, Path]:
+        """Finished runs by method."""
+        names = [*self.config.algos, "sta", "naive"]
+        return {m: self.run_dir(m) for m in names if is_finished(self.run_dir(m))}
+
+    def _policy_files(self, methods: Sequence[str]) -> list[Path]:
+        from relayjax import checkpoint
+
+        return checkpoint.find_policies([self.run_dir(m) for m in methods])
+
+    # ---------------------------------------------------------------- training
 
     def _train(self, m: Method, source_args: dict[str, Any]) -> Path:
         d = self.run_dir(m.name)
-        return train_run(
-            d,
-            self._train_kwargs(m, source_args),
-            self.config.progress,
-            self.clock.train_callback(d),
-        )
+        kwargs = train_kwargs(self.config, m, source_args, self.log)
+        return train_run(d, kwargs, self.config.progress, self.clock.train_callback(d))
 
-    def _train_kwargs(self, m: Method, source_args: dict[str, Any]) -> dict[str, Any]:
-        """train.train's arguments for method `m` (a note where its run started otherwise)."""
-        from relayjax import train
+    def _train_estimate(self, m: Method) -> float:
+        return train_estimate(self.config, m, self.state["stages"])
 
-        d = self.run_dir(m.name)
-        steps = self.config.steps[m.family]
-        preset = self.config.presets[m.family]
-        overrides = algo_overrides(self.config.env, preset, m.algo, self.config.overrides[m.family])
-        if (d / train.RUN_FILE).is_file():
-            had = train.load_spec(d)
-            if had.steps != steps:
-                self.log(f"note: {d} was started with {had.steps} steps; it keeps them")
-            if had.preset != preset:
-                self.log(f"note: {d} was started with preset {had.preset}; it keeps it")
-            if had.overrides != jsonable(overrides):
-                self.log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
-        return {
-            "env_name": self.config.env,
-            "algo": m.algo,
-            "seeds": self.config.seeds,
-            "steps": steps,
-            "preset": preset,
-            "overrides": dict(overrides),
-            "source_args": source_args,
-            "seed": SEED_BASE[m.name],
-            "eval_steps": 200 if preset == "tiny" else None,
-            "checkpoint_minutes": self.config.checkpoint_minutes,
-            "checkpoint_replay": self.config.checkpoint_replay,
-            "eval_on_host": self.config.eval_on_host,
-        }
+    def _drop_unread_critics(self, method: str) -> None:
+        drop_unread_critics(self.run_dir(method), method, self.mdir, self.log)
 
     def independent_runs(self) -> list[Method]:
         """The training runs that wait for no other stage: every population and STA (of
@@ -163,6 +142,13 @@ class Study:
         pops = [m for m in methods_of(self.config.algos) if not m.test_only]
         sta = methods_of(self.config.algos)[-1]
         return [m for m in [*pops, sta] if self.config.train_only in (None, m.family)]
+
+    def _train_one_after_another(self, methods: Sequence[Method]) -> None:
+        for m in methods:
+            done = is_finished(self.run_dir(m.name))
+            run = functools.partial(self._train, m, source_args_of(self.config, m))
+            self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
+            self._drop_unread_critics(m.name)
 
     def _train_side_by_side(self, methods: Sequence[Method]) -> None:
         """--jobs N: train `methods` (none waiting for another's output) N at a time, each
@@ -180,94 +166,74 @@ class Study:
         cache = jax.config.jax_compilation_cache_dir or None
         stop: BaseException | None = None
         running: dict[concurrent.futures.Future[str], tuple[Method, float]] = {}
-        with self.executor(min(self.config.jobs, max(1, len(todo)))) as pool:
+        jobs = self.config.jobs
+        with self.executor(min(jobs, max(1, len(todo)))) as pool:
             while todo or running:
-                while todo and stop is None and len(running) < self.config.jobs:
-                    m = todo[0]
+                while todo and stop is None and len(running) < jobs:
                     try:
-                        self.clock.check(f"train:{m.name}", self._train_estimate(m))
+                        self.clock.check(f"train:{todo[0].name}", self._train_estimate(todo[0]))
                     except BudgetReached as e:
                         stop = e
                         break
-                    todo.pop(0)
-                    src = self._source_args(m)
-                    job = {
-                        "name": f"train:{m.name}",
-                        "run_dir": str(self.run_dir(m.name)),
-                        "kwargs": self._train_kwargs(m, src),
-                        "budget_s": None
-                        if self.config.budget_s is None
-                        else self.config.budget_s - self.clock.elapsed(),
-                        "checkpoint_s": self.clock.checkpoint_s,
-                        "compile_cache": cache,
-                        "report_s": 60.0 if self.config.progress else math.inf,
-                    }
+                    m = todo.pop(0)
                     others = ", ".join(r.name for r, _ in running.values())
                     self.log(f"train:{m.name}: running" + (f" beside {others}" if others else ""))
-                    running[pool.submit(train_job, job)] = (m, time.monotonic())
+                    running[pool.submit(train_job, self._job(m, cache))] = (m, time.monotonic())
                 if not running:
                     break
                 finished, _ = concurrent.futures.wait(
                     running, return_when=concurrent.futures.FIRST_COMPLETED
                 )
                 for f in finished:
-                    m, t0 = running.pop(f)
-                    name = f"train:{m.name}"
-                    rec = self.state["stages"].setdefault(name, {"wall_s": 0.0, "done": False})
-                    rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t0
-                    try:
-                        status = f.result()
-                    except BaseException as e:
-                        status = f"error ({type(e).__name__}: {e})"
-                        if stop is None or isinstance(stop, BudgetReached):
-                            stop = e  # the first error outranks a budget stop
-                    if status == "done":
-                        rec["done"] = True
-                        self.log(f"{name}: done ({rec['wall_s']:.0f} s)")
-                    elif status.startswith("budget"):
-                        stop = stop or BudgetReached(status.removeprefix("budget: "))
-                    else:
-                        self.log(f"{name}: {status}")
-                    self._save_state()
-                    if status == "done":
-                        self._drop_unread_critics(m.name)
+                    stop = self._job_ended(f, *running.pop(f), stop)
         if stop is not None:
             raise stop
 
-    def _train_estimate(self, m: Method) -> float:
-        """Seconds a training stage should have left before it starts. An off-policy run that
-        cannot carry its replay buffer into the next call (with --bundle) is worth starting
-        only where it can finish in this one, if a call can hold it: it is estimated by the
-        longest finished off-policy run of this study (the same steps and preset). A run too
-        long for any call is split whatever happens, and `Clock.start_needs` starts it in a
-        call's tail where that adds no piece."""
-        base = STAGE_ESTIMATE_S["train"]
-        # (local buffers outlive a call only on a machine still warm: not to be counted on)
-        if m.family != "off" or self.config.checkpoint_replay not in ("never", "local"):
-            return base
-        if (self.run_dir(m.name) / RUN_FILE).is_file():  # started already: split anyway
-            return base
-        walls = [
-            float(rec.get("wall_s", 0.0))
-            for name, rec in self.state["stages"].items()
-            if rec.get("done")
-            and name.startswith("train:")
-            and family_of(name.removeprefix("train:")) == "off"
-        ]
-        return max([base, *walls])
+    def _job(self, m: Method, cache: str | None) -> dict[str, Any]:
+        """`train_job`'s job for method `m`: plain values, for a process of its own."""
+        budget = self.config.budget_s
+        return {
+            "name": f"train:{m.name}",
+            "run_dir": str(self.run_dir(m.name)),
+            "kwargs": train_kwargs(self.config, m, source_args_of(self.config, m), self.log),
+            "budget_s": None if budget is None else budget - self.clock.elapsed(),
+            "checkpoint_s": self.clock.checkpoint_s,
+            "compile_cache": cache,
+            "report_s": 60.0 if self.config.progress else math.inf,
+        }
 
-    def _source_args(self, m: Method) -> dict[str, Any]:
-        """Where method `m`'s episodes restart (train's source args) among the runs that wait
-        for nothing: STA's pool (smaller at the CPU presets), d0 for every population."""
-        if m.name != "sta":
-            return {}
-        small = self.config.presets["off"] in ("tiny", "cpu")
-        return {"sta": True, **(SMALL_STA_ARGS if small else {})}
+    def _job_ended(
+        self,
+        f: concurrent.futures.Future[str],
+        m: Method,
+        t0: float,
+        stop: BaseException | None,
+    ) -> BaseException | None:
+        """Record the job of `m` that ended (started at `t0`); returns what stops the runs
+        now: `stop` as it was, a budget stop, or this job's error (the first error outranks a
+        budget stop)."""
+        name = f"train:{m.name}"
+        rec = self._record(name)
+        rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t0
+        try:
+            status = f.result()
+        except BaseException as e:
+            status = f"error ({type(e).__name__}: {e})"
+            if stop is None or isinstance(stop, BudgetReached):
+                stop = e
+        if status == "done":
+            rec["done"] = True
+            self.log(f"{name}: done ({rec['wall_s']:.0f} s)")
+        elif status.startswith("budget"):
+            stop = stop or BudgetReached(status.removeprefix("budget: "))
+        else:
+            self.log(f"{name}: {status}")
+        self._save_state()
+        if status == "done":
+            self._drop_unread_critics(m.name)
+        return stop
 
-    def _policy_files(self, methods: Sequence[str]) -> list[Path]:
-        from relayjax import checkpoint
-
-        return checkpoint.find_policies([self.run_dir(m) for m in methods])
+    # ---------------------------------------------------------------- relay matrix, naive
 
     def _matrix_current(self, strangers: Sequence[str], tests: Sequence[str]) -> bool:
         """matrix/ already holds exactly these agents, at these paths (a bundle unpacked into
@@ -313,30 +279,6 @@ class Study:
             log=self.log,
         )
 
-    def _drop_unread_critics(self, method: str) -> None:
-        """Drop the critics of a finished run of a CRITICS_UNREAD method from its exported
-        policies, except where a state or pair file in matrix/ already names a policy's file
-        hash (rewriting it would orphan that cache)."""
-        from relayjax import checkpoint, relay
-
-        run = self.run_dir(method)
-        if method not in CRITICS_UNREAD or not is_finished(run):
-            return
-        cached = [p.name for d in ("states", "pairs") for p in (self.mdir / d).glob("*.npz")]
-        n = saved = 0
-        for f in sorted((run / "policies").glob("*.policy")):
-            key = relay.file_sha256(f)[:16]
-            if any(key in name for name in cached):
-                continue
-            size = f.stat().st_size
-            if checkpoint.drop_critic(f):
-                n, saved = n + 1, saved + size - f.stat().st_size
-        if n:
-            self.log(
-                f"{method}: dropped the critics of {n} exported policies ({saved / 2**20:.1f} "
-                "MiB; the study reads SAC's only)"
-            )
-
     def naive_state_files(self) -> list[Path]:
         """The state files matrix/ holds for the SAC strangers (not flagged ones first), N_a of
         them: the naive method's pretrained agents."""
@@ -349,49 +291,17 @@ class Study:
             raise FileNotFoundError(f"no SAC state files in {self.mdir / 'states'}; run matrix")
         good = [f for f in files if not relay.load_states(f).flagged]
         ranked = good + [f for f in files if f not in good]
-        n = min(self.config.naive_agents or len(ranked), len(ranked))
-        if self.config.naive_agents and self.config.naive_agents > len(ranked):
-            self.log(
-                f"note: --naive-agents {self.config.naive_agents}, but {len(ranked)} SAC strangers"
-            )
-        return ranked[:n]
+        n_a = self.config.naive_agents
+        if n_a and n_a > len(ranked):
+            self.log(f"note: --naive-agents {n_a}, but {len(ranked)} SAC strangers")
+        return ranked[: min(n_a or len(ranked), len(ranked))]
 
-    def _fingerprint(self) -> str:
-        names = sorted(p.name for p in (self.mdir / "pairs").glob("*.npz"))
-        names += sorted(p.name for p in (self.mdir / "states").glob("*.npz"))
-        return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
+    def _train_naive(self) -> Path:
+        files = self.naive_state_files()
+        self.log(f"naive method: N_a = {len(files)} SAC strangers' state files")
+        return self._train(NAIVE, {"init_states": [str(f) for f in files]})
 
-    def _analysis_done(self, name: str, output: Path) -> bool:
-        rec = self.state["stages"].get(name, {})
-        return output.exists() and rec.get("fingerprint") == self._fingerprint()
-
-    def _q_detection(self) -> None:
-        from relayjax.analysis import q_detection as qd
-
-        rec = self.state["stages"].setdefault("q_detection", {})
-        rec["fingerprint"] = self._fingerprint()
-        try:
-            # SAC test agents, as the paper's Table 2: each is a stranger too, so its own states
-            # are in matrix/ already and nothing is generated
-            res = qd.detect_from_matrix(
-                self.mdir, test_groups=["sac"], max_batch=self.config.max_batch
-            )
-            res.write(self.out / "q_detection")
-            rec["error"] = None
-        except (ImportError, ValueError, FileNotFoundError) as e:
-            rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
-            self.log(f"q_detection skipped: {rec['error']}")
-
-    def _tsne(self) -> None:
-        rec = self.state["stages"].setdefault("tsne", {})
-        rec["fingerprint"] = self._fingerprint()
-        try:
-            paths = tsne_from_matrix(self.mdir, self.out / "tsne", self.protocol, self.runs())
-            rec["error"] = None
-            rec["figures"] = [str(p.relative_to(self.out)) for p in paths]
-        except (ImportError, ValueError, FileNotFoundError) as e:
-            rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
-            self.log(f"tsne skipped: {rec['error']}")
+    # ---------------------------------------------------------------- ordinary, analyses
 
     def _ordinary_summary(self) -> dict[str, Any] | None:
         p = self.out / ORDINARY_DIR / "summary.json"
@@ -425,45 +335,56 @@ class Study:
         if ev.reused:
             self.log(f"ordinary: kept the episodes of {ev.reused} of {len(ev.results)} agents")
 
-    def runs(self) -> dict[str, Path]:
-        """Finished runs by method."""
-        names = [*self.config.algos, "sta", "naive"]
-        return {m: self.run_dir(m) for m in names if is_finished(self.run_dir(m))}
+    def _fingerprint(self) -> str:
+        names = sorted(p.name for p in (self.mdir / "pairs").glob("*.npz"))
+        names += sorted(p.name for p in (self.mdir / "states").glob("*.npz"))
+        return hashlib.sha256("\n".join(names).encode()).hexdigest()[:16]
+
+    def _analysis_done(self, name: str, output: Path) -> bool:
+        rec = self.state["stages"].get(name, {})
+        return output.exists() and rec.get("fingerprint") == self._fingerprint()
+
+    def _optional(self, name: str, fn: Callable[[], list[Path] | None]) -> None:
+        """Run analysis `name`; a missing dependency or too few states is recorded for study.md
+        and logged, not raised. `fn` returns its figures, if any."""
+        rec = self.state["stages"].setdefault(name, {})
+        rec["fingerprint"] = self._fingerprint()
+        try:
+            figures = fn()
+            rec["error"] = None
+            if figures is not None:
+                rec["figures"] = [str(p.relative_to(self.out)) for p in figures]
+        except (ImportError, ValueError, FileNotFoundError) as e:
+            rec["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            self.log(f"{name} skipped: {rec['error']}")
+
+    def _q_detection(self) -> None:
+        from relayjax.analysis import q_detection as qd
+
+        def detect() -> None:
+            # SAC test agents, as the paper's Table 2: each is a stranger too, so its own states
+            # are in matrix/ already and nothing is generated
+            res = qd.detect_from_matrix(
+                self.mdir, test_groups=["sac"], max_batch=self.config.max_batch
+            )
+            res.write(self.out / "q_detection")
+
+        self._optional("q_detection", detect)
+
+    def _tsne(self) -> None:
+        runs = self.runs()
+        self._optional(
+            "tsne", lambda: tsne_from_matrix(self.mdir, self.out / "tsne", self.protocol, runs)
+        )
 
     # ---------------------------------------------------------------- the pipeline
 
     def run(self) -> StudyResult:
-        import jax
-
+        """Every stage whose output is missing, then study.md and the bundle; a budget stop
+        ends the call with exit code 3 and a partial study.md, a crash still packs the bundle."""
         t_call = time.time()
-        if self.config.jobs > 1:
-            # each of the --jobs processes would otherwise take 75% of the GPU's memory at start
-            # (children inherit the environment; this process's own backend starts just below)
-            pre = os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-            if pre.lower() not in ("false", "0"):
-                self.log(
-                    f"warning: XLA_PYTHON_CLIENT_PREALLOCATE={pre} with --jobs {self.config.jobs}: "
-                    "each process takes its share of the GPU's memory up front"
-                )
         self._load_state()
-        call = {
-            "command": self.config.command,
-            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(t_call)),
-            "device": jax.devices()[0].device_kind,
-            "backend": jax.default_backend(),
-        }
-        self.state["calls"].append(call)
-        self.state["settings"] = {
-            "env": self.config.env,
-            "preset": self.config.preset,
-            "presets": self.config.presets,
-            "seeds": self.config.seeds,
-            "algos": list(self.config.algos),
-            "steps": self.config.steps,
-            "overrides": self.config.overrides,
-            "protocol": self.protocol.to_dict(),
-            "keep_bad_strangers": self.keep_bad,
-        }
+        call = self._begin_call(t_call)
         code = 0
         try:
             self._pipeline()
@@ -491,6 +412,40 @@ class Study:
         self._write_bundle()
         return StudyResult(code, self.out, report, claims, self.state["stages"])
 
+    def _begin_call(self, t_call: float) -> dict[str, Any]:
+        """This call's record in study.json (its device, command, start) and the settings."""
+        import jax
+
+        cfg = self.config
+        if cfg.jobs > 1:
+            # each of the --jobs processes would otherwise take 75% of the GPU's memory at start
+            # (children inherit the environment; this process's own backend starts just below)
+            pre = os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+            if pre.lower() not in ("false", "0"):
+                self.log(
+                    f"warning: XLA_PYTHON_CLIENT_PREALLOCATE={pre} with --jobs {cfg.jobs}: "
+                    "each process takes its share of the GPU's memory up front"
+                )
+        call = {
+            "command": cfg.command,
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(t_call)),
+            "device": jax.devices()[0].device_kind,
+            "backend": jax.default_backend(),
+        }
+        self.state["calls"].append(call)
+        self.state["settings"] = {
+            "env": cfg.env,
+            "preset": cfg.preset,
+            "presets": cfg.presets,
+            "seeds": cfg.seeds,
+            "algos": list(cfg.algos),
+            "steps": cfg.steps,
+            "overrides": cfg.overrides,
+            "protocol": self.protocol.to_dict(),
+            "keep_bad_strangers": self.keep_bad,
+        }
+        return call
+
     def _write_bundle(self) -> None:
         """--bundle: pack the study directory, within the bundle's limits."""
         if self.config.bundle is not None:
@@ -499,190 +454,52 @@ class Study:
             write_bundle(self.out, self.config.bundle, self.log, cache=cache, **limits)
 
     def _pipeline(self) -> None:
-        est = STAGE_ESTIMATE_S
-        pops = [m for m in methods_of(self.config.algos) if not m.test_only]
         first = self.independent_runs()
         if self.config.jobs > 1:
             self._train_side_by_side(first)
-        for m in first if self.config.jobs == 1 else ():
-            src = self._source_args(m)
-            done = is_finished(self.run_dir(m.name))
-            run = functools.partial(self._train, m, src)
-            self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
-            self._drop_unread_critics(m.name)
+        else:
+            self._train_one_after_another(first)
         if self.config.train_only is not None:
-            self.log(
-                f"--train-only {self.config.train_only}: its runs are trained; rerun without it"
-            )
+            only = self.config.train_only
+            self.log(f"--train-only {only}: its runs are trained; rerun without it")
             return
-
-        strangers = [m.name for m in pops]
-        done = self._matrix_current(strangers, ["sta"])
-        # once the naive method is trained (from this stage's state files), matrix:naive
-        # below covers everything this call would do
-        done = done or is_finished(self.run_dir("naive"))
-        estimate = self._matrix_estimate(strangers)
-        self._stage("matrix", estimate, done, lambda: self._relay(strangers, ["sta"]))
-
-        naive = Method("naive", "sac", "off", True)
-        done = is_finished(self.run_dir("naive"))
-
-        def train_naive() -> Path:
-            files = self.naive_state_files()
-            self.log(f"naive method: N_a = {len(files)} SAC strangers' state files")
-            return self._train(naive, {"init_states": [str(f) for f in files]})
-
-        self._stage("train:naive", self._train_estimate(naive), done, train_naive)
-        self._drop_unread_critics("naive")
-        done = self._matrix_current(strangers, ["sta", "naive"])
-        both = ["sta", "naive"]
-        self._stage("matrix:naive", est["matrix"], done, lambda: self._relay(strangers, both))
-
+        self._matrix_and_naive()
+        est = STAGE_ESTIMATE_S["analysis"]
         if self.config.ordinary_episodes:
-            done = self._ordinary_current()
-            self._stage("ordinary", est["analysis"], done, self._ordinary)
-
+            self._stage("ordinary", est, self._ordinary_current(), self._ordinary)
         for name, fn in (("q_detection", self._q_detection), ("tsne", self._tsne)):
             if name == "tsne" and not self.config.tsne:
                 continue
-            done = self._analysis_done(name, self.out / name)
-            self._stage(name, est["analysis"], done, fn)
+            self._stage(name, est, self._analysis_done(name, self.out / name), fn)
+
+    def _matrix_and_naive(self) -> None:
+        """The relay matrix of the populations (strangers and test agents) and STA; the naive
+        method, trained from the matrix's SAC state files; the matrix again with it."""
+        strangers = [m.name for m in methods_of(self.config.algos) if not m.test_only]
+        naive_done = is_finished(self.run_dir("naive"))
+        # once the naive method is trained (from this stage's state files), matrix:naive
+        # below covers everything this call would do
+        done = naive_done or self._matrix_current(strangers, ["sta"])
+        estimate = self._matrix_estimate(strangers)
+        self._stage("matrix", estimate, done, lambda: self._relay(strangers, ["sta"]))
+        self._stage("train:naive", self._train_estimate(NAIVE), naive_done, self._train_naive)
+        self._drop_unread_critics("naive")
+        both = ["sta", "naive"]
+        done = self._matrix_current(strangers, both)
+        estimate = STAGE_ESTIMATE_S["matrix"]
+        self._stage("matrix:naive", estimate, done, lambda: self._relay(strangers, both))
 
     # ---------------------------------------------------------------- report
 
     def report(self, final: bool = True) -> tuple[Path, dict[str, Any] | None]:
-        """Write table4.{md,csv} and study.md from what exists; returns study.md and the claims."""
-        from relayjax.tables import read_csv, write_csv
-
+        """Write study.md (and table4.*, agents.*) from what exists; returns study.md and the
+        claims. `final`: the study is complete."""
         t = time.monotonic()
-        cfg = self.config
-        lines = [f"# Relay-race reproduction study: {cfg.env}", ""]
-        calls = self.state["calls"]
-        last = calls[-1] if calls else {}
-        s = self.state.get("settings", {})
-        lines += [
-            "- status: **"
-            + (
-                "complete"
-                if final
-                else f"partial (--train-only {cfg.train_only})"
-                if cfg.train_only
-                else "partial (budget reached; rerun the command)"
-            )
-            + "**",
-            f"- device: {last.get('device', '?')} ({last.get('backend', '?')}); "
-            f"date: {last.get('started', '?')}",
-            f"- command: `{cfg.command}`",
-            f"- preset `{cfg.preset}`"
-            + "".join(
-                f", {FAMILY_NAMES[f]} `{p}`" for f, p in cfg.presets.items() if p != cfg.preset
-            )
-            + f"; {cfg.seeds} seed(s) per algorithm, algorithms "
-            f"{', '.join(cfg.algos)} + STA + naive",
-            f"- env steps per agent: off-policy (SAC, TD3, STA, naive) {cfg.steps['off']:,}, "
-            f"on-policy (PPO, SA-PPO, ATLA-PPO) {cfg.steps['on']:,}",
-            *(
-                f"- {FAMILY_NAMES[f]} config overrides: `{json.dumps(jsonable(o))}`"
-                for f, o in cfg.overrides.items()
-                if o
-            ),
-            f"- relay protocol: {json.dumps(s.get('protocol', self.protocol.to_dict()))}; "
-            f"keep_bad_strangers={self.keep_bad}",
-            "",
-            "## Stages (wall time summed over calls)",
-            "",
-            "| stage | done | wall s | env steps per agent |",
-            "|---|---|---|---|",
-        ]
-        for name, rec in self.state["stages"].items():
-            if name == "report":  # written while this table is: its time is in study.json
-                continue
-            run = name.removeprefix("train:")
-            steps = run_progress(self.run_dir(run)) if run != name else None
-            lines.append(
-                f"| {name} | {'yes' if rec.get('done') else 'no'} | "
-                f"{float(rec.get('wall_s', 0.0)):.1f} | " + progress_cell(steps) + " |"
-            )
-        lines += [
-            "",
-            f"Calls: {len(calls)}; "
-            + ", ".join(
-                f"{c.get('wall_s', 0):.0f} s on {c.get('device', '?')} "
-                f"(exit {c.get('exit_code', '?')})"
-                for c in calls
-            ),
-            "",
-        ]
-
-        claims = None
-        if (self.mdir / "pairs.csv").is_file():
-            pairs = read_csv(self.mdir / "pairs.csv")
-            lines += ["## Table 1: relay failure rate", ""]
-            lines.append((self.mdir / "matrix_failure.md").read_text())
-            lines += ["", (self.mdir / "matrix_return.md").read_text(), ""]
-            failure_rows = read_csv(self.mdir / "matrix_failure.csv")
-            fail_rows = [r["stranger"] for r in failure_rows]
-            evaluation = self._ordinary_summary() if self._ordinary_current() else None
-            t4 = table4(pairs, self.runs(), fail_rows, evaluation)
-            (self.out / "table4.md").write_text(t4.markdown(cfg.env))
-            write_csv(self.out / "table4.csv", t4.csv_rows())
-            lines += [
-                "## Table 4: SAC vs the naive method vs STA",
-                "",
-                t4.markdown(cfg.env),
-            ]
-            if "naive" in t4.cols:
-                lines.append(
-                    f"The naive method restarts from the state files of "
-                    f"{len(self._naive_files_used())} SAC strangers of this study (the paper: 16 "
-                    "pretrained SAC agents); it has seen the SAC strangers' states, so its SAC row "
-                    "is in-distribution for it."
-                )
-                lines.append("")
-            claims = claim_numbers(pairs, t4, cfg.algos, evaluation, training_cost(self.runs()))
-            lines.append(claims_markdown(claims))
-            if evaluation is not None:
-                rows = agent_rows(pairs, evaluation)
-                write_csv(self.out / "agents.csv", rows)
-                (self.out / "agents.md").write_text(agents_markdown(cfg.env, rows))
-                lines += ["## Test agents: their own falls against their relay falls", ""]
-                lines.append(agents_markdown(cfg.env, rows))
-                plot_agents(cfg.env, rows, self.out / "agents.png")
-                lines += ["![agents](agents.png)", ""]
-            lines += [
-                "## Beside the paper",
-                "",
-                beside_paper_markdown(cfg.env, failure_rows, t4),
-            ]
-        else:
-            lines += ["No relay matrix yet.", ""]
-
-        for name, title, md in (
-            ("q_detection", "Q detection (paper Table 2), SAC test agents", "detection.md"),
-            ("tsne", "t-SNE of the strangers' states (paper Figure 1)", None),
-        ):
-            lines += [f"## {title}", ""]
-            rec = self.state["stages"].get(name, {})
-            if rec.get("error"):
-                lines += [f"Not produced: {rec['error']}", ""]
-            elif md and (self.out / name / md).is_file():
-                lines += [(self.out / name / md).read_text(), ""]
-            elif not md and rec.get("figures"):
-                lines += [f"![{Path(f).stem}]({f})" for f in rec["figures"] if f.endswith(".png")]
-                lines.append("")
-            else:
-                lines += ["Not run yet.", ""]
-        path = self.out / "study.md"
-        self.out.mkdir(parents=True, exist_ok=True)
-        path.write_text("\n".join(lines))
+        has_matrix = (self.mdir / "pairs.csv").is_file()
+        evaluation = self._ordinary_summary() if has_matrix and self._ordinary_current() else None
+        path, claims = write_report(self.config, self.state, self.runs(), evaluation, final)
         rec = self.state["stages"].setdefault("report", {"wall_s": 0.0})
         rec["wall_s"] = float(rec.get("wall_s", 0.0)) + time.monotonic() - t
         rec["done"] = final
         self._save_state()
         return path, claims
-
-    def _naive_files_used(self) -> list[str]:
-        d = self.run_dir("naive")
-        if not (d / "run.json").is_file():
-            return []
-        return list(json.loads((d / "run.json").read_text())["source_args"].get("init_states", []))

@@ -1,4 +1,6 @@
-"""One training run of the study, in this process or in a process of its own."""
+"""How the study trains a method: train.train's arguments, where its episodes restart, how
+long it should have left to start, one run in this process or in a process of its own, and
+what an exported policy sheds once trained."""
 
 from __future__ import annotations
 
@@ -13,8 +15,107 @@ from typing import Any
 import numpy as np
 
 from relayjax import compile_cache
-from relayjax.analysis import ablations
-from relayjax.study.budget import BudgetReached, Clock
+from relayjax.analysis.ablations import train_once
+from relayjax.sources import SMALL_STA_ARGS
+from relayjax.study.budget import STAGE_ESTIMATE_S, BudgetReached, Clock
+from relayjax.study.config import SEED_BASE, Method, StudyConfig, algo_overrides, family_of
+from relayjax.train import RUN_FILE, is_finished, jsonable
+
+# Methods whose critics the study never reads (Q detection takes SAC's, as the paper's Table 2):
+# their exported policies lose the critic once trained, before a relay cache names their files,
+# which keeps bundles small (a twin-Q critic is 2/3 of a (256, 256) policy file).
+CRITICS_UNREAD = ("td3", "sta", "naive")
+
+
+def train_kwargs(
+    config: StudyConfig, m: Method, source_args: dict[str, Any], log: Callable[[str], None]
+) -> dict[str, Any]:
+    """train.train's arguments for method `m` of the (resolved) `config`; a note in `log` where
+    its run was started with other settings, which it keeps."""
+    from relayjax import train
+
+    d = config.run_dir(m.name)
+    steps = config.steps[m.family]
+    preset = config.presets[m.family]
+    overrides = algo_overrides(config.env, preset, m.algo, config.overrides[m.family])
+    if (d / RUN_FILE).is_file():
+        had = train.load_spec(d)
+        if had.steps != steps:
+            log(f"note: {d} was started with {had.steps} steps; it keeps them")
+        if had.preset != preset:
+            log(f"note: {d} was started with preset {had.preset}; it keeps it")
+        if had.overrides != jsonable(overrides):
+            log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
+    return {
+        "env_name": config.env,
+        "algo": m.algo,
+        "seeds": config.seeds,
+        "steps": steps,
+        "preset": preset,
+        "overrides": dict(overrides),
+        "source_args": source_args,
+        "seed": SEED_BASE[m.name],
+        "eval_steps": 200 if preset == "tiny" else None,
+        "checkpoint_minutes": config.checkpoint_minutes,
+        "checkpoint_replay": config.checkpoint_replay,
+        "eval_on_host": config.eval_on_host,
+    }
+
+
+def source_args_of(config: StudyConfig, m: Method) -> dict[str, Any]:
+    """Where method `m`'s episodes restart (train's source args) among the runs that wait
+    for nothing: STA's pool (smaller at the CPU presets), d0 for every population."""
+    if m.name != "sta":
+        return {}
+    small = config.presets["off"] in ("tiny", "cpu")
+    return {"sta": True, **(SMALL_STA_ARGS if small else {})}
+
+
+def train_estimate(config: StudyConfig, m: Method, stages: dict[str, dict[str, Any]]) -> float:
+    """Seconds a training stage should have left before it starts (`stages`: study.json's). An
+    off-policy run that cannot carry its replay buffer into the next call (with --bundle) is
+    worth starting only where it can finish in this one, if a call can hold it: it is estimated
+    by the longest finished off-policy run of this study (the same steps and preset). A run too
+    long for any call is split whatever happens, and `Clock.start_needs` starts it in a call's
+    tail where that adds no piece."""
+    base = STAGE_ESTIMATE_S["train"]
+    # (local buffers outlive a call only on a machine still warm: not to be counted on)
+    if m.family != "off" or config.checkpoint_replay not in ("never", "local"):
+        return base
+    if (config.run_dir(m.name) / RUN_FILE).is_file():  # started already: split anyway
+        return base
+    walls = [
+        float(rec.get("wall_s", 0.0))
+        for name, rec in stages.items()
+        if rec.get("done")
+        and name.startswith("train:")
+        and family_of(name.removeprefix("train:")) == "off"
+    ]
+    return max([base, *walls])
+
+
+def drop_unread_critics(run: Path, method: str, mdir: Path, log: Callable[[str], None]) -> None:
+    """Drop the critics of a finished run of a CRITICS_UNREAD method from its exported
+    policies, except where a state or pair file in `mdir` (matrix/) already names a policy's
+    file hash (rewriting it would orphan that cache)."""
+    from relayjax import checkpoint, relay
+
+    if method not in CRITICS_UNREAD or not is_finished(run):
+        return
+    cached = [p.name for d in ("states", "pairs") for p in (mdir / d).glob("*.npz")]
+    n = saved = 0
+    for f in sorted((run / "policies").glob("*.policy")):
+        key = relay.file_sha256(f)[:16]
+        if any(key in name for name in cached):
+            continue
+        size = f.stat().st_size
+        if checkpoint.drop_critic(f):
+            n, saved = n + 1, saved + size - f.stat().st_size
+    if n:
+        log(
+            f"{method}: dropped the critics of {n} exported policies ({saved / 2**20:.1f} "
+            "MiB; the study reads SAC's only)"
+        )
 
 
 def train_run(
@@ -26,7 +127,7 @@ def train_run(
     """Train (or resume) the run in `run_dir` with train.train's `kwargs`."""
     from relayjax import train
 
-    return ablations.train_once(
+    return train_once(
         train.train,
         run_dir,
         **kwargs,
@@ -37,7 +138,7 @@ def train_run(
 
 
 def train_job(job: dict[str, Any]) -> str:
-    """One training run of `Study._train_side_by_side`, in a process of its own: 'done', or
+    """One training run of `Study`'s --jobs, in a process of its own: 'done', or
     'budget: ...' once it stopped at a checkpoint for the budget. A line of progress every
     job['report_s'] seconds."""
     if job["compile_cache"]:
