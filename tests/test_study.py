@@ -46,7 +46,8 @@ def _forbid_work(monkeypatch):
 def done(tmp_path_factory):
     root = tmp_path_factory.mktemp("study")
     out, bundle = root / "hopper", root / "bundle" / "hopper.tar.gz"
-    assert study.main([*ARGS, "--out", str(out), "--bundle", str(bundle)]) == 0
+    limits = ["--bundle-part-mib", "14", "--bundle-max-parts", "7", "--bundle-max-mib", "44"]
+    assert study.main([*ARGS, "--out", str(out), "--bundle", str(bundle), *limits]) == 0
     return out, bundle
 
 
@@ -70,8 +71,35 @@ def test_sac_joins_every_study_once(tmp_path):
     assert study.study_algos(["td3", "ppo", "td3"]) == ["sac", "td3", "ppo"]
     assert study.study_algos(["ppo", "sac"]) == ["ppo", "sac"]
     notes = []
-    s = study.Study("hopper", tmp_path, preset="tiny", algos=["td3"], log=notes.append)
-    assert s.algos == ("sac", "td3") and "adding sac" in notes[0]
+    config = study.StudyConfig("hopper", tmp_path, preset="tiny", algos=("td3",))
+    s = study.Study(config, log=notes.append)
+    assert s.config.algos == ("sac", "td3") and "adding sac" in notes[0]
+
+
+def test_a_study_config_is_frozen_hashable_and_resolves_its_defaults(tmp_path):
+    config = study.StudyConfig(
+        "hopper", str(tmp_path), preset="tiny", algos=["td3"], overrides_off={"hidden": [32, 32]}
+    )
+    assert config.out == tmp_path and config.algos == ("td3",)
+    assert config.overrides_off == (("hidden", (32, 32)),)  # a list frozen as the config holds it
+    assert hash(config) == hash(dataclasses.replace(config)) and config == dataclasses.replace(
+        config
+    )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.seeds = 3
+    full = config.resolved()
+    assert full != config and full.algos == ("sac", "td3")
+    off = study.default_config("hopper", "tiny", "sac").total_steps
+    on = study.default_config("hopper", "tiny", "ppo").total_steps
+    assert full.steps == {"off": off, "on": on} and config.steps == {"off": None, "on": None}
+    assert (full.protocol, full.ordinary_episodes, full.agents_per_call) == ("tiny", 4, 1)
+    assert full.relay_protocol == (study.TINY_PROTOCOL, True)
+    assert full.overrides == {"off": {"hidden": (32, 32)}, "on": {}}
+    assert full.resolved() == full
+    with pytest.raises(ValueError, match="--jobs must be >= 1, got 0"):
+        study.StudyConfig("hopper", tmp_path, jobs=0)
+    with pytest.raises(ValueError, match=r"unknown config field\(s\) \['hiden'\] for sac, td3"):
+        study.StudyConfig("hopper", tmp_path, preset="tiny", overrides_off={"hiden": 1}).resolved()
 
 
 def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
@@ -153,7 +181,7 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
         return kw["out"]
 
     monkeypatch.setattr(train, "train", fake_train)
-    monkeypatch.setattr(study, "is_finished", lambda d: (d / "summary.json").is_file())
+    monkeypatch.setattr(study.pipeline, "is_finished", lambda d: (d / "summary.json").is_file())
     out = tmp_path / "s"
     args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(out)]
     assert study.main([*args, "--train-only", "on"]) == 0 and seen == ["ppo"]
@@ -163,7 +191,7 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
     seen.clear()
     assert study.main([*args, "--train-only", "off"]) == 0 and seen == ["sac", "sac+sta"]
     with pytest.raises(ValueError, match="unknown --train-only family 'both'"):
-        study.Study("hopper", tmp_path, preset="tiny", train_only="both")
+        study.StudyConfig("hopper", tmp_path, preset="tiny", train_only="both")
 
 
 def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatch):
@@ -185,15 +213,16 @@ def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatc
     assert study.main([*ARGS, "--out", str(out), "--eval-on-host", "on"]) == 3
     assert seen == [("train", True)]
     # the next call resumes it (the study hands its train.train arguments to ablations'
-    # _train_once, which takes train.resume for a started run)
-    ablations._train_once(train.train, out / "runs" / "sac", eval_on_host=True)
+    # train_once, which takes train.resume for a started run)
+    ablations.train_once(train.train, out / "runs" / "sac", eval_on_host=True)
     assert seen[-1] == ("resume", True)
     assert study.build_parser().parse_args([*ARGS, "--out", "x"]).eval_on_host == "off"
 
 
 def test_an_off_policy_run_without_its_buffer_starts_only_where_it_can_finish(tmp_path):
     def estimate(method, bundle=True, started=False):
-        s = study.Study("hopper", tmp_path, preset="tiny", bundle="b.tar.gz" if bundle else None)
+        config = study.StudyConfig("hopper", tmp_path, preset="tiny", bundle=bundle and "b.tar.gz")
+        s = study.Study(config)
         s.state["stages"] = {
             "train:sac": {"wall_s": 300.0, "done": True},
             "train:ppo": {"wall_s": 900.0, "done": True},  # not off-policy: not a guide
@@ -297,7 +326,7 @@ def test_bundle_keeps_only_the_latest_checkpoint_of_unfinished_runs(tmp_path):
 
 def test_unread_critics_go_once_trained_unless_a_relay_cache_names_the_file(tmp_path):
     notes: list[str] = []
-    s = study.Study("hopper", tmp_path, preset="tiny", log=notes.append)
+    s = study.Study(study.StudyConfig("hopper", tmp_path, preset="tiny"), log=notes.append)
     for m in ("td3", "sac"):
         (s.run_dir(m) / "policies").mkdir(parents=True)
         for f in zoo.policy_files("hopper", m):
@@ -364,7 +393,7 @@ def test_agent_rows_set_own_falls_beside_relay_falls():
 
 
 def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):
-    s = study.Study("hopper", tmp_path, preset="tiny")
+    s = study.Study(study.StudyConfig("hopper", tmp_path, preset="tiny"))
     d = s.run_dir("td3")
     assert study.run_progress(d) is None  # not started
     spec = train.make_spec("hopper", "td3", 2, 800, "tiny")
@@ -503,6 +532,26 @@ def test_a_bundle_over_its_limit_leaves_out_the_oldest_compile_cache_entries(tmp
     assert study.unpack_bundle(tmp_path / "all.tar.gz", tmp_path / "f2", print) == len(files)
 
 
+def test_bundle_limits_are_the_callers_and_none_by_default(tmp_path):
+    tree, rng = tmp_path / "tree", np.random.default_rng(2)
+    for i in range(4):
+        (tree / f"p{i}.npz").parent.mkdir(parents=True, exist_ok=True)
+        (tree / f"p{i}.npz").write_bytes(rng.bytes(100_000))  # incompressible
+    notes: list[str] = []
+    assert len(study.write_bundle(tree, tmp_path / "one.tar.gz", notes.append)) == 1
+    assert not any("warning" in n for n in notes)
+    parts = study.write_bundle(tree, tmp_path / "b.tar.gz", notes.append, part_bytes=150_000)
+    assert len(parts) == 4
+    study.write_bundle(tree, tmp_path / "c.tar.gz", notes.append, part_bytes=150_000, max_parts=3)
+    assert "past its limits (3 parts)" in notes[-1]  # the study's own files are never left out
+    args = [*ARGS, "--out", "x", "--bundle", "b.tar.gz", "--bundle-part-mib", "14"]
+    args += ["--bundle-max-parts", "7", "--bundle-max-mib", "44"]
+    config = study.config_from_args(study.build_parser().parse_args(args), "cmd")
+    assert config.bundle_limits == study.BundleLimits(14 << 20, 7, 44 << 20)
+    bare = study.config_from_args(study.build_parser().parse_args([*ARGS, "--out", "x"]), "")
+    assert bare.bundle_limits == study.BundleLimits(None, None, None)
+
+
 def test_figure_1_takes_kept_strangers_before_flagged_ones_then_the_best_returns():
     @dataclasses.dataclass
     class States:  # what best_strangers reads of a relay.StateSet
@@ -634,7 +683,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     assert "claim 1: relay failure" in capsys.readouterr().out
 
     # g) the bundle: small, no checkpoints of finished runs, and enough to finish elsewhere
-    assert 0 < bundle.stat().st_size < study.BUNDLE_LIMIT
+    assert 0 < bundle.stat().st_size < 14 << 20 and not study.bundle_part(bundle, 1).exists()
     with tarfile.open(bundle) as tar:
         names = tar.getnames()
     assert not [n for n in names if "/checkpoints/" in n]
@@ -647,20 +696,15 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
 
 
 def _side_by_side(tmp_path, jobs, outcome, notes):
-    """A tiny study of SAC, TD3, PPO and STA whose `_train_job` is `outcome(name)`, in
+    """A tiny study of SAC, TD3, PPO and STA whose `train_job` is `outcome(name)`, in
     threads; its off-policy runs (--train-only off)."""
     import concurrent.futures
     import threading
 
-    s = study.Study(
-        "hopper",
-        tmp_path,
-        preset="tiny",
-        algos=["sac", "td3", "ppo"],
-        train_only="off",
-        jobs=jobs,
-        log=notes.append,
+    config = study.StudyConfig(
+        "hopper", tmp_path, preset="tiny", algos=("sac", "td3", "ppo"), train_only="off", jobs=jobs
     )
+    s = study.Study(config, log=notes.append)
     s.executor = concurrent.futures.ThreadPoolExecutor
     lock, now, seen = threading.Lock(), [0], {"max": 0, "started": []}
 
@@ -687,7 +731,7 @@ def test_jobs_train_runs_side_by_side_at_most_n_at_once(tmp_path, monkeypatch):
         return "done"
 
     s, methods, fake_job, seen = _side_by_side(tmp_path, 2, outcome, notes)
-    monkeypatch.setattr(study, "_train_job", fake_job)
+    monkeypatch.setattr(study.pipeline, "train_job", fake_job)
     assert [m.name for m in methods] == ["sac", "td3", "sta"]
     s._train_side_by_side(methods)
     assert seen["max"] == 2 and sorted(seen["started"]) == ["train:sac", "train:sta", "train:td3"]
@@ -713,7 +757,7 @@ def test_jobs_a_budget_stop_or_an_error_starts_no_more_runs_and_is_raised(tmp_pa
     ):
         notes = []
         s, methods, fake_job, seen = _side_by_side(tmp_path / mode, 2, outcome, notes)
-        monkeypatch.setattr(study, "_train_job", fake_job)
+        monkeypatch.setattr(study.pipeline, "train_job", fake_job)
         with pytest.raises(err, match=match):
             s._train_side_by_side(methods)
         assert seen["started"] == ["train:sac", "train:td3"]  # sta never started
