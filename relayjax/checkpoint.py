@@ -24,8 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from relayjax import networks, zoo
+from relayjax import networks
 from relayjax.networks import Normalizer
+from relayjax.zoo import specs as zoo_specs
 
 POLICY_FORMAT = "relayjax.policy/1"
 POLICY_SUFFIX = ".policy"
@@ -122,8 +123,8 @@ def drop_critic(path: str | os.PathLike) -> bool:
 
 def load_policy(path: str | os.PathLike) -> Policy:
     """The policy in a .policy file, or the one zoo agent a spec names (`zoo:hopper/sac_s1`)."""
-    if zoo.is_spec(path):
-        files = zoo.resolve(str(path))
+    if zoo_specs.is_spec(path):
+        files = zoo_specs.resolve(str(path))
         if len(files) != 1:
             names = ", ".join(f"zoo:{f.parent.name}/{f.stem}" for f in files)
             raise ValueError(f"{path} names {len(files)} agents; one policy is needed: {names}")
@@ -153,8 +154,8 @@ def find_policies(paths: Sequence[str | os.PathLike]) -> list[Path]:
     zoo spec (`zoo:ENV`, `zoo:ENV/METHOD`: the agents shipped in relayjax.zoo)."""
     found: list[Path] = []
     for spec in paths:
-        if zoo.is_spec(spec):
-            found += zoo.resolve(str(spec))
+        if zoo_specs.is_spec(spec):
+            found += zoo_specs.resolve(str(spec))
             continue
         p = Path(spec)
         if p.is_dir():

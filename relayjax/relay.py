@@ -105,7 +105,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, rollout, sharding
+from relayjax import atomic, checkpoint, rollout, sharding
 from relayjax.checkpoint import Policy, PolicyStack
 from relayjax.envs import Env, Snapshot, make_env, snapshot
 
@@ -375,7 +375,7 @@ def save_states(path: str | os.PathLike, states: StateSet) -> Path:
         arrays["passed"] = states.passed
         meta["checkpoints"] = list(states.reference.checkpoints)
     arrays["meta"] = np.array(json.dumps({"format": STATES_FORMAT, **meta}, sort_keys=True))
-    _atomic_savez(path, arrays)
+    atomic.savez(path, arrays)
     return path
 
 
@@ -409,15 +409,6 @@ def load_states(path: str | os.PathLike) -> StateSet:
         meta=meta,
         reference=reference,
     )
-
-
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    # np.savez appends ".npz" to names without it, so write through a file object; the rename
-    # makes a killed job leave either the old file or the new one, never half of one.
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
 
 
 def _snap_numpy(s: Snapshot) -> dict[str, np.ndarray]:

@@ -49,11 +49,12 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay, sharding, zoo
+from relayjax import atomic, checkpoint, compile_cache, relay, sharding
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
 from relayjax.tables import Table, write_csv
+from relayjax.zoo import specs as zoo_specs
 
 # `method` (written by relayjax.train) is the algorithm, or "sta" / "naive" for SAC trained with
 # those reset sources: the columns of the paper's tables 1 and 4
@@ -196,7 +197,7 @@ def _save_pair(
     arrays = {"state_index": idx.astype(np.int32), **res.to_arrays()}
     arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)
-    relay._atomic_savez(path, arrays)
+    atomic.savez(path, arrays)
 
 
 def _load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
@@ -740,9 +741,9 @@ def _pair_row(s: Agent, t: Agent, is_self: bool, metrics: dict[str, float]) -> d
 def load_protocol(source: str | os.PathLike) -> Protocol:
     """A protocol from `zoo:ENV` (the one the zoo's state files were made with), a matrix's
     output directory or its summary.json, or a JSON file of Protocol's fields."""
-    if zoo.is_spec(source):
-        env = str(source)[len(zoo.PREFIX) :]
-        return zoo.protocol(env)
+    if zoo_specs.is_spec(source):
+        env = str(source)[len(zoo_specs.PREFIX) :]
+        return Protocol(**zoo_specs.protocol_fields(env))
     path = Path(source)
     if path.is_dir():
         path = path / "summary.json"

@@ -10,7 +10,8 @@ method, seed, training steps and final evaluation, and for the whole folder wher
 agents were trained (the command, the machine, the date). `verify(env)` checks the folder
 against its manifest; the tests run it on every env.
 
-Everywhere a tool takes policy files or run directories (`checkpoint.find_policies`), the spec
+Everywhere a tool takes policy files or run directories (`checkpoint.find_policies`; the specs
+are resolved by `relayjax.zoo.specs`, which imports nothing else of relayjax), the spec
 `zoo:ENV` names every agent of an env's zoo and `zoo:ENV/METHOD` those of one method
 (`sac`, `sta`, `ppo`, ...); where it takes one policy file (`checkpoint.load_policy`, e.g.
 `python -m relayjax.render --stranger zoo:hopper/sac_s1 --test zoo:hopper/sta_s0`),
@@ -35,10 +36,40 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-ZOO_DIR = Path(__file__).resolve().parent
-MANIFEST = "zoo.json"
+from relayjax.zoo.specs import (
+    MANIFEST,
+    PREFIX,
+    ZOO_DIR,
+    envs,
+    expand_state_files,
+    is_spec,
+    manifest,
+    policy_files,
+    protocol_fields,
+    resolve,
+    state_files,
+)
+
+__all__ = [
+    "MANIFEST",
+    "PREFIX",
+    "ZOO_DIR",
+    "envs",
+    "expand_state_files",
+    "is_spec",
+    "manifest",
+    "policy_files",
+    "protocol_fields",
+    "resolve",
+    "state_files",
+    "protocol",
+    "verify",
+    "add_states",
+    "add_runs",
+    "describe",
+]
+
 FORMAT = "relayjax.zoo/1"
-PREFIX = "zoo:"
 MAX_BYTES = 8 << 20  # the zoo ships inside the package: a few MB in all
 STATES_DIR = "states"
 # the protocol of the shipped state files unless `add_states` is given another: the paper's
@@ -52,99 +83,17 @@ STATES_PROTOCOL = {
 }
 
 
-def envs(zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
-    """Envs that have agents in the zoo, sorted."""
-    return sorted(p.parent.name for p in Path(zoo_dir).glob(f"*/{MANIFEST}"))
-
-
-def manifest(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> dict[str, Any]:
-    """The env's manifest (see the module docstring); ValueError naming the zoo's envs if none."""
-    path = Path(zoo_dir) / env / MANIFEST
-    if not path.is_file():
-        have = ", ".join(envs(zoo_dir)) or "nothing"
-        raise ValueError(f"no zoo for env {env!r}; the zoo has: {have}")
-    return json.loads(path.read_text())
-
-
-def _agents(env: str, which: str | None, zoo_dir: str | os.PathLike) -> list[dict[str, Any]]:
-    """The manifest entries of the env's agents: all, or those of one method, or one agent."""
-    agents = manifest(env, zoo_dir)["agents"]
-    if which is None:
-        return agents
-    chosen = [a for a in agents if a["method"] == which]
-    chosen = chosen or [a for a in agents if Path(a["file"]).stem == which]
-    if not chosen:
-        methods = ", ".join(sorted({a["method"] for a in agents}))
-        names = ", ".join(Path(a["file"]).stem for a in agents)
-        raise ValueError(f"zoo:{env} has no {which!r} agents; methods: {methods}; agents: {names}")
-    return chosen
-
-
-def policy_files(
-    env: str, which: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
-) -> list[Path]:
-    """The env's policy files in the manifest's order: all, or those of one method (`which` =
-    "sac", "sta", ...), or one agent (`which` = its file's stem, e.g. "sac_s1")."""
-    return [Path(zoo_dir) / env / a["file"] for a in _agents(env, which, zoo_dir)]
-
-
-def state_files(
-    env: str, which: str | None = None, zoo_dir: str | os.PathLike = ZOO_DIR
-) -> list[Path]:
-    """The shipped state files of the agents `policy_files(env, which)` names, in its order
-    (made with `protocol(env)`); ValueError if the env ships none."""
-    protocol(env, zoo_dir)  # the error if there are none
-    of_agent = {e["agent"]: e["file"] for e in manifest(env, zoo_dir)["states"]["files"]}
-    agents = _agents(env, which, zoo_dir)
-    lacking = [a["file"] for a in agents if a["file"] not in of_agent]
-    if lacking:
-        raise ValueError(
-            f"zoo:{env}: no state files for {', '.join(lacking)} (python -m relayjax.zoo states)"
-        )
-    return [Path(zoo_dir) / env / of_agent[a["file"]] for a in agents]
-
-
-def expand_state_files(paths: Sequence[str | os.PathLike]) -> list[Path]:
-    """State file arguments -> files: `zoo:ENV[/METHOD|/AGENT]` names the zoo's shipped state
-    files of those agents (e.g. `train --init-states zoo:hopper/sac`), anything else is a path."""
-    out: list[Path] = []
-    for p in paths:
-        if is_spec(p):
-            env, _, which = str(p)[len(PREFIX) :].partition("/")
-            out += state_files(env, which or None)
-        else:
-            out.append(Path(p))
-    return out
-
-
 def protocol(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> Any:
     """The relay Protocol the env's shipped state files were made with; ValueError if none."""
     from relayjax.relay import Protocol  # lazy, as in verify
 
-    states = manifest(env, zoo_dir).get("states")
-    if not states:
-        raise ValueError(f"zoo:{env} ships no state files (python -m relayjax.zoo states)")
-    return Protocol(**states["protocol"])
-
-
-def is_spec(path: str | os.PathLike) -> bool:
-    return str(path).startswith(PREFIX)
-
-
-def resolve(spec: str) -> list[Path]:
-    """`zoo:ENV`, `zoo:ENV/METHOD` or `zoo:ENV/AGENT` (e.g. zoo:hopper/sac_s1) -> policy files."""
-    if not is_spec(spec):
-        raise ValueError(
-            f"{spec!r} is not a zoo spec; allowed: zoo:ENV, zoo:ENV/METHOD, zoo:ENV/AGENT"
-        )
-    env, _, which = spec[len(PREFIX) :].partition("/")
-    return policy_files(env, which or None)
+    return Protocol(**protocol_fields(env, zoo_dir))
 
 
 def verify(env: str, zoo_dir: str | os.PathLike = ZOO_DIR) -> list[str]:
     """Problems with the env's folder: files missing, not matching their sha256 or their policy's
     meta, or not in the manifest; and the zoo over MAX_BYTES. Empty when all is well."""
-    # lazy: checkpoint imports this module (for zoo: specs), and listing needs neither jax nor MJX
+    # lazy: listing the zoo needs neither jax nor MJX
     from relayjax import checkpoint
 
     m = manifest(env, zoo_dir)
