@@ -9,8 +9,10 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# constraints.txt pins one working set inside pyproject's ranges, so that CI installs the same
+# versions every time; `pip install -e ".[dev]"` alone takes any versions inside the ranges.
 install: $(BIN)/python
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev]"
 
 # A short training run (SAC and SAC+STA on Hopper, CPU-sized) and a relay evaluation between the
 # agents; results under runs/quickstart/. Minutes on a 2-core CPU.
