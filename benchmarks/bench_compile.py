@@ -3,7 +3,7 @@ compile: the d0 program (the strangers' episode starts: brax resets, a forward p
 generation program (strangers' episodes from those starts, with their candidate snapshots) and
 the relay program (restored states, L steps per test agent). The first two compile side by side
 in `relay.sample_states`. Compile, not stepping, is what keeps a cold 10 x 10 relay matrix above
-a minute (benchmarks/RESULTS.md).
+a minute (docs/results.md).
 
     python benchmarks/bench_compile.py --env humanoid --out results/compile.json
     python benchmarks/bench_compile.py --quick                      # CPU smoke test (Hopper)

@@ -17,7 +17,7 @@ Size it for the host: an on-host run waits for each evaluation that is still pla
 next falls due. On an H200's host (2026-12-23) one took 82 s of MJX on its CPU, against 15 s on
 the card and ~50 s of training between two of a 2M-step run's evaluations, so `--steps 200000`
 with 6 evaluations was killed at a 600 s call's limit before it printed a figure, and the
-feature is off by default (benchmarks/RESULTS.md).
+feature is off by default (docs/results.md).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ waited for.
 Off by default (`train --eval-on-host on`): on the GPU hosts timed it does not pay. MJX on a
 CPU plays that evaluation far slower than the card: 82 s (the first, with its CPU compile,
 115 s) on an H200 host's 16 cores against 15 s on the card (Walker2d TD3, 2026-12-23,
-benchmarks/RESULTS.md), longer than the ~50 s of training between two evaluations, so the
+docs/results.md), longer than the ~50 s of training between two evaluations, so the
 training waited for it at the next evaluation and at each checkpoint. It pays only where the
 host plays an evaluation in less than that interval.
 

@@ -1143,7 +1143,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("on", "off"),
         help="play the evaluations on the host CPU in a thread beside the accelerator's "
         "training (relayjax.host_eval); off (default): on the device, which was faster on "
-        "the GPU hosts timed (benchmarks/RESULTS.md)",
+        "the GPU hosts timed (docs/results.md)",
     )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")

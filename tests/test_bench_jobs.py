@@ -1,6 +1,6 @@
 """benchmarks/bench_jobs.py's arithmetic: a run's steady env steps/s from its metrics.jsonl.
 
-The side-by-side runs themselves are measured on the GPU (benchmarks/RESULTS.md), not here.
+The side-by-side runs themselves are measured on the GPU (docs/results.md), not here.
 """
 
 from __future__ import annotations

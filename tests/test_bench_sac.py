@@ -1,6 +1,6 @@
 """benchmarks/bench_sac.py's bookkeeping: the update-cost split and joining calls with --merge.
 
-The GPU runs themselves are not tested here (they are measured, see benchmarks/RESULTS.md);
+The GPU runs themselves are not tested here (they are measured, see docs/results.md);
 this pins the arithmetic that turns their timings into the per-update figures, and that results
 from different cards are never put in one file.
 """

@@ -42,7 +42,7 @@ from relayjax.rollout import ResetSource, RolloutState, ValueFn, episode_stats
 ATLA_EPS = {"humanoid": 0.075, "hopper": 0.075, "walker2d": 0.05, "ant": 0.15}
 # The `default` preset trains ATLA + SA (the authors' `adv_sa_ppo` mode, their most robust
 # agents, there with an LSTM policy) with SA-PPO's per-env regulariser weight. On Hopper at 8M
-# steps (benchmarks/RESULTS.md, 2026-12-21) plain ATLA lost 54-59% of its return to SGLD and a
+# steps (docs/results.md, 2026-12-21) plain ATLA lost 54-59% of its return to SGLD and a
 # learned adversary, more than plain PPO's 39-49%; with the regulariser at 0.1 it lost at most 1%.
 # `--set sa_kappa=0` gives plain ATLA.
 DEFAULT_SA_KAPPA = {e: sappo.SA_DEFAULTS[e]["sa_kappa"] for e in ATLA_EPS}
