@@ -1,9 +1,10 @@
 # Two commands on a fresh machine:  `make quickstart`  and  `make test`.
+# While coding: `make test-fast` (the tests not marked slow, a few minutes).
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install quickstart test lint format
+.PHONY: install quickstart test test-fast lint format
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -35,3 +36,8 @@ format:
 TEST_WORKERS ?= auto
 test: install lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+
+# The loop to run while coding: every test not marked slow (no lint, same workers). `make test`
+# stays the whole suite and is what CI runs.
+test-fast: install
+	$(BIN)/python -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
