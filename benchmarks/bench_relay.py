@@ -5,7 +5,7 @@
     python benchmarks/bench_relay.py --quick                           # CPU smoke test (Hopper)
 
 1. raw: `vmap(brax_env.step)` under a 500-step `lax.scan` with uniform random actions, from d0,
-   at 1024 / 4096 / 8192 envs (what the issue's reference numbers measured).
+   at 1024 / 4096 / 8192 envs.
 2. relay: `relay.relay_evaluate` of P random-init (256, 256) policies on B / P restored states
    for L = 500 steps, at the same B envs; env-steps/s = P * (B / P) * 500 / wall (restore, the
    policy networks, the host transfer and all bookkeeping included; compile excluded: timed on

@@ -16,7 +16,7 @@ every child uses `relayjax.sharding` exactly as a user's run on a D-device machi
               sharded over the devices. Throughput = P * states * L / wall, timed on a second
               call (compile excluded).
 
-Scaling efficiency at D devices = throughput(D) / (D * throughput(1)); the goal (issue 10) is
+Scaling efficiency at D devices = throughput(D) / (D * throughput(1)); the goal is
 >= 0.85. Results are only comparable on the same machine: the JSON records the device.
 """
 
