@@ -73,7 +73,10 @@ def _fidelity(env):
     return snap, orig.obs, full.obs, fast.obs, three
 
 
-@pytest.mark.parametrize("name", PAPER_ENVS)
+# Hopper's is the quick one (`make test-fast`); the other three take up to minutes on a CPU.
+@pytest.mark.parametrize(
+    "name", [n if n == "hopper" else pytest.param(n, marks=pytest.mark.slow) for n in PAPER_ENVS]
+)
 def test_restore_is_bit_exact(name):
     env = make_env(name)
     snap, rec_obs, full_obs, fast_obs, trajs = _fidelity(env)

@@ -128,6 +128,7 @@ def test_relay_sharded_equals_unsharded(relay_child):
     assert all(d == 1 for d in res["unsharded_devices"])
 
 
+@pytest.mark.slow  # a child process trains a population twice: minutes on a CPU
 def test_population_sharded_equals_unsharded(train_child):
     res, err = train_child
     assert res["devices"] == NDEV

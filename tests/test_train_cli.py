@@ -113,6 +113,7 @@ def test_crash_then_resume_equals_uninterrupted_run(cli_run, tmp_path):
     assert _rows(out) == _rows(cli_run)  # no duplicated or missing rows, same numbers
 
 
+@pytest.mark.slow
 def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cli_run, tmp_path):
     out = tmp_path / "stopped"
 
@@ -129,6 +130,7 @@ def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cl
     assert _rows(out) == _rows(cli_run)
 
 
+@pytest.mark.slow
 def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_path):
     out, moved = tmp_path / "local", tmp_path / "moved"
 
@@ -158,6 +160,7 @@ def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_
     assert size[8] == 8 * 80 and size[9] == 80
 
 
+@pytest.mark.slow
 def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     out = tmp_path / "noreplay"
 
@@ -188,6 +191,7 @@ def _evals(run_dir):
     return out
 
 
+@pytest.mark.slow
 def test_evaluations_on_the_host_log_what_evaluations_on_the_device_log(cli_run, tmp_path):
     """On the CPU the host is the device: the on-host path (a background thread, rows of their
     own) must give the inline evaluations' numbers at the same steps, and not touch training."""
@@ -215,6 +219,7 @@ def test_evaluations_on_the_host_log_what_evaluations_on_the_device_log(cli_run,
     assert _evals(crashed) == _evals(cli_run)
 
 
+@pytest.mark.slow
 def test_a_failing_host_evaluation_turns_the_runs_evaluations_back_onto_the_device(
     cli_run, tmp_path, monkeypatch, capsys
 ):
@@ -243,6 +248,7 @@ def test_a_failing_host_evaluation_turns_the_runs_evaluations_back_onto_the_devi
         assert evals[k] == want[k]
 
 
+@pytest.mark.slow
 def test_population_equals_single_seed_runs(cli_run, tmp_path):
     for s in (0, 1):
         out = tmp_path / f"single{s}"
