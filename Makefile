@@ -1,16 +1,19 @@
 # Two commands on a fresh machine:  `make quickstart`  and  `make test`.
+# While coding: `make test-fast` (the tests not marked slow, a few minutes).
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install quickstart test lint format
+.PHONY: install quickstart test test-fast lint format
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# constraints.txt pins one working set inside pyproject's ranges, so that CI installs the same
+# versions every time; `pip install -e ".[dev]"` alone takes any versions inside the ranges.
 install: $(BIN)/python
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev]"
 
 # A short training run (SAC and SAC+STA on Hopper, CPU-sized) and a relay evaluation between the
 # agents; results under runs/quickstart/. Minutes on a 2-core CPU.
@@ -33,3 +36,8 @@ format:
 TEST_WORKERS ?= auto
 test: install lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+
+# The loop to run while coding: every test not marked slow (no lint, same workers). `make test`
+# stays the whole suite and is what CI runs.
+test-fast: install
+	$(BIN)/python -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
