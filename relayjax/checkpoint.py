@@ -15,6 +15,8 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
+import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,10 @@ from relayjax.networks import Normalizer
 
 POLICY_FORMAT = "relayjax.policy/1"
 POLICY_SUFFIX = ".policy"
+# meta key of the sha256 of a policy file's arrays (`arrays_sha256`); files written before it
+# existed (some of the zoo's) load without one, checked for finiteness only
+CHECKSUM_KEY = "arrays_sha256"
+ARRAY_PARTS = ("params", "normalizer", "critic")
 # meta keys that must agree for policies to be stacked and run as one vmapped program
 ARCH_KEYS = ("env", "kind", "hidden", "activation", "obs_size", "action_size", "normalize")
 REQUIRED_META = ARCH_KEYS + ("algo", "seed")
@@ -85,24 +91,56 @@ def _to_numpy(tree: Any) -> Any:
     return jax.tree.map(np.asarray, tree)
 
 
+def arrays_sha256(arrays: dict[str, Any]) -> str:
+    """Hex sha256 of a policy file's arrays (`ARRAY_PARTS` present in `arrays`, as state dicts of
+    numpy arrays): each leaf's path, dtype, shape and bytes, so a flipped byte or a moved array
+    changes it."""
+    h = hashlib.sha256()
+    for part in ARRAY_PARTS:
+        if arrays.get(part) is None:
+            continue
+        for keypath, leaf in jax.tree_util.tree_flatten_with_path(arrays[part])[0]:
+            a = np.ascontiguousarray(np.asarray(leaf))
+            h.update(f"{part}{jax.tree_util.keystr(keypath)}{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def non_finite_arrays(arrays: dict[str, Any]) -> list[str]:
+    """Names (`params['Dense_0']['kernel']`, ...) of the float arrays in `arrays` (a policy's
+    parts, as in `arrays_sha256`) that hold a NaN or an infinity."""
+    bad = []
+    for part in ARRAY_PARTS:
+        if arrays.get(part) is None:
+            continue
+        for keypath, leaf in jax.tree_util.tree_flatten_with_path(arrays[part])[0]:
+            a = np.asarray(leaf)
+            if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+                bad.append(f"{part}{jax.tree_util.keystr(keypath)}")
+    return bad
+
+
 def save_policy(path: str | os.PathLike, policy: Policy) -> Path:
-    """Write `policy` to `path` (the .policy suffix is added if missing); returns the path."""
+    """Write `policy` to `path` (the .policy suffix is added if missing); returns the path.
+    Refuses a policy with a non-finite array (ValueError naming it); stores the arrays'
+    sha256 in the meta (`CHECKSUM_KEY`), which `load_policy` checks."""
     missing = [k for k in REQUIRED_META if k not in policy.meta]
     if missing:
         raise ValueError(f"policy meta lacks {missing}")
     path = Path(path)
     if path.suffix != POLICY_SUFFIX:
         path = path.with_name(path.name + POLICY_SUFFIX)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"format": POLICY_FORMAT, **policy.meta}
-    payload = {
-        "meta": json.dumps(meta, sort_keys=True),
-        "params": _to_numpy(serialization.to_state_dict(policy.params)),
-    }
+    arrays = {"params": _to_numpy(serialization.to_state_dict(policy.params))}
     if policy.normalizer is not None:
-        payload["normalizer"] = _to_numpy(policy.normalizer._asdict())
+        arrays["normalizer"] = _to_numpy(policy.normalizer._asdict())
     if policy.critic is not None:
-        payload["critic"] = _to_numpy(serialization.to_state_dict(policy.critic))
+        arrays["critic"] = _to_numpy(serialization.to_state_dict(policy.critic))
+    bad = non_finite_arrays(arrays)
+    if bad:
+        raise ValueError(f"{path}: not written, {', '.join(bad)} not finite")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**policy.meta, "format": POLICY_FORMAT, CHECKSUM_KEY: arrays_sha256(arrays)}
+    payload = {"meta": json.dumps(meta, sort_keys=True), **arrays}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(serialization.msgpack_serialize(payload))
     os.replace(tmp, path)  # atomic: a killed job never leaves half a policy behind
@@ -138,6 +176,7 @@ def load_policy(path: str | os.PathLike) -> Policy:
         raise ValueError(f"{path} is not a relayjax policy file ({e})") from None
     if meta.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: format {meta.get('format')!r}, expected {POLICY_FORMAT!r}")
+    _check_arrays(path, meta, payload)
     to_jnp = lambda t: jax.tree.map(jnp.asarray, t)  # noqa: E731
     norm = payload.get("normalizer")
     return Policy(
@@ -146,6 +185,21 @@ def load_policy(path: str | os.PathLike) -> Policy:
         normalizer=Normalizer(**to_jnp(norm)) if norm is not None else None,
         critic=to_jnp(payload["critic"]) if payload.get("critic") is not None else None,
     )
+
+
+def _check_arrays(path: Path, meta: dict[str, Any], payload: dict[str, Any]) -> None:
+    """Raise ValueError naming `path` and the field where a loaded policy's arrays are not the
+    ones written (their checksum, where the file has one) or not finite."""
+    if not isinstance(payload.get("params"), dict):
+        raise ValueError(f"{path}: field 'params' is missing or not a tree of arrays")
+    want = meta.get(CHECKSUM_KEY)
+    if want is not None and arrays_sha256(payload) != want:
+        raise ValueError(
+            f"{path}: its arrays do not match their checksum ({CHECKSUM_KEY}); the file is damaged"
+        )
+    bad = non_finite_arrays(payload)
+    if bad:
+        raise ValueError(f"{path}: {', '.join(bad[:3])} not finite; refusing a NaN/inf policy")
 
 
 def find_policies(paths: Sequence[str | os.PathLike]) -> list[Path]:
@@ -291,5 +345,77 @@ class TrainCheckpointer:
         )
         return out["state"], dict(out["info"])
 
+    def steps(self) -> list[int]:
+        """The steps saved here, newest first."""
+        return sorted(self._mgr.all_steps(), reverse=True)
+
+    def read_info(self, step: int) -> dict[str, Any]:
+        """The json dict saved with checkpoint `step`, read without restoring its state;
+        ValueError naming the file where it is missing or not json."""
+        path = self.directory / str(step) / "info" / "metadata"
+        try:
+            info = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path}: checkpoint info unreadable ({one_line(e)})") from None
+        if not isinstance(info, dict):
+            raise ValueError(f"{path}: checkpoint info is not a json object")
+        return info
+
+    def restore_intact(self, template: Any) -> tuple[Any, dict[str, Any], int, list[str]]:
+        """The newest checkpoint that restores: (state, info, its step, one line per newer
+        damaged one, naming its step and the cause). Raises `CheckpointDamaged` where none
+        does, FileNotFoundError where there is none. Writes nothing: `set_aside` moves the
+        damaged ones out of the way once the caller goes on."""
+        damaged: list[str] = []
+        steps = self.steps()
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint under {self.directory}")
+        for step in steps:
+            try:
+                state, info = self.restore(template, step)
+            except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds
+                damaged.append(f"checkpoint {step} is damaged ({one_line(e)})")
+                continue
+            return state, info, step, damaged
+        raise CheckpointDamaged(f"{self.directory}: no intact checkpoint; " + "; ".join(damaged))
+
+    def set_aside(self, newer_than: int) -> list[Path]:
+        """Move the checkpoints after step `newer_than` (damaged ones, found by
+        `restore_intact`) to `<directory>.damaged/<step>`, kept for a look but out of the way
+        of the saves that will reach their steps again; returns where they went."""
+        moved = []
+        for step in self.steps():
+            if step > newer_than:
+                dest = self.directory.with_name(self.directory.name + ".damaged") / str(step)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                if dest.exists():
+                    dest = dest.with_name(f"{step}.{uuid.uuid4().hex[:8]}")
+                os.replace(self.directory / str(step), dest)
+                moved.append(dest)
+        self._mgr.reload()
+        return moved
+
     def close(self) -> None:
         self._mgr.close()
+
+
+class CheckpointDamaged(ValueError):
+    """No checkpoint of a run restores (each one's cause in the message)."""
+
+
+def one_line(e: BaseException) -> str:
+    """The innermost cause of `e` (following `raise ... from` and implicit context), as one
+    line: its type and the first line of its message that says something, so a deep chain of
+    library tracebacks (orbax over tensorstore) reads as its cause, e.g. a ZSTD read error
+    naming the array."""
+    seen: set[int] = set()
+    while id(e) not in seen and (e.__cause__ or e.__context__) is not None:
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    lines = [x.strip() for x in str(e).splitlines() if x.strip()]
+    text = " ".join(" ".join(lines[:2]).split())
+    # tensorstore's messages: a chain of "Error opening ... driver:" and a json spec in brackets
+    text = re.sub(r'Error opening "\w+" driver: ', "", text.split(" [tensorstore_spec")[0])
+    if len(text) > 500:
+        text = text[:497] + "..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, rollout, tables
+from relayjax import checkpoint, compile_cache, outputs, rollout, tables
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env
 from relayjax.relay_matrix import group_sort_key, load_agents, parse_group_by
@@ -347,6 +347,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.max_batch < 1:
             raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
+        if args.out:
+            outputs.check_writable(args.out)
         ev = evaluate(
             args.agents,
             episodes=args.episodes,
@@ -360,6 +362,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except OSError as e:  # not writable, a full disk: one line naming the path
+        print(f"error: {outputs.os_error_line(e)}", file=sys.stderr)
         return 2
     if ev.reused:
         print(f"reused the episodes of {ev.reused} of {len(ev.results)} agents from {args.out}")

@@ -41,6 +41,7 @@ import math
 import os
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from pathlib import Path
@@ -49,7 +50,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay, sharding, zoo
+from relayjax import checkpoint, compile_cache, outputs, relay, sharding, zoo
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -200,10 +201,17 @@ def _save_pair(
 
 
 def _load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(str(arrays["meta"]))
-    return arrays["state_index"], RelayResult.from_arrays(arrays, meta["checkpoints"])
+    """A cached pair; ValueError naming the file where it is damaged."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays["meta"]))
+        return arrays["state_index"], RelayResult.from_arrays(arrays, meta["checkpoints"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        why = " ".join(str(e).split()) or type(e).__name__
+        raise ValueError(
+            f"{path}: damaged cached pair ({why}); delete it and rerun to play the pair again"
+        ) from None
 
 
 def _pad_list(items: list, size: int) -> list:
@@ -751,8 +759,13 @@ def load_protocol(source: str | os.PathLike) -> Protocol:
             f"--protocol {source}: no such file; allowed: zoo:ENV, a relay_matrix output "
             "directory, its summary.json, or a JSON file of protocol fields"
         )
-    d = json.loads(path.read_text())
-    d = d.get("protocol", d)
+    try:
+        d = json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"--protocol {path}: not valid json ({e})") from None
+    d = d.get("protocol", d) if isinstance(d, dict) else d
+    if not isinstance(d, dict):
+        raise ValueError(f"--protocol {path}: not a json object of protocol fields")
     fields = {f.name for f in dataclasses.fields(Protocol)}
     unknown = sorted(set(d) - fields)
     if unknown:
@@ -903,6 +916,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol = protocol_from_args(args, base)
         if args.max_batch < 1:
             raise ValueError(f"--max-batch {args.max_batch}; allowed: an int >= 1")
+        outputs.check_writable(args.out)
         with compile_cache.counting() as cache_use:
             result = relay_matrix(
                 args.agents,
@@ -917,6 +931,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except OSError as e:  # not writable, a full disk: one line naming the path
+        print(f"error: {outputs.os_error_line(e)}", file=sys.stderr)
         return 2
     if compile_cache.current_dir() is not None:
         print(cache_use.summary())

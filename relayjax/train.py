@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import copy
 import dataclasses
 import functools
 import json
@@ -47,7 +48,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, host_eval, replay, rollout, sharding, sta
+from relayjax import (
+    checkpoint,
+    compile_cache,
+    host_eval,
+    nonfinite,
+    outputs,
+    replay,
+    rollout,
+    sharding,
+    sta,
+)
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, env_sizes, replace_config, start_envs
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
@@ -91,6 +102,7 @@ class RunSpec:
     eval_steps: int
     checkpoint_minutes: float
     checkpoint_replay: str
+    on_nonfinite: str = "stop"  # a seed gone non-finite: stop the run, or drop it (nonfinite)
 
 
 def _source_defaults() -> dict[str, Any]:
@@ -188,8 +200,17 @@ def _coerce(key: str, text: str, current: Any) -> Any:
         if not isinstance(value, int | float) or isinstance(value, bool):
             raise ValueError(f"{key} takes a number, got {text!r}")
         value = float(value)
+        if not math.isfinite(value) and math.isfinite(current):
+            raise ValueError(f"{key} takes a finite number, got {text!r}")
     elif isinstance(current, tuple) or (current is None and isinstance(value, int | list | tuple)):
-        value = (value,) if isinstance(value, int | float) else tuple(value)
+        value = (value,) if isinstance(value, int | float) else value
+        kinds = {type(x) for x in current or ()} & {int, float, str}
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(x, tuple(kinds) or (int, float)) and not isinstance(x, bool) for x in value
+        ):
+            want = "/".join(sorted(k.__name__ for k in kinds)) or "number"
+            raise ValueError(f"{key} takes a comma-separated list of {want}s, got {text!r}")
+        value = tuple(value)
     elif isinstance(current, str) and not isinstance(value, str):
         value = text
     return value
@@ -210,6 +231,7 @@ def make_spec(
     eval_steps: int | None = None,
     checkpoint_minutes: float = 5.0,
     checkpoint_replay: str = "auto",
+    on_nonfinite: str = "stop",
 ) -> RunSpec:
     """Validate a request and resolve its config; raises ValueError naming the bad value."""
     if env_name not in ENV_NAMES:
@@ -241,8 +263,8 @@ def make_spec(
     eval_steps = int(eval_steps or EPISODE_LENGTH)
     if eval_steps < 1:
         raise ValueError(f"--eval-steps must be >= 1, got {eval_steps}")
-    if checkpoint_minutes < 0:
-        raise ValueError(f"--checkpoint-minutes must be >= 0, got {checkpoint_minutes}")
+    check_checkpoint_minutes(checkpoint_minutes)
+    check_on_nonfinite(on_nonfinite)
     if checkpoint_replay not in REPLAY_MODES:
         raise ValueError(
             f"unknown --checkpoint-replay {checkpoint_replay!r}; choose one of "
@@ -264,7 +286,18 @@ def make_spec(
         eval_steps=eval_steps,
         checkpoint_minutes=float(checkpoint_minutes),
         checkpoint_replay=checkpoint_replay,
+        on_nonfinite=on_nonfinite,
     )
+
+
+def check_checkpoint_minutes(minutes: float) -> None:
+    if not math.isfinite(minutes) or minutes < 0:
+        raise ValueError(f"--checkpoint-minutes must be a finite number >= 0, got {minutes}")
+
+
+def check_on_nonfinite(mode: str) -> None:
+    if mode not in nonfinite.MODES:
+        raise ValueError(f"--on-nonfinite {mode!r}; choose one of {', '.join(nonfinite.MODES)}")
 
 
 def default_run_dir(spec: RunSpec) -> Path:
@@ -276,10 +309,29 @@ def default_run_dir(spec: RunSpec) -> Path:
 
 
 def load_spec(run_dir: str | os.PathLike) -> RunSpec:
+    """The run.json of `run_dir`; ValueError naming the file and field where it is damaged."""
     path = Path(run_dir) / RUN_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no {RUN_FILE})")
-    return RunSpec(**json.loads(path.read_text()))
+    try:
+        d = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid json ({e})") from None
+    fields = {f.name: f for f in dataclasses.fields(RunSpec)}
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: not a json object")
+    required = {k for k, f in fields.items() if f.default is dataclasses.MISSING}
+    if set(d) - set(fields) or required - set(d):
+        bad = sorted(set(d) - set(fields)) + sorted(required - set(d))
+        raise ValueError(f"{path}: unknown or missing fields {bad}")
+    types = {"int": int, "float": (int, float), "str": str}
+    for k, v in d.items():
+        want = types.get(str(fields[k].type))
+        if want is not None and (not isinstance(v, want) or isinstance(v, bool)):
+            raise ValueError(f"{path}: field {k!r} is {v!r}, not a {fields[k].type}")
+        if str(fields[k].type).startswith("dict") and not isinstance(v, dict):
+            raise ValueError(f"{path}: field {k!r} is {v!r}, not a json object")
+    return RunSpec(**d)
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,6 +355,8 @@ class Population:
     evaluate: Callable[[Any, jax.Array], dict[str, jax.Array]]
     # state -> (policy architecture, params, normalizer): what `evaluate` plays
     eval_inputs: Callable[[Any], tuple[tuple, Any, Any]]
+    # state -> {"policy" / "normalizer" / "critic": bool [N]}: whether each seed's are finite
+    finite: Callable[[Any], dict[str, jax.Array]]
 
 
 def build_population(spec: RunSpec) -> Population:
@@ -385,6 +439,7 @@ def _programs(
         env_steps=jax.jit(jax.vmap(partial(agent.env_steps, cfg))),
         evaluate=evaluate,
         eval_inputs=eval_inputs,
+        finite=jax.jit(lambda state: nonfinite.finite_flags(agent.export(cfg, env, state))),
     )
 
 
@@ -589,8 +644,11 @@ def chunk_rows(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[st
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """metrics.jsonl's rows; a watched metric logged as not finite ("nan") comes back a float
+    (`nonfinite.read_value`), one with no update yet as None."""
     path = Path(run_dir) / METRICS_FILE
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [{k: nonfinite.read_value(v) for k, v in r.items()} for r in rows]
 
 
 def chunk_times(run_dir: str | os.PathLike, seed: int | None = None) -> dict[str, Any]:
@@ -680,6 +738,7 @@ def train(
     eval_steps: int | None = None,
     checkpoint_minutes: float = 5.0,
     checkpoint_replay: str = "auto",
+    on_nonfinite: str = "stop",
     progress: bool = True,
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
@@ -695,6 +754,8 @@ def train(
     checkpoint of that chunk; any other exception stops it like a crash.
     eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
     training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
+    on_nonfinite: a seed whose losses or parameters go non-finite stops the run with
+    `nonfinite.NonFiniteError` ("stop") or is dropped, the others going on ("drop").
     """
     spec = make_spec(
         env_name,
@@ -710,6 +771,7 @@ def train(
         eval_steps=eval_steps,
         checkpoint_minutes=checkpoint_minutes,
         checkpoint_replay=checkpoint_replay,
+        on_nonfinite=on_nonfinite,
     )
     run_dir = Path(out) if out is not None else default_run_dir(spec)
     if (run_dir / RUN_FILE).exists():
@@ -717,6 +779,7 @@ def train(
             f"{run_dir} already holds a run; continue it with --resume {run_dir} "
             "or choose another --out"
         )
+    outputs.check_writable(run_dir)
     pop = build_population(spec)  # the reset source may still reject its options here
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
@@ -731,11 +794,15 @@ def resume(
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_minutes: float | None = None,
+    evals: int | None = None,
+    on_nonfinite: str | None = None,
     eval_on_host: bool = False,
 ) -> Path:
-    """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own;
-    saving every `checkpoint_minutes` from now on, default its own: a caller that stops the
-    run for a deadline must know when the next checkpoint falls due)."""
+    """Continue the run in `run_dir` from its newest intact checkpoint (to `steps`, default its
+    own, never fewer than it has done; saving every `checkpoint_minutes` from now on, default
+    its own: a caller that stops the run for a deadline must know when the next checkpoint
+    falls due; `evals` evaluations over the whole run; `on_nonfinite` from now on). run.json
+    takes the changes only once the checkpoint has restored and they are checked."""
     run_dir = Path(run_dir)
     spec = load_spec(run_dir)
     if steps is not None:
@@ -743,13 +810,66 @@ def resume(
             raise ValueError(f"--steps must be >= 1, got {steps}")
         spec.steps = int(steps)
     if checkpoint_minutes is not None:
-        if checkpoint_minutes < 0:
-            raise ValueError(f"--checkpoint-minutes must be >= 0, got {checkpoint_minutes}")
+        check_checkpoint_minutes(checkpoint_minutes)
         spec.checkpoint_minutes = float(checkpoint_minutes)
-    if steps is not None or checkpoint_minutes is not None:
-        (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
+    if evals is not None:
+        if evals < 0:
+            raise ValueError(f"--evals must be >= 0, got {evals}")
+        spec.evals = int(evals)
+    if on_nonfinite is not None:
+        check_on_nonfinite(on_nonfinite)
+        spec.on_nonfinite = on_nonfinite
     pop = build_population(spec)
     return _run(run_dir, spec, pop, True, progress, tensorboard, callback, eval_on_host)
+
+
+def _restore(
+    run_dir: Path,
+    spec: RunSpec,
+    pop: Population,
+    abstract: Any,
+    save_replay: bool,
+    ckpt: checkpoint.TrainCheckpointer,
+    bufs: checkpoint.TrainCheckpointer | None,
+    progress: bool,
+) -> tuple[Any, dict[str, Any]]:
+    """The state and info of the newest intact checkpoint of a run being resumed, after the
+    checks that it may go on to `spec.steps`. A damaged newer one is reported, with what is
+    played again, and moved aside (to checkpoints.damaged/); nothing else is written."""
+    template = checkpoint_payload(abstract, save_replay)
+    payload, info, step, damaged = ckpt.restore_intact(_with_sharding(template, pop.sharding))
+    done = min(int(x) for x in info.get("env_steps", [0]))
+    if spec.steps < done:
+        raise ValueError(
+            f"--steps {spec.steps} is fewer than the {done} env steps per seed that {run_dir} "
+            "has done; give at least that many"
+        )
+    state = from_payload(abstract, payload, pop.sharding)
+    if damaged:
+        moved = ckpt.set_aside(step)
+        print(
+            f"warning: {'; '.join(damaged)}; resuming from checkpoint {step} ({done} env steps "
+            f"per seed), the chunks after it are trained again; the damaged ones are in "
+            f"{moved[0].parent}",
+            file=sys.stderr,
+        )
+    token = info.get("buffers_token")
+    if bufs is not None and token and bufs.latest_step() == step:
+        b_template = _with_sharding(buffers_payload(abstract), pop.sharding)
+        try:
+            b_payload, b_info = bufs.restore(b_template)
+        except Exception as e:  # noqa: BLE001 - a damaged buffer file: refill, as elsewhere
+            print(
+                f"warning: the buffers in {BUFFERS_DIR}/ are damaged ({checkpoint.one_line(e)}); "
+                "the resumed run refills them",
+                file=sys.stderr,
+            )
+            b_info = {}
+        if b_info.get("token") == token:  # saved with this very checkpoint
+            state = with_buffers(state, abstract, b_payload, pop.sharding)
+            if progress:
+                print(f"note: resumed with the buffers kept in {BUFFERS_DIR}/", file=sys.stderr)
+    return state, info
 
 
 def _run(
@@ -805,22 +925,15 @@ def _run(
     info: dict[str, Any] = {}
     restored = resuming and ckpt.latest_step() is not None
     if restored:
-        template = checkpoint_payload(abstract, save_replay)
-        payload, info = ckpt.restore(_with_sharding(template, pop.sharding))
-        state = from_payload(abstract, payload, pop.sharding)
-        token = info.get("buffers_token")
-        if bufs is not None and token and bufs.latest_step() == ckpt.latest_step():
-            b_template = _with_sharding(buffers_payload(abstract), pop.sharding)
-            b_payload, b_info = bufs.restore(b_template)
-            if b_info.get("token") == token:  # saved with this very checkpoint
-                state = with_buffers(state, abstract, b_payload, pop.sharding)
-                if progress:
-                    print(f"note: resumed with the buffers kept in {BUFFERS_DIR}/", file=sys.stderr)
+        state, info = _restore(run_dir, spec, pop, abstract, save_replay, ckpt, bufs, progress)
     else:
         if resuming and progress:
             print(f"note: no checkpoint in {run_dir} yet; starting from scratch", file=sys.stderr)
         state = pop.init(pop.keys)
         info = {}
+    if resuming:  # the flags the resume applies, now that they are checked
+        (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
+    dropped: dict[str, str] = dict(info.get("dropped", {}))  # seed -> why (on_nonfinite drop)
 
     chunks = int(info.get("chunks", 0))
     # evaluations whose results are logged; `evals_started` counts one still playing on the
@@ -923,6 +1036,7 @@ def _run(
                 "wall_s": wall_before + time.time() - t_start,
                 "replay_saved": save_replay,
                 "last_eval": last_eval,
+                "dropped": dropped,
             },
         )
         t_ckpt = time.time()
@@ -953,6 +1067,13 @@ def _run(
                 r["wall_s"] = wall_before + time.time() - t_start
                 if r.get("return") is not None:
                     recent[i] = r["return"]
+            broken = _watch(rows, jax.device_get(pop.finite(state)), dropped)
+            if broken and (spec.on_nonfinite == "stop" or len(dropped) + len(broken) == len(seeds)):
+                logger.write(rows)  # the chunk's marked rows; its state is not checkpointed
+                raise nonfinite.NonFiniteError(_stop_message(run_dir, spec, ckpt, broken))
+            for seed_, why in broken.items():
+                dropped[str(seed_)] = why
+                print(f"warning: {why}; dropped, the other seeds go on", file=sys.stderr)
             done = int(steps_now.min()) >= spec.steps
             if spec.evals and (done or steps_now.min() >= evals_started * eval_every):
                 run_eval(rows, steps_now, final=done)
@@ -984,9 +1105,44 @@ def _run(
         if bufs is not None:
             bufs.close()
 
-    _export(run_dir, spec, pop, state, steps_now, last_eval)
+    _export(run_dir, spec, pop, state, steps_now, last_eval, dropped)
     plot_learning_curve(run_dir)
     return run_dir
+
+
+def _watch(
+    rows: list[dict[str, Any]], flags: dict[str, np.ndarray], dropped: dict[str, str]
+) -> dict[int, str]:
+    """Mark the chunk's `rows` (`nonfinite.mark_rows`) and return {seed: why} for the seeds not
+    yet dropped whose losses, gradient norms or parameters (`flags`, [N] each) are not finite."""
+    nonfinite.mark_rows(rows)
+    broken = {}
+    for i, r in enumerate(rows):
+        what = nonfinite.problems(r, {k: v[i] for k, v in flags.items()})
+        if what and str(r["seed"]) not in dropped:
+            broken[r["seed"]] = nonfinite.describe(r["seed"], r["step"], r["chunk"], what)
+    return broken
+
+
+def _stop_message(
+    run_dir: Path, spec: RunSpec, ckpt: checkpoint.TrainCheckpointer, broken: dict[int, str]
+) -> str:
+    last = ckpt.latest_step()
+    kept = (
+        f"the last checkpoint (chunk {last}) is finite and kept"
+        if last is not None
+        else "no checkpoint was written yet"
+    )
+    how = (
+        f"; resume with --resume {run_dir} --on-nonfinite drop to go on without "
+        f"{'it' if len(broken) == 1 else 'them'}"
+        if last is not None and len(broken) < spec.seeds
+        else ""
+    )
+    return (
+        f"{'; '.join(broken.values())}; the run stopped, nothing exported; {kept}{how} (or "
+        "lower the learning rates)"
+    )
 
 
 def _export(
@@ -996,12 +1152,17 @@ def _export(
     state: Any,
     steps_now: np.ndarray,
     last_eval: dict[str, list[float]],
+    dropped: dict[str, str],
 ) -> None:
-    summary = []
+    summary: list[dict[str, Any]] = []
     source_name = type(pop.source).__name__
     method = checkpoint.method_name(spec.algo, getattr(pop.source, "method", None))
     for i in range(spec.seeds):
         s = spec.seed + i
+        if str(s) in dropped:  # gone non-finite (on_nonfinite drop): no policy to export
+            row = {"seed": s, "policy": None, "env_steps": int(steps_now[i])}
+            summary.append(row | {"dropped": dropped[str(s)]})
+            continue
         parts = pop.agent.export(pop.cfg, pop.env, unstack(state, i))
         meta = dict(parts.meta)
         meta.setdefault("env", spec.env)
@@ -1145,6 +1306,14 @@ def build_parser() -> argparse.ArgumentParser:
         "training (relayjax.host_eval); off (default): on the device, which was faster on "
         "the GPU hosts timed (benchmarks/RESULTS.md)",
     )
+    g.add_argument(
+        "--on-nonfinite",
+        default="stop",
+        choices=nonfinite.MODES,
+        help="a seed whose losses, gradient norms or parameters go NaN/inf: stop (default) the "
+        "run with an error naming it, its last finite checkpoint kept; drop: go on without "
+        "that seed (not exported; summary.json says why)",
+    )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
     compile_cache.add_argument(g)
@@ -1156,74 +1325,120 @@ def _fail(msg: str) -> SystemExit:
     return SystemExit(f"error: {msg}")
 
 
+# flags a resume applies; the rest would change the run and are refused when given
+RESUME_APPLIES = ("steps", "checkpoint_minutes", "evals", "on_nonfinite", "resume")
+RESUME_RUNTIME = ("eval_on_host", "no_tensorboard", "quiet", "compile_cache")
+
+
+def given_flags(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> dict[str, Any]:
+    """{dest: value} of the flags given on the command line, whatever their values (a flag
+    equal to its default counts): `parser` parsed again with every default suppressed."""
+    quiet = copy.deepcopy(parser)
+    for action in quiet._actions:  # argparse has no public way to list or clear defaults
+        action.default = argparse.SUPPRESS
+    return vars(quiet.parse_args(argv))
+
+
+def _flag(dest: str) -> str:
+    return "--set" if dest == "overrides" else "--" + dest.replace("_", "-")
+
+
+def check_resume_flags(given: dict[str, Any], spec: RunSpec) -> None:
+    """Refuse (ValueError saying why) each flag given with --resume that it would not apply:
+    one that would change the run (its env, algorithm, seeds, config, reset source,
+    evaluation or checkpoint contents), or one that means another command (--out,
+    --list-config)."""
+    source = set(_source_defaults())
+    bad = []
+    for dest in sorted(given):
+        if dest in RESUME_APPLIES or dest in RESUME_RUNTIME:
+            continue
+        have = spec.source_args.get(dest) if dest in source else getattr(spec, dest, None)
+        was = f" (the run has {have})" if dest in source or hasattr(spec, dest) else ""
+        bad.append(f"{_flag(dest)}{was}")
+    if bad:
+        raise ValueError(
+            "--resume reuses the run's own settings (run.json); these would change "
+            f"it or mean another command: drop {', '.join(bad)} (--steps, --evals, "
+            "--checkpoint-minutes and --on-nonfinite may change on resume)"
+        )
+
+
+def _parse_steps(value: float | None) -> int | None:
+    if value is None:
+        return None
+    if not math.isfinite(value) or value != int(value) or value < 1:
+        raise ValueError(f"--steps must be a positive whole number, got {value}")
+    return int(value)
+
+
 def main(argv: Sequence[str] | None = None) -> Path | None:
     """The CLI; returns the run directory (None for --list-config)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     compile_cache.enable(args.compile_cache)
+    try:
+        return _main(parser, args, argv)
+    except OSError as e:  # a full or read-only disk met on the way: the checkpoints stay
+        raise _fail(outputs.os_error_line(e)) from None
+    except (ValueError, NotImplementedError) as e:
+        raise _fail(" ".join(str(e).split())) from None
+
+
+def _main(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str] | None
+) -> Path | None:
     source_keys = _source_defaults().keys()
     source_args = {k: getattr(args, k) for k in source_keys}
-    steps = None
-    if args.steps is not None:
-        if args.steps != int(args.steps) or args.steps < 1:
-            raise _fail(f"--steps must be a positive whole number, got {args.steps}")
-        steps = int(args.steps)
+    steps = _parse_steps(args.steps)
     on_host = args.eval_on_host == "on"
     common = dict(
         progress=not args.quiet, tensorboard=not args.no_tensorboard, eval_on_host=on_host
     )
 
     if args.resume is not None:
-        try:
-            spec = load_spec(args.resume)
-        except FileNotFoundError as e:
-            raise _fail(str(e)) from None
-        clash = [
-            f"--{k} {getattr(args, k)} (the run has {getattr(spec, k)})"
-            for k in ("env", "algo", "seeds", "seed", "preset")
-            if getattr(args, k) != parser.get_default(k) and getattr(args, k) != getattr(spec, k)
-        ]
-        if clash or args.overrides:
-            raise _fail(
-                "--resume reuses the run's own settings; drop "
-                + ", ".join(clash + (["--set"] if args.overrides else []))
-            )
-        try:
-            run_dir = resume(args.resume, steps, **common)
-        except ValueError as e:
-            raise _fail(str(e)) from None
+        spec = load_spec(args.resume)
+        given = given_flags(parser, argv)
+        check_resume_flags(given, spec)
+        outputs.check_writable(args.resume)
+        run_dir = resume(
+            args.resume,
+            steps,
+            checkpoint_minutes=given.get("checkpoint_minutes"),
+            evals=given.get("evals"),
+            on_nonfinite=given.get("on_nonfinite"),
+            **common,
+        )
     else:
-        try:
-            agent = get_agent(args.algo)
-            if args.env not in ENV_NAMES:
-                raise ValueError(f"unknown env {args.env!r}; choose one of {', '.join(ENV_NAMES)}")
-            base = agent.default_config(args.env, check_preset(args.preset))
-            overrides = parse_overrides(base, args.overrides)
-            if args.list_config:
-                cfg = replace_config(base, overrides)
-                for f in dataclasses.fields(cfg):
-                    print(f"{f.name} = {getattr(cfg, f.name)!r}")
-                return None
-            spec = make_spec(
-                args.env,
-                args.algo,
-                args.seeds,
-                steps,
-                args.preset,
-                overrides,
-                source_args,
-                seed=args.seed,
-                evals=args.evals,
-                eval_episodes=args.eval_episodes,
-                eval_steps=args.eval_steps,
-                checkpoint_minutes=args.checkpoint_minutes,
-                checkpoint_replay=args.checkpoint_replay,
-            )
-        except (ValueError, NotImplementedError) as e:
-            raise _fail(str(e)) from None
+        agent = get_agent(args.algo)
+        if args.env not in ENV_NAMES:
+            raise ValueError(f"unknown env {args.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        base = agent.default_config(args.env, check_preset(args.preset))
+        overrides = parse_overrides(base, args.overrides)
+        if args.list_config:
+            cfg = replace_config(base, overrides)
+            for f in dataclasses.fields(cfg):
+                print(f"{f.name} = {getattr(cfg, f.name)!r}")
+            return None
+        spec = make_spec(
+            args.env,
+            args.algo,
+            args.seeds,
+            steps,
+            args.preset,
+            overrides,
+            source_args,
+            seed=args.seed,
+            evals=args.evals,
+            eval_episodes=args.eval_episodes,
+            eval_steps=args.eval_steps,
+            checkpoint_minutes=args.checkpoint_minutes,
+            checkpoint_replay=args.checkpoint_replay,
+            on_nonfinite=args.on_nonfinite,
+        )
         out = Path(args.out) if args.out else default_run_dir(spec)
         if (out / RUN_FILE).exists():
-            raise _fail(
+            raise ValueError(
                 f"{out} already holds a run; continue it with --resume {out} or choose another "
                 "--out"
             )
@@ -1242,6 +1457,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
             eval_steps=spec.eval_steps,
             checkpoint_minutes=spec.checkpoint_minutes,
             checkpoint_replay=spec.checkpoint_replay,
+            on_nonfinite=spec.on_nonfinite,
             **common,
         )
     if not args.quiet:
@@ -1254,6 +1470,9 @@ def _print_summary(run_dir: Path) -> None:
     print(f"run: {run_dir}")
     print(f"{'seed':>5} {'steps':>10} {'eval return':>12} {'failure rate':>13}  policy")
     for r in summary:
+        if r.get("dropped"):
+            print(f"{r['seed']:>5} {r['env_steps']:>10}  dropped: {r['dropped']}")
+            continue
         ret, fail = r.get("eval_return"), r.get("eval_failure_rate")
         ret_s = f"{ret:12.1f}" if ret is not None else f"{'-':>12}"
         fail_s = f"{fail:13.2f}" if fail is not None else f"{'-':>13}"
