@@ -311,7 +311,7 @@ def test_existing_run_dir_is_refused_and_resume_of_finished_run_is_a_no_op(cli_r
         (["--set", "hidden"], "KEY=VALUE"),
         (["--seeds", "0"], "--seeds must be >= 1"),
         (["--steps", "-5"], "--steps must be a positive whole number"),
-        (["--checkpoint-minutes", "-1"], "--checkpoint-minutes must be >= 0"),
+        (["--checkpoint-minutes", "-1"], "--checkpoint-minutes must be a finite number >= 0"),
         (["--resume", "/nonexistent/run"], "is not a run directory"),
     ],
 )
