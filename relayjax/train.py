@@ -183,6 +183,8 @@ def _coerce(key: str, text: str, current: Any) -> Any:
         value: Any = low == "true"
     elif low == "none":
         value = None
+    elif low in ("nan", "inf", "+inf", "-inf", "infinity", "-infinity"):
+        value = float(low)  # (not Python literals; refused below for a finite field)
     else:
         try:
             value = ast.literal_eval(text)

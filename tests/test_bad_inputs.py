@@ -206,7 +206,7 @@ def test_no_intact_checkpoint_is_one_line_and_rewrites_nothing(run, tmp_path):
 
 
 def _largest_leaf(tree):
-    return max((np.asarray(x) for x in jax.tree.leaves(tree)), key=lambda a: a.size)
+    return max(jax.tree.leaves(tree), key=lambda a: np.size(a))
 
 
 def test_flipped_bytes_in_a_policy_are_refused(run, tmp_path):
@@ -229,7 +229,8 @@ def _old_style(src, dst, nan=False):
     del meta[checkpoint.CHECKSUM_KEY]
     payload["meta"] = json.dumps(meta)
     if nan:
-        _largest_leaf(payload["params"])[0] = np.nan  # (msgpack gives writeable arrays)
+        payload["params"] = jax.tree.map(np.array, payload["params"])  # writeable copies
+        _largest_leaf(payload["params"])[0] = np.nan
     dst.write_bytes(serialization.msgpack_serialize(payload))
     return dst
 
