@@ -836,8 +836,9 @@ def _restore(
     progress: bool,
 ) -> tuple[Any, dict[str, Any], bool]:
     """The state and info of the newest intact checkpoint of a run being resumed, and whether
-    its buffers came back with it, after the checks that it may go on to `spec.steps`. A damaged newer one is reported, with what is
-    played again, and moved aside (to checkpoints.damaged/); nothing else is written."""
+    its buffers came back with it, after the checks that it may go on to `spec.steps`. A
+    damaged newer one is reported, with what is played again, and moved aside (to
+    checkpoints.damaged/); nothing else is written."""
     template = checkpoint_payload(abstract, save_replay)
     payload, info, step, damaged = ckpt.restore_intact(_with_sharding(template, pop.sharding))
     done = min(int(x) for x in info.get("env_steps", [0]))
