@@ -175,6 +175,8 @@ def find_policies(paths: Sequence[str | os.PathLike]) -> list[Path]:
 
 def act_fn(meta: dict[str, Any]) -> Callable[[Any, Normalizer | None, jax.Array], jax.Array]:
     """(params, normalizer, obs [..., obs_size]) -> deterministic action [..., action_size]."""
+    if hasattr(meta["kind"], "policy_act"):  # an external agent's program (relayjax.external)
+        return meta["kind"].policy_act
     net = networks.policy_network(
         meta["kind"], meta["action_size"], meta["hidden"], meta["activation"]
     )

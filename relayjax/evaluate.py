@@ -263,6 +263,7 @@ def evaluate(
     out: str | os.PathLike | None = None,
     progress: bool = True,
     reuse: bool = False,
+    env_name: str | None = None,
 ) -> Evaluation:
     """Load the policies that `paths` name (files, run directories, zoo specs; one env),
     evaluate them and, given `out`, write evaluation.csv (per agent), evaluation_by_method.csv,
@@ -271,8 +272,9 @@ def evaluate(
     `reuse`: the policies whose files `out` has episodes of, under the same env, episodes,
     steps and seed, keep those episodes (and the device that played them, a row's `device`);
     only the others play. An evaluation can so grow by runs as they finish, or be split
-    between machines."""
-    env, agents = load_agents(paths, group_by=group_by)
+    between machines. `env_name`: the env of external agents (relayjax.external specs) when
+    no policy file names it."""
+    env, agents = load_agents(paths, group_by=group_by, env_name=env_name)
     steps = int(steps or env.episode_length)
     old = _reusable(Path(out), env.name, episodes, steps, seed) if reuse and out else {}
     todo = [a for a in agents if a.sha256 not in old]
@@ -321,7 +323,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Ordinary evaluation (from d0) of exported policies: return and failure "
         "rate per agent and per method, every agent on the same starts.",
     )
-    ap.add_argument("agents", nargs="+", help="run directories, .policy files or zoo:ENV[/METHOD]")
+    ap.add_argument(
+        "agents",
+        nargs="+",
+        help="run directories, .policy files, zoo:ENV[/METHOD] or external agents (brax-ppo:PATH, "
+        "brax-sac:PATH, MODULE:FUNCTION; relayjax.external)",
+    )
+    ap.add_argument("--env", help="the env of external agents when no policy file names it")
     ap.add_argument("--episodes", type=int, default=100, help="episodes per agent (100)")
     ap.add_argument("--steps", type=int, default=None, help="episode limit (the env's: 1000)")
     ap.add_argument("--seed", type=int, default=0, help="draws the d0 starts (0)")
@@ -357,6 +365,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out=args.out,
             progress=not args.no_progress,
             reuse=args.reuse,
+            env_name=args.env,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

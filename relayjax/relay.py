@@ -411,13 +411,18 @@ def load_states(path: str | os.PathLike) -> StateSet:
     )
 
 
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """np.savez to `path` (its name as given) so that a killed job leaves the old file or the
+    new one, never half of one."""
     # np.savez appends ".npz" to names without it, so write through a file object; the rename
     # makes a killed job leave either the old file or the new one, never half of one.
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
     os.replace(tmp, path)
+
+
+_atomic_savez = atomic_savez
 
 
 def _snap_numpy(s: Snapshot) -> dict[str, np.ndarray]:

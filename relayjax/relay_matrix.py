@@ -49,7 +49,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, relay, sharding, zoo
+from relayjax import checkpoint, compile_cache, external, relay, sharding, suites, zoo
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
@@ -105,25 +105,31 @@ def load_agents(
     paths: Sequence[str | os.PathLike],
     test_only: Sequence[str | os.PathLike] = (),
     group_by: Sequence[str] = DEFAULT_GROUP_BY,
+    env_name: str | None = None,
 ) -> tuple[Env, list[Agent]]:
-    """Policy files (or directories searched recursively) -> the env and the agents.
+    """Policy files (or directories searched recursively), zoo specs and external agent specs
+    (`relayjax.external`: brax-ppo:PATH, MODULE:FUNCTION, ...) -> the env and the agents.
+    External agents play in the env of the others, or `env_name`'s.
 
     Raises ValueError / FileNotFoundError with a one-line message for unknown files, files that
     are not policies, policies of several envs, and policies whose sizes do not fit the env.
     """
     if not paths:
         raise ValueError("no agents given: pass run directories or .policy files")
-    entries = [(p, True) for p in checkpoint.find_policies(paths)]
-    if test_only:
-        entries += [(p, False) for p in checkpoint.find_policies(test_only)]
+    given = [(p, True) for p in paths] + [(p, False) for p in test_only]
+    theirs = [(str(p), st) for p, st in given if external.is_spec(p)]
+    entries = []
+    for stranger in (True, False):
+        ours = [p for p, st in given if st is stranger and not external.is_spec(p)]
+        entries += [(f, stranger) for f in checkpoint.find_policies(ours)]
     agents: list[Agent] = []
     seen: dict[str, Agent] = {}
-    for path, is_stranger in entries:
-        sha = relay.file_sha256(path)
+
+    def add(path: Any, sha: str, is_stranger: bool, load: Callable[[], Policy]) -> None:
         if sha in seen:  # the same file twice (e.g. a directory and a file in it): once
             seen[sha].stranger |= is_stranger
-            continue
-        pol = checkpoint.load_policy(path)
+            return
+        pol = load()
         parts = [str(pol.meta[k]) for k in group_by if pol.meta.get(k) not in (None, "")]
         if not parts and tuple(group_by) == DEFAULT_GROUP_BY and pol.meta.get("algo"):
             parts = [str(pol.meta["algo"])]  # policies exported before `method` existed
@@ -132,16 +138,26 @@ def load_agents(
         a = Agent(Path(path), sha, pol, pol.name, "+".join(parts), is_stranger)
         seen[sha] = a
         agents.append(a)
+
+    for path, is_stranger in entries:
+        add(path, relay.file_sha256(path), is_stranger, lambda p=path: checkpoint.load_policy(p))
     envs: dict[str, list[str]] = {}
     for a in agents:
         envs.setdefault(str(a.policy.meta.get("env")), []).append(a.path.name)
+    if env_name is not None and theirs:
+        envs.setdefault(env_name, []).append("--env")
     if len(envs) > 1:
         desc = "; ".join(
             f"{e} ({len(v)}: {', '.join(v[:3])}{', ...' if len(v) > 3 else ''})"
             for e, v in envs.items()
         )
         raise ValueError(f"policies are for different envs: {desc}; give one env at a time")
+    if not envs:
+        raise ValueError("only external agents: name their env (--env ENV)")
     env = make_env(next(iter(envs)))
+    for spec, is_stranger in theirs:
+        pol, sha = external.load_spec(spec, env)
+        add(spec, sha, is_stranger, lambda pol=pol: pol)
     for a in agents:
         m = a.policy.meta
         sizes = (("obs_size", relay.env_obs_size(env)), ("action_size", env.action_size))
@@ -499,6 +515,7 @@ def relay_matrix(
     write: bool = True,
     log: Callable[[str], None] | None = None,
     overlap_compile: bool = True,
+    env_name: str | None = None,
 ) -> MatrixResult:
     """Compute (or continue) the relay matrix of the agents under `paths`, caching in `out`.
 
@@ -509,12 +526,13 @@ def relay_matrix(
       for progress reporting, or for tests that simulate a kill).
     overlap_compile: compile the relay program on a background thread while the strangers'
       episodes run (`relay.precompile_relay`); off, it compiles on first use.
+    env_name: the env of external agents (`relayjax.external` specs) when no policy names it.
     Returns a MatrixResult and, with `write`, writes every output file into `out`.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     protocol = protocol or Protocol()
     t0 = time.perf_counter()
-    env, agents = load_agents(paths, test_only, group_by)
+    env, agents = load_agents(paths, test_only, group_by, env_name)
     out = Path(out)
     strangers = [a for a in agents if a.stranger]
     if agents_per_call is not None and agents_per_call < 1:
@@ -847,16 +865,22 @@ def build_parser(defaults: Protocol | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "agents",
-        nargs="+",
-        help="run directories, .policy files or zoo:ENV[/METHOD] (strangers + tests)",
+        nargs="*",
+        help="run directories, .policy files, zoo:ENV[/METHOD] or external agents (brax-ppo:PATH, "
+        "brax-sac:PATH, MODULE:FUNCTION; relayjax.external) (strangers + tests); none with "
+        "--protocol zoo:ENV: the stranger suite zoo:ENV (relayjax.suites)",
     )
-    p.add_argument("--out", required=True, help="output and cache directory")
+    p.add_argument(
+        "--out", help="output and cache directory (required, except for a stranger suite: "
+        "relay-zoo-ENV)"
+    )  # fmt: skip
+    p.add_argument("--env", help="the env of external agents when no policy file names it")
     p.add_argument(
         "--test-only",
         nargs="+",
         default=[],
-        metavar="PATH",
-        help="agents that are only tested, never strangers (e.g. STA agents)",
+        metavar="AGENT",
+        help="agents that are only tested, never strangers (e.g. STA agents, or external ones)",
     )
     g = p.add_argument_group("protocol (defaults: the paper, or --protocol's)")
     g.add_argument(
@@ -896,7 +920,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, TypeError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    args = build_parser(base).parse_args(argv)
+    parser = build_parser(base)
+    args = parser.parse_args(argv)
+    # a stranger suite: `--test-only AGENT --protocol zoo:ENV`, the zoo's agents the strangers
+    suite = None
+    if not args.agents and zoo.is_spec(args.protocol or ""):
+        suite = str(args.protocol)[len(zoo.PREFIX) :]
+        args.agents = [f"{zoo.PREFIX}{suite}"]
+        args.out = args.out or f"relay-zoo-{suite}"
+    if not args.agents:
+        parser.error("give agents, or --test-only AGENT --protocol zoo:ENV (a stranger suite)")
+    if not args.out:
+        parser.error("--out is required (except for a stranger suite)")
     compile_cache.enable(args.compile_cache)
     try:
         sharding.use_cpu_cores(args.cpu_devices)  # before anything starts jax's backends
@@ -908,6 +943,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.agents,
                 args.out,
                 protocol,
+                env_name=args.env,
                 test_only=args.test_only,
                 group_by=parse_group_by(args.group_by),
                 keep_bad_strangers=args.keep_bad_strangers,
@@ -922,6 +958,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(cache_use.summary())
     print(result.failure.markdown())
     print(f"wrote {args.out}/pairs.csv, matrix_*.md/.tex/.csv, heatmap_failure.png")
+    if suite is not None and args.test_only:
+        strangers = {s["stranger"] for s in result.strangers}
+        tests = [p["test"] for p in result.pairs if p["test"] not in strangers]
+        groups = sorted({p["stranger_group"] for p in result.pairs}, key=group_sort_key)
+        rows = suites.leaderboard(result.pairs, list(dict.fromkeys(tests)), groups)
+        print(suites.write(args.out, rows, suite, protocol.length))
+        print(f"wrote {args.out}/leaderboard.md, leaderboard.csv, suite.json")
     return 0
 
 
