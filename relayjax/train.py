@@ -51,6 +51,7 @@ from relayjax import checkpoint, compile_cache, host_eval, replay, rollout, shar
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, env_sizes, replace_config, start_envs
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH, Env, make_env
+from relayjax.relay_probe import RelayProbe
 from relayjax.sources import add_source_args, build_source
 
 RUN_FILE = "run.json"
@@ -645,7 +646,13 @@ def plot_learning_curve(run_dir: str | os.PathLike, path: str | os.PathLike | No
             x = [r["step"] for r in ev]
             axes[1].plot(x, [r["eval_return"] for r in ev], "o-", lw=1, ms=3, label=f"seed {s}")
             axes[2].plot(x, [r["eval_failure_rate"] for r in ev], "o-", lw=1, ms=3)
+        relay_ = [r for r in mine if r.get("eval_relay_failure_rate") is not None]
+        if relay_:  # train --relay-states: failure from the fixed states, dashed
+            y = [r["eval_relay_failure_rate"] for r in relay_]
+            axes[2].plot([r["step"] for r in relay_], y, "s--", lw=1, ms=3)
     titles = ("training return (episodes from d0)", "evaluation return", "evaluation failure rate")
+    if any(r.get("eval_relay_failure_rate") is not None for r in rows):
+        titles = titles[:2] + ("failure rate: from d0 (o), relay states (s, dashed)",)
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("env steps per seed")
@@ -684,6 +691,7 @@ def train(
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     eval_on_host: bool = False,
+    relay_probe: RelayProbe | None = None,
 ) -> Path:
     """Train `seeds` agents of `algo` on `env_name` for `steps` env steps each; returns the run
     directory (see the module docstring for what it holds).
@@ -695,6 +703,8 @@ def train(
     checkpoint of that chunk; any other exception stops it like a crash.
     eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
     training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
+    relay_probe: also measure relay failure from its states at each evaluation
+    (relayjax.relay_probe; `train --relay-states`).
     """
     spec = make_spec(
         env_name,
@@ -720,7 +730,8 @@ def train(
     pop = build_population(spec)  # the reset source may still reject its options here
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
-    return _run(run_dir, spec, pop, False, progress, tensorboard, callback, eval_on_host)
+    extras = (callback, eval_on_host, relay_probe)
+    return _run(run_dir, spec, pop, False, progress, tensorboard, *extras)
 
 
 def resume(
@@ -732,6 +743,7 @@ def resume(
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_minutes: float | None = None,
     eval_on_host: bool = False,
+    relay_probe: RelayProbe | None = None,
 ) -> Path:
     """Continue the run in `run_dir` from its last checkpoint (to `steps`, default its own;
     saving every `checkpoint_minutes` from now on, default its own: a caller that stops the
@@ -749,7 +761,8 @@ def resume(
     if steps is not None or checkpoint_minutes is not None:
         (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
     pop = build_population(spec)
-    return _run(run_dir, spec, pop, True, progress, tensorboard, callback, eval_on_host)
+    extras = (callback, eval_on_host, relay_probe)
+    return _run(run_dir, spec, pop, True, progress, tensorboard, *extras)
 
 
 def _run(
@@ -761,6 +774,7 @@ def _run(
     tensorboard: bool,
     callback: Callable[[dict[str, Any]], None] | None,
     eval_on_host: bool = False,
+    relay_probe: RelayProbe | None = None,
 ) -> Path:
     from tqdm.auto import tqdm
 
@@ -871,6 +885,12 @@ def _run(
             ]
         )
 
+    def relay_now() -> dict[str, list[float]]:
+        """Relay failure on the --relay-states (relayjax.relay_probe), none without them."""
+        if relay_probe is None:
+            return {}
+        return relay_probe.measure(pop.env, *pop.eval_inputs(state))
+
     def run_eval(
         step_rows: list[dict[str, Any]] | None, steps_now: np.ndarray, final: bool = False
     ) -> None:
@@ -882,6 +902,15 @@ def _run(
         keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(pop.eval_keys, evals_started)
         evals_started += 1
         if evaluator is not None and not final:  # its own rows once played (log_host_eval)
+            if relay_probe is not None:  # measured here, on the device: rows of its own
+                got = relay_now()
+                logger.write(
+                    [
+                        {"seed": s, "step": int(steps_now[i]), "chunk": chunks}
+                        | {k: v[i] for k, v in got.items()}
+                        for i, s in enumerate(seeds)
+                    ]
+                )
             arch, params, norm = pop.eval_inputs(state)
             prog = _host_eval_program(
                 evaluator.device, pop.env, arch, spec.eval_episodes, spec.eval_steps
@@ -889,7 +918,7 @@ def _run(
             tag = {"steps": [int(x) for x in steps_now]}
             evaluator.submit(prog, params, norm, keys, tag)
             return
-        ev = jax.device_get(pop.evaluate(state, keys))
+        ev = jax.device_get(pop.evaluate(state, keys)) | relay_now()
         last_eval = {k: [float(x) for x in v] for k, v in ev.items()}
         evals_done += 1
         if step_rows is None:  # the evaluation before training: rows of its own
@@ -1145,6 +1174,30 @@ def build_parser() -> argparse.ArgumentParser:
         "training (relayjax.host_eval); off (default): on the device, which was faster on "
         "the GPU hosts timed (benchmarks/RESULTS.md)",
     )
+    g.add_argument(
+        "--relay-states",
+        nargs="+",
+        metavar="FILE",
+        default=None,
+        help="at each evaluation, also the relay failure rate from these states (state files "
+        "of either format, zoo:ENV[/METHOD]; relayjax.relay_probe): seeds x states x L env "
+        "steps per evaluation. Not kept by --resume: give it again",
+    )
+    g.add_argument(
+        "--relay-length",
+        type=int,
+        default=None,
+        metavar="L",
+        help="steps after take-over for --relay-states (default: the first file's protocol L, "
+        "else 500)",
+    )
+    g.add_argument(
+        "--relay-max-states",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N of the --relay-states (a fixed seeded subset; the paper's authors used 20)",
+    )
     g.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
     compile_cache.add_argument(g)
@@ -1178,6 +1231,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
             spec = load_spec(args.resume)
         except FileNotFoundError as e:
             raise _fail(str(e)) from None
+        common["relay_probe"] = _relay_probe(args, spec.env)
         clash = [
             f"--{k} {getattr(args, k)} (the run has {getattr(spec, k)})"
             for k in ("env", "algo", "seeds", "seed", "preset")
@@ -1219,7 +1273,8 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
                 checkpoint_minutes=args.checkpoint_minutes,
                 checkpoint_replay=args.checkpoint_replay,
             )
-        except (ValueError, NotImplementedError) as e:
+            common["relay_probe"] = _relay_probe(args, spec.env)
+        except (ValueError, NotImplementedError, FileNotFoundError) as e:
             raise _fail(str(e)) from None
         out = Path(args.out) if args.out else default_run_dir(spec)
         if (out / RUN_FILE).exists():
@@ -1247,6 +1302,20 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
     if not args.quiet:
         _print_summary(run_dir)
     return run_dir
+
+
+def _relay_probe(args: argparse.Namespace, env_name: str) -> RelayProbe | None:
+    """The --relay-states probe (relayjax.relay_probe), None without the flag."""
+    if not args.relay_states:
+        if args.relay_length is not None or args.relay_max_states is not None:
+            raise ValueError("--relay-length / --relay-max-states need --relay-states")
+        return None
+    probe = RelayProbe.from_files(
+        make_env(env_name), args.relay_states, args.relay_length, args.relay_max_states
+    )
+    if not args.quiet:
+        print(f"relay failure at each evaluation: {len(probe)} states, L = {probe.length}")
+    return probe
 
 
 def _print_summary(run_dir: Path) -> None:
