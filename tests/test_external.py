@@ -233,3 +233,29 @@ def test_relay_matrix_and_evaluate_take_external_agents(pendulum, brax_ppo, tmp_
     assert fails == {"push": 1.0, "balance": 0.0}
     assert relay_matrix.main([push, "--out", str(out)]) == 2  # no env for external agents
     assert "--env" in capsys.readouterr().err
+
+
+HOPPER = """
+import jax.numpy as jnp
+
+def still(env):  # no torque: hopper collapses slowly
+    return lambda obs: jnp.zeros(3)
+"""
+
+
+@pytest.mark.slow
+def test_stranger_suite_leaderboard(tmp_path, capsys):
+    f = tmp_path / "hop.py"
+    f.write_text(HOPPER)
+    out = tmp_path / "suite"
+    args = ["--test-only", f"{f}:still", "--protocol", "zoo:hopper", "--max-states", "2"]
+    assert relay_matrix.main([*args, "--out", str(out), "--no-progress"]) == 0
+    from relayjax import suites
+
+    text = (out / "leaderboard.md").read_text()
+    assert f"zoo:hopper@{suites.version('hopper')}" in text and "| still |" in text
+    with open(out / "leaderboard.csv") as fh:
+        (row,) = list(csv.DictReader(fh))
+    info = json.loads((out / "suite.json").read_text())
+    assert int(row["strangers"]) == len(info["strangers"]) and int(row["states"]) > 0
+    assert text in capsys.readouterr().out
