@@ -16,9 +16,6 @@ from pathlib import Path
 PACKAGE = "relayjax"
 ROOT = Path(__file__).resolve().parent.parent / PACKAGE
 
-# Modules left out of both checks until they are rewritten; empty this list when they are.
-NOT_YET_CHECKED = {"relayjax.study"}
-
 
 def module_name(path: Path) -> str:
     parts = path.relative_to(ROOT.parent).with_suffix("").parts
@@ -81,11 +78,7 @@ def graph() -> tuple[dict[str, set[str]], list[str]]:
     edges: dict[str, set[str]] = {m: set() for m in mods}
     private: list[str] = []
     for name, path in mods.items():
-        if name in NOT_YET_CHECKED:
-            continue
         for target, names in imports(name, path, set(mods)):
-            if target in NOT_YET_CHECKED:
-                continue
             if target != name and target in mods:
                 edges[name].add(target)
             private += [f"{name}: from {target} import {n}" for n in names if is_private(n)]
