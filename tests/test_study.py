@@ -390,6 +390,25 @@ def test_agent_rows_set_own_falls_beside_relay_falls():
     assert rows["sta_s1"]["steady"]  # 10% is still steady
     md = study.agents_markdown("hopper", list(rows.values()))
     assert "| sac_s1 | sac | 50.0 | 100 | 85.0 | 2 | no |" in md
+    assert "†" not in md
+
+
+def test_agents_whose_training_lost_its_buffers_are_marked(tmp_path):
+    from relayjax.study.agents import buffers_lost
+
+    pairs, evaluation = _hand_made_pairs()
+    run = tmp_path / "sta"
+    run.mkdir()
+    rows = [
+        {"seed": 0, "policy": str(run / "policies" / "sta_s0.policy"), "buffers_lost": [1290000]},
+        {"seed": 1, "policy": str(run / "policies" / "sta_s1.policy"), "buffers_lost": []},
+    ]
+    (run / "summary.json").write_text(json.dumps(rows))
+    lost = buffers_lost({"sta": run, "sac": tmp_path / "not_run"})
+    assert lost == {"sta_s0": [1290000]}
+    md = study.agents_markdown("hopper", study.agent_rows(pairs, evaluation, lost))
+    assert "| sta_s0 † | sta |" in md and "| sta_s1 | sta |" in md
+    assert "sta_s0: 1290000" in md
 
 
 def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):

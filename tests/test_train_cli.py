@@ -152,12 +152,19 @@ def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_
     for s in (0, 1):
         _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
     assert _rows(out) == _rows(cli_run)
+    assert checkpoint.load_policy(out / "policies" / "sac_s0.policy").meta["buffers_lost"] == []
 
-    # elsewhere: empty buffers, refilled (chunk 9 starts from 0 rows)
+    # elsewhere: empty buffers, refilled (chunk 9 starts from 0 rows), and the run says so
     train.resume(moved, progress=False, tensorboard=False)
     rows = [r for r in train.read_metrics(moved) if r["seed"] == 0 and "buffer_size" in r]
     size = {r["chunk"]: r["buffer_size"] for r in rows}
     assert size[8] == 8 * 80 and size[9] == 80
+    marked = {r["chunk"] for r in rows if r.get("resumed_without_buffers")}
+    assert marked == {9}  # the first chunk after the resume, once
+    meta = checkpoint.load_policy(moved / "policies" / "sac_s0.policy").meta
+    assert meta["buffers_lost"] == [8 * 80]  # env steps per seed at the resume
+    summary = json.loads((moved / "summary.json").read_text())
+    assert [r["buffers_lost"] for r in summary] == [[640], [640]]
 
 
 @pytest.mark.slow

@@ -28,11 +28,35 @@ def relay_of(pairs: list[dict[str, Any]], tests: Collection[str]) -> tuple[float
     return (float(np.mean(means)) if means else math.nan), len({p["stranger"] for p in mine})
 
 
-def agent_rows(pairs: list[dict[str, Any]], evaluation: dict[str, Any]) -> list[dict[str, Any]]:
+def buffers_lost(runs: dict[str, Path]) -> dict[str, list[int]]:
+    """{agent name: env steps at which its training was resumed with empty buffers} for the
+    agents of the given run directories whose runs record such a resume (train's summary.json,
+    `buffers_lost`); an agent whose training kept its buffers throughout is not listed."""
+    import json
+
+    lost: dict[str, list[int]] = {}
+    for run in runs.values():
+        f = Path(run) / "summary.json"
+        if not f.is_file():
+            continue
+        for row in json.loads(f.read_text()):
+            if row.get("buffers_lost"):
+                lost[Path(row["policy"]).stem] = [int(x) for x in row["buffers_lost"]]
+    return lost
+
+
+def agent_rows(
+    pairs: list[dict[str, Any]],
+    evaluation: dict[str, Any],
+    lost: dict[str, list[int]] | None = None,
+) -> list[dict[str, Any]]:
     """One row per test agent of the matrix that the ordinary stage evaluated: its own ordinary
     failure rate and return from d0 (`evaluation`: relayjax.evaluate's summary.json) beside its
-    relay failure (`relay_of`), in the matrix's test-group order. An agent high on both falls
-    whatever its start; one high on relay alone is the paper's failure to generalise."""
+    relay failure (`relay_of`), in the matrix's test-group order, and (`lost`, from
+    `buffers_lost`) the env steps at which its training went on with empty buffers. An agent
+    high on both falls whatever its start; one high on relay alone is the paper's failure to
+    generalise."""
+    lost = lost or {}
     own = {a["agent"]: a for a in evaluation.get("agents", [])}
     rows = []
     for t in dict.fromkeys(p["test"] for p in pairs):
@@ -49,6 +73,7 @@ def agent_rows(pairs: list[dict[str, Any]], evaluation: dict[str, Any]) -> list[
                 "relay_failure": relay,
                 "strangers": n,
                 "steady": float(a["failure_rate"]) <= STEADY_MAX_FAILURE,
+                "buffers_lost": " ".join(str(x) for x in lost.get(t, [])),
             }
         )
     return rows
@@ -66,11 +91,20 @@ def agents_markdown(env: str, rows: list[dict[str, Any]]) -> str:
     ]
     for r in rows:
         relay = "-" if not math.isfinite(r["relay_failure"]) else f"{100 * r['relay_failure']:.1f}"
+        name = r["agent"] + (" †" if r.get("buffers_lost") else "")
         lines.append(
-            f"| {r['agent']} | {r['method']} | {100 * r['ordinary_failure']:.1f} | "
+            f"| {name} | {r['method']} | {100 * r['ordinary_failure']:.1f} | "
             f"{r['ordinary_return']:.0f} | {relay} | {r['strangers']} | "
             f"{'yes' if r['steady'] else 'no'} |"
         )
+    marked = [r for r in rows if r.get("buffers_lost")]
+    if marked:
+        lines += [
+            "",
+            "† training resumed with empty replay buffers (and STA pool) at env steps "
+            + "; ".join(f"{r['agent']}: {r['buffers_lost']}" for r in marked)
+            + ": not an uninterrupted run's agent.",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from relayjax.study.agents import agent_rows, agents_markdown, plot_agents
+from relayjax.study.agents import agent_rows, agents_markdown, buffers_lost, plot_agents
 from relayjax.study.claims import claim_numbers, claims_markdown, training_cost
 from relayjax.study.config import FAMILY_NAMES, StudyConfig
 from relayjax.study.paper_tables import beside_paper_markdown, table4
@@ -167,8 +167,17 @@ def _matrix_sections(
         ]
     claims = claim_numbers(pairs, t4, config.algos, evaluation, training_cost(runs))
     lines.append(claims_markdown(claims))
+    lost = buffers_lost(runs)
+    if lost:
+        lines += [
+            "**Resumed without buffers:** "
+            + ", ".join(f"{a} (at {', '.join(map(str, s))} env steps)" for a, s in lost.items())
+            + ": these agents' training went on with empty replay buffers (and STA pools) "
+            "after a resume on another machine; the tables above include them, marked † below.",
+            "",
+        ]
     if evaluation is not None:
-        rows = agent_rows(pairs, evaluation)
+        rows = agent_rows(pairs, evaluation, buffers_lost(runs))
         write_csv(out / "agents.csv", rows)
         (out / "agents.md").write_text(agents_markdown(env, rows))
         lines += ["## Test agents: their own falls against their relay falls", ""]
