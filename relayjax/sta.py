@@ -113,30 +113,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from relayjax import sta_pool
 from relayjax.envs import Env, Snapshot
 from relayjax.resets import EnvState, ResetPlan, Transition
+from relayjax.sta_pool import EVICTIONS, Pool
 
 ValueFn = Callable[[jax.Array], jax.Array]
 Layout = tuple[tuple[str, tuple[int, ...], str], ...]
 
 SCORES = ("sum", "avg")
 CHOICES = ("q_rate", "q")
-EVICTIONS = ("reservoir", "fifo")
 SNAPSHOT_FIELDS = tuple(f.name for f in dataclasses.fields(Snapshot))
-
-
-@struct.dataclass
-class Pool:
-    """The state pool S_STA, capacity C. Row i is in use iff i < size (rows fill in order; once
-    full, admitted states replace rows as `STASource.evict` says)."""
-
-    snap: Snapshot  # [C] (snap.obs [C, obs_size] is what value_fn sees)
-    score: jax.Array  # [C] float32
-    epoch: jax.Array  # [C] int32: epoch in which the row was admitted
-    step: jax.Array  # [C] int32: the seed's env steps (all its envs) when the row was admitted
-    size: jax.Array  # [] int32
-    ptr: jax.Array  # [] int32: next row to write ('fifo')
-    seen: jax.Array  # [] float32: states admitted so far, kept or not ('reservoir')
 
 
 @struct.dataclass
@@ -367,7 +354,7 @@ class STASource:
         zf = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
         zi = lambda *shape: jnp.zeros(shape, jnp.int32)  # noqa: E731
         return STAState(
-            pool=Pool(self._zeros((c,)), zf(c), zi(c), zi(c), zi(), zi(), zf()),
+            pool=sta_pool.empty(self._zeros((c,))),
             hist=History(
                 self._zeros((p,)),
                 zf(p),
@@ -542,8 +529,15 @@ class STASource:
             hist, state.pool, reward, trans, _after(jnp.ones((), bool), state.plan_token)
         )
         admit = _after(admit, read)  # the pool's writes after the re-scoring's reads too
-        pool = self._insert(
-            pool, cand_snap, cand_score, admit, state.epoch, c * b, state.omega_max, k_evict
+        pool = sta_pool.insert(
+            pool,
+            cand_snap,
+            cand_score,
+            admit,
+            state.epoch,
+            c * b,
+            sta_pool.Eviction(self.evict, self.gamma, state.omega_max),
+            k_evict,
         )
 
         # 5. scores of this epoch, for the next omega
@@ -599,7 +593,7 @@ class STASource:
             hit = (origin > 0) & (trans.ep_length == self.lam - 1) & (row_step == stamp)
             hit = _after(hit & gate, read)  # the scatter after its own gathers (see plan)
             raised = hit & (racc > row_score)
-            pos = _unique_rows(jnp.where(raised, row, cap), cap)
+            pos = sta_pool.unique_rows(jnp.where(raised, row, cap), cap)
             new = jnp.maximum(racc, row_score)
             pool = pool.replace(score=pool.score.at[pos].set(new, mode="drop"))
             rescored = jnp.sum(raised.astype(jnp.float32))
@@ -611,65 +605,6 @@ class STASource:
             racc=put(hist.racc, jnp.where(done, 0.0, racc)),
         )
         return hist, pool, rescored, read
-
-    def _insert(
-        self,
-        pool: Pool,
-        snap: Snapshot,
-        score: jax.Array,
-        admit: jax.Array,
-        epoch: jax.Array,
-        step: jax.Array,
-        omega_max: jax.Array,
-        key: jax.Array,
-    ) -> Pool:
-        """Write the admitted states [M] into the pool: free rows first; once full, 'fifo'
-        overwrites the oldest rows, 'reservoir' first the dead rows (score * gamma < omega_max:
-        omega_max never falls, so they can never be candidates again), then, for the n-th state
-        admitted in the run, a uniform row with probability C / n (reservoir sampling: every
-        state admitted so far is equally likely to be in the pool, old ones too)."""
-        cap = self.capacity
-        rank = jnp.cumsum(admit.astype(jnp.int32)) - 1
-        n_adm = jnp.sum(admit.astype(jnp.int32))
-        if self.evict == "fifo":
-            keep = admit & (rank < cap)  # more admissions than rows in one step: keep the first C
-            n_new = jnp.sum(keep.astype(jnp.int32))
-            pos = jnp.where(keep, (pool.ptr + rank) % cap, cap)  # cap = out of bounds: dropped
-            ptr = (pool.ptr + n_new) % cap
-        else:
-            pos = self._reservoir_rows(pool, admit, rank, omega_max, key)
-            ptr = pool.ptr
-        put = lambda buf, x: buf.at[pos].set(x.astype(buf.dtype), mode="drop")  # noqa: E731
-        return Pool(
-            snap=jax.tree.map(put, pool.snap, snap),
-            score=put(pool.score, score),
-            epoch=put(pool.epoch, jnp.broadcast_to(epoch, score.shape)),
-            step=put(pool.step, jnp.broadcast_to(step, score.shape)),
-            size=jnp.minimum(pool.size + n_adm, cap),
-            ptr=ptr,
-            seen=pool.seen + n_adm.astype(jnp.float32),
-        )
-
-    def _reservoir_rows(
-        self, pool: Pool, admit: jax.Array, rank: jax.Array, omega_max: jax.Array, key: jax.Array
-    ) -> jax.Array:
-        """Target row of each admitted state [M] for 'reservoir' (cap = not written)."""
-        cap = self.capacity
-        free = cap - pool.size
-        in_use = jnp.arange(cap) < pool.size
-        dead = in_use & (pool.score * self.gamma < omega_max)
-        dcum = jnp.cumsum(dead.astype(jnp.int32))
-        r_dead = rank - free  # rank among the states that find no free row
-        to_dead = admit & (r_dead >= 0) & (r_dead < dcum[-1])
-        dead_row = jnp.searchsorted(dcum, r_dead + 1, side="left").astype(jnp.int32)
-        n = pool.seen + rank.astype(jnp.float32) + 1.0  # this state is the n-th admitted
-        u = jax.random.uniform(key, admit.shape)
-        j = jnp.floor(u * n).astype(jnp.int32)  # uniform in [0, n): kept iff j < C
-        to_res = admit & (r_dead >= dcum[-1]) & (j < cap)
-        pos = jnp.where(admit & (rank < free), pool.size + rank, cap)
-        pos = jnp.where(to_dead, jnp.clip(dead_row, 0, cap - 1), pos)
-        pos = jnp.where(to_res, jnp.clip(j, 0, cap - 1), pos)
-        return _unique_rows(pos, cap)  # two states aiming at one row: the later one wins
 
     def _maybe_close_epoch(self, state: STAState, epoch_steps: int) -> STAState:
         end = (state.step % epoch_steps) == 0
@@ -717,23 +652,7 @@ class STASource:
             "sta_rescored": last.rescored,
             "sta_dropped": last.dropped,
             "sta_pool_seen": st.pool.seen,
-            **self.age_metrics(st),
-        }
-
-    def age_metrics(self, source_state: STAState) -> dict[str, jax.Array]:
-        """When the pool's rows were admitted, in the seed's env steps: the oldest row and the
-        median row (NaN while the pool is empty). A window of recent states has both near the
-        current step; a whole-run pool spreads them over training."""
-        pool = source_state.pool
-        when = pool.step.astype(jnp.float32)
-        in_use = jnp.arange(self.capacity) < pool.size
-        oldest = jnp.min(jnp.where(in_use, when, jnp.inf))
-        srt = jnp.sort(jnp.where(in_use, when, jnp.inf))
-        median = srt[jnp.maximum(pool.size - 1, 0) // 2]
-        empty = pool.size == 0
-        return {
-            "sta_pool_oldest_step": jnp.where(empty, jnp.nan, oldest),
-            "sta_pool_median_step": jnp.where(empty, jnp.nan, median),
+            **sta_pool.age_metrics(st.pool),
         }
 
     # ---------------------------------------------------------------- host-side helpers
@@ -770,14 +689,6 @@ def _after(mask: jax.Array, token: jax.Array) -> jax.Array:
     """mask, made data-dependent on `token` (see plan_and_update): |token| < -1 is never true,
     also for NaN, but XLA cannot fold it away."""
     return mask & ~(jnp.abs(token) < -1.0)
-
-
-def _unique_rows(pos: jax.Array, cap: int) -> jax.Array:
-    """Target rows [M] (cap = none) with every duplicate but the last one set to cap, so that
-    a scatter writes each row once (duplicate indices make a scatter's result unspecified)."""
-    order = jnp.arange(pos.shape[0], dtype=jnp.int32)
-    last = jnp.full((cap + 1,), -1, jnp.int32).at[pos].max(order)
-    return jnp.where(last[pos] == order, pos, cap)
 
 
 def _bcast(mask: jax.Array, x: jax.Array) -> jax.Array:

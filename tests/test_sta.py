@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from relayjax import checkpoint
+from relayjax import checkpoint, sta_pool
 from relayjax.envs import Snapshot
 from relayjax.resets import EnvState, Transition
 from relayjax.sta import STASource, masked_quantile
@@ -718,13 +718,13 @@ def test_reservoir_keeps_old_states_and_replaces_dead_rows_first():
 def test_age_metrics_of_a_hand_made_pool():
     src = source(capacity=8)
     st = src.init(jax.random.PRNGKey(0))
-    m = src.age_metrics(st)
+    m = sta_pool.age_metrics(st.pool)
     assert np.isnan(float(m["sta_pool_oldest_step"]))
     st = fill_pool(src, st, [1, 2, 3, 4, 5], [1.0] * 5, 0.0)
     st = st.replace(
         pool=st.pool.replace(step=st.pool.step.at[:5].set(jnp.array([50, 10, 40, 20, 30])))
     )
-    m = src.age_metrics(st)
+    m = sta_pool.age_metrics(st.pool)
     assert (float(m["sta_pool_oldest_step"]), float(m["sta_pool_median_step"])) == (10.0, 30.0)
 
 
