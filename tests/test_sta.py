@@ -572,6 +572,8 @@ STA_ARGV = [
     "--env", "hopper", "--algo", "sac", "--preset", "tiny", "--sta", "--evals", "0",
     "--quiet", "--no-tensorboard", "--sta-min-pool", "10", "--sta-epoch-env-steps", "40",
     "--sta-lambda", "5", "--pool-steps", "10", "--sta-history", "64", "--sta-capacity", "256",
+    # every state a candidate: a 10-step pool segment has no state past the authors' first 10
+    "--sta-sample-prob", "1", "--sta-skip-first", "0",
 ]  # fmt: skip
 for _k, _v in TINY.items():
     STA_ARGV += ["--set", f"{_k}={','.join(map(str, _v)) if isinstance(_v, tuple) else _v}"]

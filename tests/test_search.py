@@ -1,0 +1,59 @@
+"""relayjax.search on Hopper with the zoo's agents: from a SAC stranger's states, where its own
+PPO agent never falls within 100 steps, the search finds states where it does while the SAC
+stranger survives them, and writes a state file every tool reads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relayjax import checkpoint, naive, relay, search
+from relayjax.envs import make_env
+from relayjax.relay import RelayResult
+
+SEARCH_ARGV = [
+    "--test", "zoo:hopper/ppo_s200", "--reference", "zoo:hopper/sac_s1",
+    "--seeds", "zoo:hopper/sac_s1", "--max-seeds", "8", "--length", "100",
+    "--perturb-steps", "10", "--epsilon", "0.5", "--candidates", "8", "--iterations", "2",
+]  # fmt: skip
+
+
+def test_config_errors_and_the_score():
+    with pytest.raises(ValueError, match="search epsilon = 0.0 is out of range"):
+        search.SearchConfig(epsilon=0.0)
+    with pytest.raises(ValueError, match="search candidates = 1"):
+        search.SearchConfig(candidates=1)
+    assert search.SearchConfig(candidates=32, elite_frac=0.125).elites == 4
+
+    def result(term, length, ret):
+        z = np.zeros((1, 3))
+        return RelayResult(np.array(term), np.array(length), np.array(ret, float), z, z, (10,))
+
+    test = result([True, True, False, False], [3, 8, 10, 10], [1.0, 2.0, 50.0, 20.0])
+    ref = result([False, False, False, True], [10] * 4, [9.0] * 4)
+    s = search._score(test, ref, np.array([True, True, True, True]), 10)
+    # an earlier failure beats a later one, any failure beats surviving, a lower return beats
+    # a higher one, and a state the reference fell from is out
+    assert s[0] > s[1] > s[2] and s[3] == -np.inf
+
+
+@pytest.mark.slow
+def test_search_finds_states_the_test_agent_fails_from_and_the_reference_survives(tmp_path):
+    out = tmp_path / "searched.npz"
+    assert search.main(SEARCH_ARGV + ["--out", str(out)]) == 0
+    env = make_env("hopper")
+    states = relay.load_states(out, env)
+    meta = states.meta
+    assert meta["source"] == "relayjax.search" and meta["search_test"] == "ppo_s200"
+    assert meta["seeds_test_failure_rate"] == 0.0  # it stands from every seed itself
+    assert len(states) >= 1  # ... but not from every state near them
+    # the constraint, on every returned state: the reference's own replay of them passed
+    assert states.passed.all() and meta["reference_failure_rate"] == 0.0
+    test = checkpoint.load_policy(checkpoint.find_policies(["zoo:hopper/ppo_s200"])[0])
+    ref = checkpoint.load_policy(checkpoint.find_policies(["zoo:hopper/sac_s1"])[0])
+    again = relay.relay_evaluate([test, ref], states.snapshots, 100, env=env)
+    assert again[0].terminated.all() and not again[1].terminated.any()
+    assert list(again[0].length) == meta["test_failure_step"]
+    # the naive method's pool (a reset source built from searched states) takes the file
+    src = naive.NaiveSource.from_files(env, [out], eta=1.0, p0=0.9, segment_steps=100)
+    assert src.describe()
