@@ -176,7 +176,9 @@ class NaiveSource:
         """The pool from relay state files (`relayjax.relay.load_states`), one per agent."""
         from relayjax.relay import load_states
 
-        return cls.from_state_sets(env, [load_states(p) for p in paths], eta, p0, segment_steps)
+        return cls.from_state_sets(
+            env, [load_states(p, env) for p in paths], eta, p0, segment_steps
+        )
 
     def describe(self) -> str:
         kb = sum(np.asarray(x).nbytes for x in jax.tree.leaves(self.pool)) / 1024

@@ -53,7 +53,9 @@ C = number of checkpoints (`Protocol.checkpoints`, the sorted union of lengths a
                                 protocol (all numbers), n_states, n_candidates_dropped,
                                 reference_failure_rate, flagged, flag_reason, checkpoints
 
-`load_states(path)` returns a `StateSet`; `StateSet.snapshots` is the batched Snapshot.
+`load_states(path, env=None)` returns a `StateSet`; `StateSet.snapshots` is the batched Snapshot.
+It checks the file where it is read (opens, fields present, rows agree, snapshots finite, and
+with `env` the env's name and shapes), raising a one-line ValueError naming file and field.
 
 How it runs
 -----------
@@ -105,7 +107,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import atomic, checkpoint, rollout, sharding
+from relayjax import atomic, checkpoint, rollout, sharding, statecheck
 from relayjax.checkpoint import Policy, PolicyStack
 from relayjax.envs import Env, Snapshot, make_env, snapshot
 
@@ -379,25 +381,46 @@ def save_states(path: str | os.PathLike, states: StateSet) -> Path:
     return path
 
 
-def load_states(path: str | os.PathLike) -> StateSet:
-    """Read a state file written by `save_states` (e.g. for the naive method's pool)."""
+# the fields of a state file, by what their rows count (see the module docstring)
+_PER_STATE = ("episode", "time", "rewards_after")
+_PER_EPISODE = ("episode_returns", "episode_lengths", "kept")
+_REFERENCE = ("ref_terminated", "ref_length", "ref_return", "passed")
+_REFERENCE_AT = ("ref_ret_at", "ref_ret_through_at")
+
+
+def load_states(path: str | os.PathLike, env: Env | None = None) -> StateSet:
+    """Read a state file written by `save_states` (e.g. for the naive method's pool), checked
+    where it is read: it opens, its fields are present, their rows agree, the snapshots are
+    finite, and (with `env`) of that env's shapes. Errors are one-line ValueErrors naming the
+    file and the field (FileNotFoundError where there is none)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no state file at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(str(arrays.pop("meta")))
-    except Exception as e:  # noqa: BLE001 - any decoding failure means "not our format"
-        raise ValueError(f"{path} is not a relayjax state file ({e})") from None
+    where = str(path)
+    arrays = statecheck.read_npz(path, "relayjax state file")
+    meta = statecheck.read_meta(arrays, where, f"JSON with format {STATES_FORMAT!r}")
     if meta.get("format") != STATES_FORMAT:
-        raise ValueError(f"{path}: format {meta.get('format')!r}, expected {STATES_FORMAT!r}")
-    snaps = Snapshot.from_numpy(arrays, SNAP_PREFIX)
-    snaps = jax.tree.map(np.asarray, snaps)
+        raise ValueError(f"{where}: format {meta.get('format')!r}, expected {STATES_FORMAT!r}")
+    snap_fields = [SNAP_PREFIX + f.name for f in dataclasses.fields(Snapshot)]
+    statecheck.require(arrays, snap_fields + list(_PER_STATE + _PER_EPISODE), where)
+    statecheck.same_rows(arrays, snap_fields + list(_PER_STATE + _REFERENCE), where)
+    statecheck.same_rows(arrays, _PER_EPISODE, where)
+    for name in snap_fields:
+        statecheck.check_field(arrays[name], name, where)
     reference = None
     if "ref_terminated" in arrays:
+        statecheck.require(arrays, _REFERENCE + _REFERENCE_AT, where)
+        if not isinstance(meta.get("checkpoints"), list) or not meta["checkpoints"]:
+            raise ValueError(f"{where}: meta has no 'checkpoints' list for its reference replay")
+        want = (len(meta["checkpoints"]), len(arrays["ref_terminated"]))  # [C, n]
+        for k in _REFERENCE_AT:
+            if arrays[k].shape != want:
+                raise ValueError(f"{where}: field {k!r} has shape {arrays[k].shape}; need {want}")
         arrays["ref_ret"] = arrays.pop("ref_return")
         reference = RelayResult.from_arrays(arrays, meta["checkpoints"], "ref_")
+    snaps = jax.tree.map(np.asarray, Snapshot.from_numpy(arrays, SNAP_PREFIX))
+    if env is not None:
+        if meta.get("env") not in (None, env.name):
+            raise ValueError(f"{where}: states of env {meta.get('env')!r}, not {env.name!r}")
+        check_states(env, snaps, where)
     return StateSet(
         snapshots=snaps,
         episode=arrays["episode"],
@@ -748,26 +771,31 @@ def _check_fits(env: Env, meta: dict[str, Any], name: str) -> None:
         raise ValueError(f"policy {name}: action_size = {got!r}, env has {env.action_size}")
 
 
-def _check_states(env: Env, snaps: Snapshot) -> None:
-    # Shapes from the model's sizes (the layout of relayjax.envs.Snapshot), not from
-    # env.snapshot_spec(), which traces a reset: seconds per call on a CPU.
+def snapshot_shapes(env: Env) -> dict[str, tuple[int, ...]]:
+    """Each Snapshot field's shape per state for the env. From the model's sizes (the layout of
+    relayjax.envs.Snapshot), not from env.snapshot_spec(), which traces a reset: seconds per
+    call on a CPU."""
     sys_ = env.brax_env.sys
     nb = int(sys_.nbody) - 1
-    want = {
-        "qpos": (sys_.nq,),
-        "qvel": (sys_.nv,),
-        "ctrl": (sys_.nu,),
-        "qacc_warmstart": (sys_.nv,),
+    return {
+        "qpos": (int(sys_.nq),),
+        "qvel": (int(sys_.nv),),
+        "ctrl": (int(sys_.nu),),
+        "qacc_warmstart": (int(sys_.nv),),
         "xpos": (nb, 3),
         "xquat": (nb, 4),
         "obs": (env_obs_size(env),),
         "t": (),
     }
-    for name, shape in want.items():
+
+
+def check_states(env: Env, snaps: Snapshot, where: str = "states") -> None:
+    """Snapshots [n] of the env's shapes; `where` (a file) is named in the error."""
+    for name, shape in snapshot_shapes(env).items():
         got = tuple(np.shape(getattr(snaps, name))[1:])
-        if got != tuple(int(d) for d in shape):
+        if got != shape:
             raise ValueError(
-                f"states: {name} has shape {got} per state; env {env.name} has {shape}"
+                f"{where}: field {name} has shape {got} per state; env {env.name} has {shape}"
             )
 
 
@@ -815,14 +843,14 @@ def iter_relay_chunks(
         if len(states) != p:
             raise ValueError(f"{len(states)} state sets for {p} agents; need one per agent")
         for s in states:
-            _check_states(env, s)
+            check_states(env, s)
         sizes = [len(s) for s in states]
         n = max(sizes)
         # an agent with no states of its own runs padding rows (another agent's), sliced off
         filler = next((s for s in states if len(s)), states[0])
         arrays = [_snap_numpy(s if len(s) else filler) for s in states]
     else:
-        _check_states(env, states)
+        check_states(env, states)
         arrays = [_snap_numpy(states)]
         n = len(states)
     if n == 0:

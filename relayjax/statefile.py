@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import atomic, relay
+from relayjax import atomic, relay, statecheck
 from relayjax.envs import Env, Snapshot, make_env
 from relayjax.relay import StateSet
 
@@ -62,18 +62,7 @@ OPTIONAL = ("qacc_warmstart", "xpos", "xquat")
 
 def field_shapes(env: Env) -> dict[str, tuple[int, ...]]:
     """Each field's shape per state for the env (from the model's sizes: no tracing)."""
-    sys_ = env.brax_env.sys
-    nb = int(sys_.nbody) - 1
-    return {
-        "qpos": (int(sys_.nq),),
-        "qvel": (int(sys_.nv),),
-        "ctrl": (int(sys_.nu),),
-        "obs": (relay.env_obs_size(env),),
-        "t": (),
-        "qacc_warmstart": (int(sys_.nv),),
-        "xpos": (nb, 3),
-        "xquat": (nb, 4),
-    }
+    return relay.snapshot_shapes(env)
 
 
 def save(
@@ -103,20 +92,8 @@ def save(
 
 
 def _read(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    if not path.is_file():
-        raise FileNotFoundError(f"no state file at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any decoding failure: not an npz
-        raise ValueError(f"{path}: not an .npz state file ({e})") from None
-    if "meta" not in arrays:
-        raise ValueError(f"{path}: missing field 'meta' (JSON with format {FORMAT!r} and env)")
-    try:
-        meta = json.loads(str(arrays.pop("meta")))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: field 'meta' is not JSON ({e})") from None
-    return arrays, meta
+    arrays = statecheck.read_npz(path, "state file")
+    return arrays, statecheck.read_meta(arrays, str(path), f"JSON with format {FORMAT!r} and env")
 
 
 def validate(arrays: dict[str, np.ndarray], meta: dict[str, Any], env: Env, where: str) -> int:
@@ -126,9 +103,7 @@ def validate(arrays: dict[str, np.ndarray], meta: dict[str, Any], env: Env, wher
         raise ValueError(f"{where}: format {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("env") != env.name:
         raise ValueError(f"{where}: states of env {meta.get('env')!r}, not {env.name!r}")
-    missing = [k for k in REQUIRED if k not in arrays]
-    if missing:
-        raise ValueError(f"{where}: missing field {missing[0]!r} (required: {', '.join(REQUIRED)})")
+    statecheck.require(arrays, REQUIRED, where)
     unknown = sorted(set(arrays) - set(REQUIRED) - set(OPTIONAL))
     if unknown:
         raise ValueError(
@@ -140,20 +115,7 @@ def validate(arrays: dict[str, np.ndarray], meta: dict[str, Any], env: Env, wher
     for name, shape in field_shapes(env).items():
         if name not in arrays:
             continue
-        a = arrays[name]
-        if a.shape != (n,) + shape:
-            raise ValueError(
-                f"{where}: field {name!r} has shape {a.shape}; env {env.name} needs "
-                f"{(n,) + shape} (n = {n} states)"
-            )
-        if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
-            raise ValueError(f"{where}: field {name!r} has dtype {a.dtype}; need numbers")
-        bad = ~np.isfinite(a.reshape(n, -1).astype(np.float64)).all(1)
-        if bad.any():
-            raise ValueError(
-                f"{where}: field {name!r} has non-finite values in {int(bad.sum())} state(s), "
-                f"the first state {int(np.argmax(bad))}"
-            )
+        statecheck.check_field(arrays[name], name, where, (n,) + shape, env.name)
     if (np.asarray(arrays["t"]) < 0).any():
         raise ValueError(f"{where}: field 't' has negative steps")
     return n
@@ -203,10 +165,7 @@ def load_any(path: str | os.PathLike, env: Env) -> Snapshot:
     against the env."""
     if is_neutral(path):
         return load(path, env)
-    s = relay.load_states(path)
-    if s.meta.get("env") not in (None, env.name):
-        raise ValueError(f"{path}: states of env {s.meta.get('env')!r}, not {env.name!r}")
-    return s.snapshots
+    return relay.load_states(path, env).snapshots
 
 
 def export(src: str | os.PathLike | StateSet, dst: str | os.PathLike) -> Path:

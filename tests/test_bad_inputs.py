@@ -5,13 +5,16 @@ tiny config, so their programs come from the compile cache."""
 import errno
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from flax import serialization
 
-from relayjax import checkpoint, evaluate, nonfinite, outputs, relay_matrix, train
+from relayjax import checkpoint, evaluate, nonfinite, outputs, relay, relay_matrix, statefile, train
+from relayjax.envs import make_env
+from relayjax.naive import NaiveSource
 
 pytestmark = pytest.mark.cheap_compile
 
@@ -307,3 +310,79 @@ def test_damaged_protocol_file_is_named(tmp_path, capsys):
     assert relay_matrix.main([str(tmp_path), "--protocol", str(p), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "protocol.json: not valid json" in err and "\n" not in err
+
+
+# --------------------------------------------------------------------------------------------
+# state files (relayjax's own format), checked where they are read
+
+ZOO_STATES = sorted((Path(relay.__file__).parent / "zoo" / "hopper" / "states").glob("sac_*.npz"))
+
+
+def _state_arrays():
+    with np.load(ZOO_STATES[0], allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _rows_cut(a):
+    a["episode"] = a["episode"][:-1]
+    return a
+
+
+def _nan_qpos(a):
+    a["snap_qpos"] = a["snap_qpos"].copy()
+    a["snap_qpos"][2, 1] = np.nan
+    return a
+
+
+@pytest.mark.parametrize(
+    "damage, words",
+    [
+        (b"garbage, not a zip", ["not a relayjax state file, damaged or not an .npz"]),
+        ("truncated", ["not a relayjax state file, damaged or not an .npz"]),
+        (lambda a: {k: v for k, v in a.items() if k != "snap_qvel"}, ["missing field 'snap_qvel'"]),
+        (lambda a: {k: v for k, v in a.items() if k != "meta"}, ["missing field 'meta'"]),
+        (_nan_qpos, ["field 'snap_qpos' has non-finite values in 1 state(s), the first state 2"]),
+        (_rows_cut, ["field 'episode' has", "rows, field 'snap_qpos' has"]),
+    ],
+)
+def test_a_bad_state_file_is_one_line_naming_file_and_field(tmp_path, damage, words):
+    path = tmp_path / "bad.npz"
+    if isinstance(damage, bytes):
+        path.write_bytes(damage)
+    elif damage == "truncated":
+        path.write_bytes(ZOO_STATES[0].read_bytes()[:5000])
+    else:
+        np.savez(path, **damage(_state_arrays()))
+    with pytest.raises(ValueError) as e:
+        relay.load_states(path)
+    text = str(e.value)
+    assert text.startswith(f"{path}: ") and "\n" not in text, text
+    for w in words:
+        assert w in text, text
+
+
+def test_state_files_are_checked_against_the_env_by_every_reader(tmp_path):
+    hopper = make_env("hopper")
+    for f in ZOO_STATES:  # the shipped files still load, and fit their env
+        assert len(relay.load_states(f, hopper)) > 0
+    a = _state_arrays()
+    a["snap_qpos"] = a["snap_qpos"][:, :3]
+    path = tmp_path / "narrow.npz"
+    np.savez(path, **a)
+    relay.load_states(path)  # consistent in itself; only the env can tell
+    want = f"{path}: field qpos has shape (3,) per state; env hopper has (6,)"
+    readers = [
+        lambda: relay.load_states(path, hopper),
+        lambda: statefile.load_any(path, hopper),
+        lambda: NaiveSource.from_files(hopper, [ZOO_STATES[0], path]),
+    ]
+    for read in readers:
+        with pytest.raises(ValueError) as e:
+            read()
+        assert str(e.value) == want
+    a = _state_arrays()
+    meta = json.loads(str(a["meta"]))
+    a["meta"] = np.array(json.dumps({**meta, "env": "walker2d"}))
+    np.savez(path, **a)
+    with pytest.raises(ValueError, match=f"{path}: states of env 'walker2d', not 'hopper'"):
+        relay.load_states(path, hopper)

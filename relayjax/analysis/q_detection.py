@@ -424,7 +424,7 @@ def detect_from_matrix(
             p = rm.states_path(d, a, env, protocol)
             if not p.is_file():
                 return None
-            sets[a.label] = relay.load_states(p)
+            sets[a.label] = relay.load_states(p, env)
         return sets[a.label]
 
     pairs: list[PairRecord] = []
@@ -438,11 +438,7 @@ def detect_from_matrix(
             st = states_of(s)
             if not p.is_file() or st is None:
                 continue
-            with np.load(p, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-            meta = json.loads(str(arrays["meta"]))
-            res = RelayResult.from_arrays(arrays, meta["checkpoints"])
-            idx = arrays["state_index"]
+            idx, res = rm.load_pair(p)
             values = q_values(t.policy, np.asarray(st.snapshots.obs)[idx], max_batch)
             pairs.append(
                 _pair_record(s.label, s.group, t.policy, t.label, tg, st, idx, res, values)
@@ -467,7 +463,7 @@ def _own_states(
     if cache is not None:
         path = Path(cache) / f"{a.sha256[:16]}.{protocol.states_digest(env.name)}.npz"
         if path.is_file():
-            return relay.load_states(path)
+            return relay.load_states(path, env)
     prov = [{"policy_file": str(a.path), "policy_sha256": a.sha256}]
     st = relay.controllable_states(
         [a.policy], protocol, env=env, provenance=prov, max_batch=max_batch

@@ -36,7 +36,7 @@ def tsne_from_matrix(
         for a in (a for a in agents if a.stranger and a.group == g):
             p = relay_matrix.states_path(mdir, a, env, protocol)
             if p.is_file():
-                sets.append((a, relay.load_states(p)))
+                sets.append((a, relay.load_states(p, env)))
         chosen += best_strangers(sets, per_group)
     if not chosen:
         raise ValueError(f"no stranger states in {mdir / 'states'}")

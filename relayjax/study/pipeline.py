@@ -289,7 +289,7 @@ class Study:
         files = sorted(f for f in files if f.is_file())
         if not files:
             raise FileNotFoundError(f"no SAC state files in {self.mdir / 'states'}; run matrix")
-        good = [f for f in files if not relay.load_states(f).flagged]
+        good = [f for f in files if not relay.load_states(f, env).flagged]
         ranked = good + [f for f in files if f not in good]
         n_a = self.config.naive_agents
         if n_a and n_a > len(ranked):
