@@ -27,6 +27,9 @@ Output in --out:
 Resumable: a state file is keyed by the stranger's file hash and the protocol; a pair result by
 both agents' file hashes and the protocol. Both are written atomically as soon as they are done,
 so a killed run continues where it stopped, losing at most the pairs of the chunk in flight.
+A cached file that does not read back (damaged on disk, or not of this env) is moved aside, to
+pairs.damaged/ or states.damaged/ beside its folder, with a one-line warning naming it, and
+computed again.
 A state file that ships with a policy (in `states/` beside it, named as in the cache: the zoo's
 agents have theirs, `relayjax.zoo.add_states`) is taken instead of playing the stranger's
 episodes; `--protocol zoo:ENV` (or an earlier run's --out) sets the protocol it was made with.
@@ -217,6 +220,9 @@ def _save_pair(
     atomic.savez(path, arrays)
 
 
+_PAIR_HINT = "; delete it and rerun to play the pair again"
+
+
 def load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
     """A cached pair file: the stranger's state indices the test agent played [S] and its
     relay results on them; ValueError naming the file where it is damaged."""
@@ -227,9 +233,41 @@ def load_pair(path: Path) -> tuple[np.ndarray, RelayResult]:
         return arrays["state_index"], RelayResult.from_arrays(arrays, meta["checkpoints"])
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
         why = " ".join(str(e).split()) or type(e).__name__
-        raise ValueError(
-            f"{path}: damaged cached pair ({why}); delete it and rerun to play the pair again"
-        ) from None
+        raise ValueError(f"{path}: damaged cached pair ({why}){_PAIR_HINT}") from None
+
+
+def set_aside(path: Path, why: str, log: Callable[[str], None]) -> Path:
+    """Moves a damaged cache file into `<its folder>.damaged/` beside its folder (kept for a
+    look, out of the cache's way) and logs one line naming it; returns where it went."""
+    dst = path.parent.with_name(path.parent.name + ".damaged") / path.name
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(path, dst)
+    log(f"warning: {' '.join(why.split())}; moved to {dst}, computing it again")
+    return dst
+
+
+def _cached_pair_ok(path: Path, log: Callable[[str], None]) -> bool:
+    """Whether a readable pair result is cached at `path`; a damaged one is set aside."""
+    if not path.is_file():
+        return False
+    try:
+        load_pair(path)
+    except ValueError as e:
+        set_aside(path, str(e).removesuffix(_PAIR_HINT), log)
+        return False
+    return True
+
+
+def _cached_states(path: Path, env: Env, log: Callable[[str], None]) -> StateSet | None:
+    """The cached state file at `path`, None where there is none; a damaged one (unreadable, or
+    not of this env) is set aside, to be generated again."""
+    if not path.is_file():
+        return None
+    try:
+        return relay.load_states(path, env)
+    except ValueError as e:
+        set_aside(path, f"damaged cached states: {e}", log)
+        return None
 
 
 def _pad_list(items: list, size: int) -> list:
@@ -272,9 +310,9 @@ def _ensure_states(
             shipped = _copy_shipped_states(part, paths, env, protocol)
             if shipped:
                 log(f"states of {shipped} stranger(s) from state files beside their policies")
-            if all(p.is_file() for p in paths):
-                for a, p in zip(part, paths, strict=True):
-                    sets[a.sha256] = relay.load_states(p)
+            cached = [_cached_states(p, env, log) for p in paths]
+            if all(c is not None for c in cached):
+                sets.update((a.sha256, c) for a, c in zip(part, cached, strict=True))
                 continue
             log(f"generating controllable states for {len(part)} stranger(s)")
             digests = [checkpoint.params_sha256(a.policy) for a in part]
@@ -316,9 +354,11 @@ def _ensure_states(
             t = time.perf_counter()
             replayed = relay.reference_replay(env, padded, sets_in, protocol, chunk_of[arch])
             timings["replay_s"] = timings.get("replay_s", 0.0) + time.perf_counter() - t
-            for a, s, p, d in zip(part, replayed[: len(part)], paths, digests, strict=True):
-                if p.is_file():
-                    sets[a.sha256] = relay.load_states(p)
+            for a, s, p, d, c in zip(
+                part, replayed[: len(part)], paths, digests, cached, strict=True
+            ):
+                if c is not None:  # the part's other strangers are kept as they were cached
+                    sets[a.sha256] = c
                     continue
                 relay.stamp_provenance(
                     s,
@@ -348,7 +388,7 @@ def _copy_shipped_states(part: list[Agent], paths: list[Path], env: Env, protoco
         src = shipped_states_path(a, env, protocol)
         if p.is_file() or not src.is_file():
             continue
-        s = relay.load_states(src)
+        s = relay.load_states(src, env)
         if s.meta.get("policy_sha256") != a.sha256:
             raise ValueError(f"{src}: a state file of another policy than {a.path}")
         s.meta["policy_file"] = str(a.path)
@@ -598,14 +638,16 @@ def relay_matrix(
             stack_agents = group[lo : lo + size]
             missing: dict[str, list[Agent]] = {}
             for s in pool:
-                m = [
-                    t
-                    for t in stack_agents
-                    if t is not s and not pair_path(out, s, t, env, protocol).is_file()
-                ]
+                m = []
+                for t in stack_agents:
+                    path = pair_path(out, s, t, env, protocol)
+                    # a damaged cached pair is set aside and played again; a missing self pair
+                    # is not (it is only a check of replay noise, written with the others)
+                    if (t is not s or path.is_file()) and not _cached_pair_ok(path, log):
+                        m.append(t)
                 if m:
                     missing[s.sha256] = m
-                    n_pending += len(m)
+                    n_pending += sum(t is not s for t in m)
             if missing:
                 jobs.append((arch, stack_agents, pool, missing))
 

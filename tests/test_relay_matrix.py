@@ -8,6 +8,7 @@ test-only. Shapes match test_relay.py, so the two files share compiled programs.
 
 import csv
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -200,6 +201,34 @@ def test_resume_after_a_kill_gives_the_same_matrix(agent_dirs, full_run, tmp_pat
     again = relay_matrix.relay_matrix([run_dir], tmp_path, PROTO, **kwargs)
     assert _numbers(tmp_path / "pairs.csv") == _numbers(full_run / "pairs.csv")
     np.testing.assert_array_equal(again.failure.mean, res.failure.mean)
+
+
+def test_damaged_cache_files_are_set_aside_and_computed_again(agent_dirs, full_run, tmp_path):
+    run_dir, tiny = agent_dirs
+    out = tmp_path / "out"
+    for sub in ("states", "pairs"):
+        shutil.copytree(full_run / sub, out / sub)
+    sac1 = relay.file_sha256(run_dir / "policies" / "sac_stand1.policy")[:16]
+    zero = relay.file_sha256(run_dir / "policies" / "td3_zero1.policy")[:16]
+    pair = next((out / "pairs").glob(f"{sac1}-{zero}-*.npz"))
+    pair.write_bytes(b"garbage, not a zip")
+    states = next((out / "states").glob("sac_stand1.*.npz"))
+    states.write_bytes(states.read_bytes()[:1000])  # truncated
+    logs, later = [], []
+    kwargs = dict(test_only=[tiny], max_batch=64, progress=False, log=logs.append)
+    res = relay_matrix.relay_matrix(
+        [run_dir], out, PROTO, on_pair_done=lambda s, t: later.append((s, t)), **kwargs
+    )
+    # each damaged file: one warning naming it, moved aside, computed again; nothing else ran
+    for f, kind in ((pair, "pairs"), (states, "states")):
+        warned = [m for m in logs if m.startswith("warning: ") and str(f) in m]
+        assert len(warned) == 1 and "\n" not in warned[0], logs
+        assert (out / f"{kind}.damaged" / f.name).is_file() and f.is_file()
+    assert later == [("sac_stand1", "td3_zero1")]
+    relay.load_states(states)
+    relay_matrix.load_pair(pair)
+    assert _numbers(out / "pairs.csv") == _numbers(full_run / "pairs.csv")
+    assert res.failure.cell(0, 2) == "50.0 ± 50.0"
 
 
 def _numbers(path):
