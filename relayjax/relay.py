@@ -395,6 +395,8 @@ def load_states(path: str | os.PathLike, env: Env | None = None) -> StateSet:
     file and the field (FileNotFoundError where there is none)."""
     path = Path(path)
     where = str(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no state file at {path}")
     arrays = statecheck.read_npz(path, "relayjax state file")
     meta = statecheck.read_meta(arrays, where, f"JSON with format {STATES_FORMAT!r}")
     if meta.get("format") != STATES_FORMAT:
