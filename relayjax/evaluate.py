@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from relayjax import checkpoint, compile_cache, outputs, rollout, tables
+from relayjax import checkpoint, compile_cache, external, outputs, rollout, tables
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env
 from relayjax.relay_matrix import group_sort_key, load_agents, parse_group_by
@@ -64,7 +64,7 @@ class AgentEval:
     label: str
     group: str
     path: str
-    sha256: str  # of the policy file
+    sha256: str  # the policy file's (an external agent's: relayjax.external.load_spec)
     meta: dict[str, Any]
     returns: np.ndarray  # [E] float32
     lengths: np.ndarray  # [E] int32
@@ -90,6 +90,7 @@ class AgentEval:
             "train_eval_episodes": int(self.meta.get("eval_episodes", 0) or 0),
             "path": self.path,
             "sha256": self.sha256,
+            **external.provenance(self.meta, self.path, self.sha256),
             "device": self.device,
         }
 

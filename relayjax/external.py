@@ -31,7 +31,10 @@ On the command line (`relay_matrix`, `evaluate`) an agent spec names an external
                                  Policy from one of the adapters here.
 Its provenance: the agent's `path` is the spec, its sha256 that of the params file (brax) or of
 the module's source file with the function's name, combined with the params' hash
-(`checkpoint.params_sha256`), so a relay matrix's cache keys change when either does.
+(`checkpoint.params_sha256`), so a relay matrix's cache keys change when either does. The
+policy's meta records the spec (`source`), its kind (`source_kind`: brax-ppo, brax-sac or
+"module factory"), the file it came from (`source_file`: the params file or the factory's
+module) and that file's own sha256 (`source_sha256`; None for a module without a file).
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ from relayjax.envs import Env, Snapshot, make_env
 from relayjax.relay import RelayResult, StateSet
 
 BRAX_KINDS = ("brax-ppo", "brax-sac")
+FACTORY_KIND = "module factory"  # the `source_kind` of a MODULE:FUNCTION / FILE.py:FUNCTION spec
+RELAYJAX_KIND = "relayjax policy"  # `provenance`'s kind of an agent from a .policy file
 # brax's defaults (make_ppo_networks / make_sac_networks)
 BRAX_ACTIVATION = {"brax-ppo": "swish", "brax-sac": "relu"}
 ACTIVATIONS = ("relu", "swish", "silu", "tanh", "elu", "gelu")
@@ -403,15 +408,33 @@ def load_spec(spec: str, env: Env) -> tuple[Policy, str]:
     kind, _, rest = str(spec).partition(":")
     if kind in BRAX_KINDS:
         pol = load_brax(kind, rest, env)
-        source = relay.file_sha256(rest)
+        file, file_sha = rest, relay.file_sha256(rest)
+        source = file_sha
     else:
-        pol, source = _from_factory(spec, env)
-    pol.meta["source"] = str(spec)
+        pol, source, file, file_sha = _from_factory(spec, env)
+        kind = FACTORY_KIND
+    pol.meta.update(source=str(spec), source_kind=kind, source_file=file, source_sha256=file_sha)
     h = hashlib.sha256(f"{source}:{checkpoint.params_sha256(pol)}".encode()).hexdigest()
     return pol, h
 
 
-def _from_factory(spec: str, env: Env) -> tuple[Policy, str]:
+def provenance(meta: dict[str, Any], path: str | os.PathLike, sha256: str) -> dict[str, Any]:
+    """Where an agent came from, as the CLIs' outputs record it: `kind` (RELAYJAX_KIND, or an
+    external spec's: brax-ppo, brax-sac, FACTORY_KIND), `source_file` (the policy file, the brax
+    params file, the factory's module) and `source_sha256` (that file's own sha256). `path`
+    and `sha256`: the agent's file or spec and its identity (a policy file's sha256 is both)."""
+    if not meta.get("external"):
+        return {"kind": RELAYJAX_KIND, "source_file": str(path), "source_sha256": sha256}
+    return {
+        "kind": meta.get("source_kind", "external"),
+        "source_file": meta.get("source_file"),
+        "source_sha256": meta.get("source_sha256"),
+    }
+
+
+def _from_factory(spec: str, env: Env) -> tuple[Policy, str, str | None, str | None]:
+    """(the factory's Policy, its source id, its module's file and that file's sha256; None
+    for a module without a file)."""
     m = _FACTORY.match(spec)
     if m is None:
         raise ValueError(f"{spec}: not MODULE:FUNCTION or FILE.py:FUNCTION")
@@ -448,5 +471,5 @@ def _from_factory(spec: str, env: Env) -> tuple[Policy, str]:
             "or a Policy (relayjax.external's adapters)"
         )
     file = prov["file"]
-    source = relay.file_sha256(file) if file and os.path.isfile(file) else spec
-    return pol, f"{source}:{fn_name}"
+    file_sha = relay.file_sha256(file) if file and os.path.isfile(file) else None
+    return pol, f"{file_sha or spec}:{fn_name}", file, file_sha

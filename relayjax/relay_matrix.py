@@ -20,7 +20,9 @@ Output in --out:
   matrix_return.{md,tex,csv}    mean L-step return, same layout
   matrix_variants.{md,csv}      failure (%) for every L' and every return threshold
   heatmap_failure.png   the failure matrix as a heatmap
-  summary.json          protocol, agents, flagged strangers, timings
+  summary.json          protocol, flagged strangers, timings, and "agents": each agent's label,
+                        kind (relayjax policy, brax-ppo, brax-sac, module factory), file or
+                        spec, sha256, and the file it came from with that file's sha256
   states/*.npz          state files (cache; `relayjax.relay.load_states`)
   pairs/*.npz           per-pair per-state results (cache)
 
@@ -90,6 +92,19 @@ class Agent:
     @property
     def key(self) -> str:
         return self.sha256[:16]
+
+    def provenance(self) -> dict[str, Any]:
+        """What summary.json's "agents" records of the agent: label, group, whether a stranger,
+        file (or spec), sha256 (its identity in the caches), and `external.provenance`'s kind
+        and source file with that file's own sha256."""
+        return {
+            "label": self.label,
+            "group": self.group,
+            "stranger": self.stranger,
+            "file": str(self.path),
+            "sha256": self.sha256,
+            **external.provenance(self.policy.meta, self.path, self.sha256),
+        }
 
 
 def group_sort_key(group: str) -> tuple:
@@ -434,6 +449,7 @@ class MatrixResult:
     returns: Table
     variants: list[Table]
     timings: dict[str, float]
+    agents: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # Agent.provenance
 
     def pair(self, stranger: str, test: str) -> dict[str, Any]:
         for p in self.pairs:
@@ -472,6 +488,7 @@ class MatrixResult:
             "flagged": [s["stranger"] for s in self.strangers if s["flagged"]],
             "excluded": [s["stranger"] for s in self.strangers if not s["included"]],
             "n_pairs": sum(not p["self"] for p in self.pairs),
+            "agents": self.agents,
             "timings_s": self.timings,
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
@@ -745,7 +762,10 @@ def _collect(
         )
         for thr in protocol.thresholds
     ]
-    return MatrixResult(protocol, env.name, pairs, stranger_rows, failure, returns, variants, {})
+    provenance = [a.provenance() for a in agents]
+    return MatrixResult(
+        protocol, env.name, pairs, stranger_rows, failure, returns, variants, {}, provenance
+    )
 
 
 def _pair_row(s: Agent, t: Agent, is_self: bool, metrics: dict[str, float]) -> dict[str, Any]:

@@ -74,6 +74,15 @@ def plain_failures(benv, states, act):
     return np.asarray(jax.jit(jax.vmap(run))(states))
 
 
+def brax_trained(train, env, **kw):
+    """(make_policy, params) of a brax trainer run on the env, with the shim it needs."""
+    with pytest.MonkeyPatch.context() as mp:
+        if not hasattr(jax, "device_put_replicated"):
+            mp.setattr(jax, "device_put_replicated", device_put_replicated, raising=False)
+        make_policy, params, _ = train(environment=env.brax_env, seed=0, **kw)
+    return make_policy, params
+
+
 @pytest.fixture(scope="module")
 def brax_ppo(pendulum):
     """brax PPO trained a few thousand steps on inverted_pendulum: (make_policy, params)."""
@@ -85,39 +94,44 @@ def brax_ppo(pendulum):
         policy_hidden_layer_sizes=(16, 16),
         value_hidden_layer_sizes=(16, 16),
     )
-    with pytest.MonkeyPatch.context() as mp:
-        if not hasattr(jax, "device_put_replicated"):
-            mp.setattr(jax, "device_put_replicated", device_put_replicated, raising=False)
-        make_policy, params, _ = ppo.train(
-            environment=pendulum.brax_env,
-            num_timesteps=4000,
-            episode_length=100,
-            num_envs=8,
-            batch_size=8,
-            num_minibatches=4,
-            unroll_length=10,
-            num_updates_per_batch=2,
-            normalize_observations=True,
-            num_evals=0,
-            network_factory=factory,
-            seed=0,
-        )
-    return make_policy, params
+    return brax_trained(
+        ppo.train, pendulum, num_timesteps=4000, episode_length=100, num_envs=8, batch_size=8,
+        num_minibatches=4, unroll_length=10, num_updates_per_batch=2,
+        normalize_observations=True, num_evals=0, network_factory=factory,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def brax_sac(pendulum):
+    """brax SAC trained a couple of thousand steps on inverted_pendulum: (make_policy, params)."""
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    factory = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(16, 16))
+    # num_evals=1: SAC's trainer evaluates once at its end, on one env
+    return brax_trained(
+        sac.train, pendulum, num_timesteps=2000, episode_length=100, num_envs=8,
+        num_eval_envs=1, batch_size=32, min_replay_size=64, normalize_observations=True,
+        num_evals=1, network_factory=factory,
+    )  # fmt: skip
 
 
 @pytest.mark.slow
-def test_brax_ppo_relay_equals_plain_brax_loop(pendulum, plain, brax_ppo, tmp_path):
+@pytest.mark.parametrize("kind", ["brax-ppo", "brax-sac"])
+def test_brax_relay_equals_plain_brax_loop(pendulum, plain, kind, request, tmp_path):
     from brax.io import model
 
     states, t = plain
-    make_policy, params = brax_ppo
+    make_policy, params = request.getfixturevalue(kind.replace("-", "_"))
     snaps = statefile.load(neutral_file(tmp_path / "s.npz", states, t), pendulum)
-    model.save_params(str(tmp_path / "ppo.pkl"), params)
+    model.save_params(str(tmp_path / "params.pkl"), params)
     agents = [
         external.brax_agent(make_policy, params, pendulum, name="fn"),
-        external.load_brax("brax-ppo", tmp_path / "ppo.pkl", pendulum),
+        external.load_brax(kind, tmp_path / "params.pkl", pendulum),
     ]
-    assert agents[1].meta["hidden"] == [16, 16]  # rebuilt from the params' shapes
+    # rebuilt from the params' shapes, with brax's default activation of the kind
+    assert agents[1].meta["hidden"] == [16, 16]
+    assert agents[1].meta["activation"] == {"brax-ppo": "swish", "brax-sac": "relu"}[kind]
     res = relay.relay_evaluate(agents, snaps, L, env=pendulum, checkpoints=(L,))
     policy = make_policy(params, deterministic=True)
     want = plain_failures(pendulum.brax_env, states, lambda o: policy(o, jax.random.PRNGKey(0))[0])
@@ -199,6 +213,13 @@ def test_specs(pendulum, tmp_path):
     assert not external.is_spec("zoo:hopper") and not external.is_spec(str(f))
     pol, sha = external.load_spec(f"{f}:balance", pendulum)
     assert pol.meta["source"] == f"{f}:balance" and pol.meta["file"] == str(f)
+    assert pol.meta["source_kind"] == external.FACTORY_KIND
+    assert pol.meta["source_sha256"] == relay.file_sha256(f) != sha
+    assert external.provenance(pol.meta, f"{f}:balance", sha) == {
+        "kind": external.FACTORY_KIND,
+        "source_file": str(f),
+        "source_sha256": relay.file_sha256(f),
+    }
     assert external.load_spec(f"{f}:balance", pendulum)[1] == sha  # the same agent, the same id
     with pytest.raises(ValueError, match="returned int"):
         external.load_spec(f"{f}:wrong", pendulum)
@@ -228,11 +249,52 @@ def test_relay_matrix_and_evaluate_take_external_agents(pendulum, brax_ppo, tmp_
     metas = [json.loads(str(np.load(p)["meta"])) for p in (out / "pairs").glob("*.npz")]
     assert {m["test"] for m in metas} == {"ppo", "push"}  # (no self pair: one agent a stack)
     assert all(len(m["test_sha256"]) == 64 for m in metas)
+    agents = {a["label"]: a for a in json.loads((out / "summary.json").read_text())["agents"]}
+    assert {k: (a["kind"], a["file"], a["stranger"]) for k, a in agents.items()} == {
+        "balance": (external.FACTORY_KIND, bal, True),
+        "ppo": ("brax-ppo", ppo, False),
+        "push": (external.FACTORY_KIND, push, False),
+    }
+    assert agents["ppo"]["source_sha256"] == relay.file_sha256(tmp_path / "ppo.pkl")
+    assert agents["balance"]["source_sha256"] == relay.file_sha256(f)
+    assert {m["test_sha256"] for m in metas} == {agents[k]["sha256"] for k in ("ppo", "push")}
     ev = evaluate.evaluate([push, bal], episodes=3, steps=30, env_name="inverted_pendulum")
     fails = {r.label: r.terminated.mean() for r in ev.results}
     assert fails == {"push": 1.0, "balance": 0.0}
     assert relay_matrix.main([push, "--out", str(out)]) == 2  # no env for external agents
     assert "--env" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_relay_matrix_and_evaluate_record_a_brax_sac_agent(brax_sac, tmp_path):
+    from brax.io import model
+
+    f = tmp_path / "agents.py"
+    f.write_text(FACTORY)
+    params_file = tmp_path / "sac.pkl"
+    model.save_params(str(params_file), brax_sac[1])
+    sac, file_sha = f"brax-sac:{params_file}", relay.file_sha256(params_file)
+    out = tmp_path / "m"
+    args = [f"{f}:balance", "--test-only", sac, "--env", "inverted_pendulum"]
+    args += ["--out", str(out), "--episodes", "4", "--horizon", "60", "--length", "20"]
+    args += ["--lengths", "10", "20", "--states-per-episode", "2", "--no-progress"]
+    assert relay_matrix.main(args) == 0
+    with open(out / "pairs.csv") as fh:
+        (row,) = [r for r in csv.DictReader(fh) if r["test"] == "sac"]
+    assert row["test_file"] == sac and row["stranger"] == "balance"
+    agents = {a["label"]: a for a in json.loads((out / "summary.json").read_text())["agents"]}
+    a = agents["sac"]
+    assert (a["kind"], a["file"], a["stranger"]) == ("brax-sac", sac, False)
+    assert a["source_file"] == str(params_file) and a["source_sha256"] == file_sha
+    (meta,) = [json.loads(str(np.load(p)["meta"])) for p in (out / "pairs").glob("*.npz")]
+    assert meta["test"] == "sac" and meta["test_sha256"] == a["sha256"] != file_sha
+    ev_out = tmp_path / "ev"
+    args = [sac, "--env", "inverted_pendulum", "--episodes", "3", "--steps", "30"]
+    assert evaluate.main([*args, "--out", str(ev_out), "--no-progress"]) == 0
+    with open(ev_out / "evaluation.csv") as fh:
+        (ev,) = list(csv.DictReader(fh))
+    assert (ev["agent"], ev["path"], ev["sha256"]) == ("sac", sac, a["sha256"])
+    assert (ev["kind"], ev["source_sha256"]) == ("brax-sac", file_sha)
 
 
 HOPPER = """
