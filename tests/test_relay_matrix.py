@@ -83,6 +83,12 @@ def test_cli_writes_every_output(full_run):
     t = summary["timings_s"]
     assert t["generate_s"] > 0 and t["replay_s"] > 0
     assert t["generate_s"] + t["replay_s"] <= t["states_s"] <= t["total_s"]
+    # every agent's provenance: a policy file is its own source
+    agents = {a["label"]: a for a in summary["agents"]}
+    assert len(agents) == 5 and agents["ppo_rand0"]["stranger"] is False
+    for a in agents.values():
+        assert a["kind"] == "relayjax policy" and a["source_file"] == a["file"]
+        assert a["source_sha256"] == a["sha256"] == relay.file_sha256(a["file"])
     assert "$\\pm$" in (out / "matrix_failure.tex").read_text()
 
 
