@@ -5,9 +5,9 @@ policy. On a GPU that is 1000 sequential MJX steps of a small batch (5 seeds x 1
 latency-bound, about 15 s on an H100 or H200 for Walker2d, during which the card trains
 nothing; a 2M-step SAC run there spent a fifth of its wall time in its 11 evaluations. Here
 the policy's parameters are copied to the host when the evaluation is due, and the same
-evaluation, built around an env made on the host (`train._host_eval_program`), plays there in
-a background thread while the accelerator goes on training; the results are logged when they
-arrive, as rows of their own at the step the parameters were taken. The run's last
+evaluation, built around an env made on the host (`relayjax.train.host_eval_program`), plays
+there in a background thread while the accelerator goes on training; the results are logged
+when they arrive, as rows of their own at the step the parameters were taken. The run's last
 evaluation, the one its export and summary.json report, still plays on the device and is
 waited for.
 

@@ -347,8 +347,8 @@ def _run_train() -> dict:
 
     arch, p_eval, norm = pop.eval_inputs(state)
     keys, host = pop.eval_keys, jax.devices()[NDEV - 1]
-    on_host = train._host_eval_program(host, pop.env, arch, 4, 50)
-    here = train._eval_program(pop.env, arch, 4, 50)
+    on_host = train.host_eval_program(host, pop.env, arch, 4, 50)
+    here = train.eval_program(pop.env, arch, 4, 50)
     ev = host_eval.HostEval(host)
     ev.submit(on_host, p_eval, norm, keys, {"n": 1})
     got, tag = ev.collect(wait=True)

@@ -637,7 +637,7 @@ def test_sac_training_chunk_with_sta_makes_no_host_transfer():
     from relayjax import train
 
     args = train.build_parser().parse_args(STA_ARGV)
-    source_args = {k: getattr(args, k) for k in train._source_defaults()}
+    source_args = {k: getattr(args, k) for k in train.source_defaults()}
     spec = train.make_spec("hopper", "sac", 1, 40, "tiny", TINY, source_args, evals=0)
     pop = train.build_population(spec)
     state = pop.init(pop.keys)
