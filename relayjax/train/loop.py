@@ -297,17 +297,15 @@ def _run(run_dir: Path, spec: RunSpec, pop: Population, resuming: bool, runtime:
     if resuming:  # the flags the resume applies, now that they are checked
         save_spec(run_dir, spec)
     lost = bool(restored and rb and not save_replay and not buffers_back)
-    prog = _progress_from(info, state, lost, spec, runtime)
     # a resumed run drops the log rows written after its checkpoint (all of them if none)
-    purge = (prog.chunks if restored else -1) if resuming else None
+    purge = (int(info.get("chunks", 0)) if restored else -1) if resuming else None
     seeds = [spec.seed + i for i in range(spec.seeds)]
     logger = MetricsLogger(run_dir, seeds, runtime.tensorboard, purge_after=purge)
     wall_before = float(info.get("wall_s", 0.0))
     setup = _Setup(
         run_dir, spec, pop, runtime, save_replay, ckpt, bufs, logger, wall_before, time.time()
     )
-    prog.t_ckpt = setup.t_start
-    prog.steps_now = np.asarray(pop.env_steps(prog.state))
+    prog = _progress_from(setup, info, state, lost)
     _play(setup, prog)
     export_run(
         run_dir,
@@ -323,11 +321,10 @@ def _run(run_dir: Path, spec: RunSpec, pop: Population, resuming: bool, runtime:
     return run_dir
 
 
-def _progress_from(
-    info: dict[str, Any], state: Any, lost: bool, spec: RunSpec, runtime: _Runtime
-) -> _Progress:
-    """The loop's progress at its start, from a checkpoint's `info` ({} for a fresh run);
-    `lost`: resumed without the buffers the run had."""
+def _progress_from(setup: _Setup, info: dict[str, Any], state: Any, lost: bool) -> _Progress:
+    """The loop's progress at its start, from a checkpoint's `info` ({} for a fresh run) and
+    its `state`; `lost`: resumed without the buffers the run had."""
+    spec, runtime = setup.spec, setup.runtime
     buffers_lost = [int(x) for x in info.get("buffers_lost", [])]
     if lost:
         buffers_lost.append(int(min(info.get("env_steps", [0]))))
@@ -344,7 +341,7 @@ def _progress_from(
         print("note: no CPU backend here; evaluations play on the device", file=sys.stderr)
     return _Progress(
         state=state,
-        steps_now=np.zeros(spec.seeds, np.int64),  # set from the state before the loop
+        steps_now=np.asarray(setup.pop.env_steps(state)),
         chunks=int(info.get("chunks", 0)),
         evals_done=evals_done,
         evals_started=evals_done,
@@ -353,7 +350,7 @@ def _progress_from(
         buffers_lost=buffers_lost,
         lost_now=lost,
         evaluator=host_eval.HostEval(host) if host is not None else None,
-        t_ckpt=0.0,
+        t_ckpt=setup.t_start,
         recent=[None] * spec.seeds,
     )
 
