@@ -365,7 +365,7 @@ class STASource:
                 zf(p),
                 zi(p),
                 zi(p),
-            ),  # fmt: skip
+            ),
             step=zi(),
             epoch=zi(),
             omega=jnp.asarray(jnp.inf, jnp.float32),
@@ -442,16 +442,17 @@ class STASource:
         # Humanoid; an optimization_barrier does not help, XLA removes it before). The token is
         # computed from everything read here; observe() makes its writes depend on it.
         token = jnp.sum(jnp.where(jnp.isfinite(v_best), v_best, 0.0))
-        # where each env's next segment comes from, if it ends at this step (for re-scoring)
-        stamps = pool.step[chosen]
-        for leaf in [*jax.tree.leaves(plan.snapshot), stamps]:
+        for leaf in jax.tree.leaves(plan.snapshot):
             token = token + jnp.sum(leaf.astype(jnp.float32))
         hist = state.hist
-        put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
-        hist = hist.replace(
-            next_origin=put(hist.next_origin, jnp.where(use, chosen + 1, 0).astype(jnp.int32)),
-            next_stamp=put(hist.next_stamp, stamps),
-        )
+        if self.rescores:  # where each env's next segment comes from, if it ends now
+            stamps = pool.step[chosen]
+            token = token + jnp.sum(stamps.astype(jnp.float32))
+            put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
+            hist = hist.replace(
+                next_origin=put(hist.next_origin, jnp.where(use, chosen + 1, 0).astype(jnp.int32)),
+                next_stamp=put(hist.next_stamp, stamps),
+            )
         return plan, state.replace(cur=cur, plan_token=token, hist=hist)
 
     def observe(self, source_state: STAState, prev: Snapshot, trans: Transition) -> STAState:
@@ -572,31 +573,38 @@ class STASource:
         )
         return self._maybe_close_epoch(state, g.epoch_steps)
 
+    @property
+    def rescores(self) -> bool:
+        """Re-scoring runs: `rescore` with a window of at least one reward (lambda >= 2)."""
+        return self.rescore and self.lam >= 2
+
     def _rescore(
         self, hist: History, pool: Pool, reward: jax.Array, trans: Transition, gate: jax.Array
     ) -> tuple[History, Pool, jax.Array, jax.Array]:
         """The authors' re-scoring: once a segment started from pool row i has lasted
         lambda - 1 steps, score_i = max(score_i, its first lambda - 1 rewards) (gsac2.py's
         `update_check_points` sums the segment's first lambda rewards of which the first, the
-        restored state's own, is recorded as 0). Unless `rescore`, only the slots move on."""
+        restored state's own, is recorded as 0). Returns the history with its per-env slots
+        moved on, the pool, the rows raised and a token of what was read (for `_after`); without
+        re-scoring nothing reads the slots, and nothing is done."""
+        zero = jnp.zeros((), jnp.float32)
+        if not self.rescores:
+            return hist, pool, zero, zero
         b, cap = int(reward.shape[0]), self.capacity
         first = lambda x: x[:b]  # noqa: E731
         origin, stamp = first(hist.origin), first(hist.stamp)
         racc = first(hist.racc) + reward
-        rescored = read = jnp.zeros((), jnp.float32)
-        if self.rescore and self.lam >= 2:
-            row = jnp.maximum(origin - 1, 0)
-            row_step, row_score = pool.step[row], pool.score[row]
-            read = jnp.sum(row_step.astype(jnp.float32)) + jnp.sum(
-                jnp.where(jnp.isfinite(row_score), row_score, 0.0)
-            )
-            hit = (origin > 0) & (trans.ep_length == self.lam - 1) & (row_step == stamp)
-            hit = _after(hit & gate, read)  # the scatter after its own gathers (see plan)
-            raised = hit & (racc > row_score)
-            pos = sta_pool.unique_rows(jnp.where(raised, row, cap), cap)
-            new = jnp.maximum(racc, row_score)
-            pool = pool.replace(score=pool.score.at[pos].set(new, mode="drop"))
-            rescored = jnp.sum(raised.astype(jnp.float32))
+        row = jnp.maximum(origin - 1, 0)
+        row_step, row_score = pool.step[row], pool.score[row]
+        read = jnp.sum(row_step.astype(jnp.float32)) + jnp.sum(
+            jnp.where(jnp.isfinite(row_score), row_score, 0.0)
+        )
+        hit = (origin > 0) & (trans.ep_length == self.lam - 1) & (row_step == stamp)
+        hit = _after(hit & gate, read)  # the scatter after its own gathers (see plan)
+        raised = hit & (racc > row_score)
+        pos = sta_pool.unique_rows(jnp.where(raised, row, cap), cap)
+        new = jnp.maximum(racc, row_score)
+        pool = pool.replace(score=pool.score.at[pos].set(new, mode="drop"))
         done = trans.done
         put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
         hist = hist.replace(
@@ -604,7 +612,7 @@ class STASource:
             stamp=put(hist.stamp, jnp.where(done, first(hist.next_stamp), stamp)),
             racc=put(hist.racc, jnp.where(done, 0.0, racc)),
         )
-        return hist, pool, rescored, read
+        return hist, pool, jnp.sum(raised.astype(jnp.float32)), read
 
     def _maybe_close_epoch(self, state: STAState, epoch_steps: int) -> STAState:
         end = (state.step % epoch_steps) == 0
