@@ -254,26 +254,14 @@ def to_state_set(
     return states
 
 
-def _load_one(spec: str, what: str) -> Policy:
-    paths = checkpoint.find_policies([spec])
-    if len(paths) != 1:
-        raise ValueError(f"--{what} {spec!r} names {len(paths)} policies; give exactly one")
-    return checkpoint.load_policy(paths[0])
-
-
 def _seed_states(specs: Sequence[str], max_seeds: int | None) -> Snapshot:
-    files: list[Path] = []
-    for s in specs:
-        if zoo_specs.is_spec(s):
-            env, _, agent = s[len(zoo_specs.PREFIX) :].partition("/")
-            files += zoo_specs.state_files(env, agent or None)
-        else:
-            files.append(Path(s))
-    sets = [relay.load_states(f) for f in files]
+    """The states of state files or zoo specs, each file's passed ones where its stranger's
+    reference replay was played, the first `max_seeds` of them."""
+    sets = [relay.load_states(f) for f in zoo_specs.expand_state_files(specs)]
     snaps = [
-        st.snapshots.take(np.flatnonzero(st.passed)) for st in sets if st.reference is not None
+        st.snapshots if st.reference is None else st.snapshots.take(np.flatnonzero(st.passed))
+        for st in sets
     ]
-    snaps += [st.snapshots for st in sets if st.reference is None]
     pooled = jax.tree.map(lambda *xs: np.concatenate(xs), *snaps)
     if max_seeds is not None and len(pooled) > max_seeds:
         pooled = pooled.take(np.arange(max_seeds))
@@ -319,7 +307,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             elite_frac=args.elite_frac,
             seed=args.seed,
         )
-        test, ref = _load_one(args.test, "test"), _load_one(args.reference, "reference")
+        test, ref = checkpoint.load_policy(args.test), checkpoint.load_policy(args.reference)
         if test.meta["env"] != ref.meta["env"]:
             raise ValueError(
                 f"--test is a {test.meta['env']} agent, --reference a {ref.meta['env']} one"

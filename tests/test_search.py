@@ -49,8 +49,8 @@ def test_search_finds_states_the_test_agent_fails_from_and_the_reference_survive
     assert len(states) >= 1  # ... but not from every state near them
     # the constraint, on every returned state: the reference's own replay of them passed
     assert states.passed.all() and meta["reference_failure_rate"] == 0.0
-    test = checkpoint.load_policy(checkpoint.find_policies(["zoo:hopper/ppo_s200"])[0])
-    ref = checkpoint.load_policy(checkpoint.find_policies(["zoo:hopper/sac_s1"])[0])
+    test = checkpoint.load_policy("zoo:hopper/ppo_s200")
+    ref = checkpoint.load_policy("zoo:hopper/sac_s1")
     again = relay.relay_evaluate([test, ref], states.snapshots, 100, env=env)
     assert again[0].terminated.all() and not again[1].terminated.any()
     assert list(again[0].length) == meta["test_failure_step"]
