@@ -19,6 +19,7 @@ paper's Table 1 cells; the run's figure is the mean and std over its seeds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -30,7 +31,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from relayjax import checkpoint, evaluate, relay
+from relayjax import checkpoint, evaluate, relay, relay_matrix
 from relayjax.envs import make_env
 
 GROUP_ORDER = ("sac", "td3", "ppo", "sappo", "atla")
@@ -46,11 +47,9 @@ def load_suite(
     """The kept strangers' test states: [{name, group, snapshots}], in file order; with
     `max_states`, a seeded random subset of each stranger's (as the protocol's max_states)."""
     summary = json.loads(protocol_file.read_text())
-    fields = dict(summary["protocol"])
-    fields.update(lengths=tuple(fields["lengths"]), thresholds=tuple(fields["thresholds"]))
+    protocol = relay_matrix.load_protocol(protocol_file)
     if max_states is not None:
-        fields["max_states"] = int(max_states)
-    protocol = relay.Protocol(**fields)
+        protocol = dataclasses.replace(protocol, max_states=int(max_states))
     left_out = set(summary.get("excluded", [])) | set(summary.get("flagged", []))
     suite = []
     for f in sorted(states_dir.glob("*.npz")):
