@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Collection
 from pathlib import Path
@@ -32,8 +33,6 @@ def buffers_lost(runs: dict[str, Path]) -> dict[str, list[int]]:
     """{agent name: env steps at which its training was resumed with empty buffers} for the
     agents of the given run directories whose runs record such a resume (train's summary.json,
     `buffers_lost`); an agent whose training kept its buffers throughout is not listed."""
-    import json
-
     lost: dict[str, list[int]] = {}
     for run in runs.values():
         f = Path(run) / "summary.json"

@@ -177,7 +177,7 @@ def _matrix_sections(
             "",
         ]
     if evaluation is not None:
-        rows = agent_rows(pairs, evaluation, buffers_lost(runs))
+        rows = agent_rows(pairs, evaluation, lost)
         write_csv(out / "agents.csv", rows)
         (out / "agents.md").write_text(agents_markdown(env, rows))
         lines += ["## Test agents: their own falls against their relay falls", ""]
