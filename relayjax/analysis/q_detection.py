@@ -50,7 +50,7 @@ from relayjax import checkpoint, compile_cache, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, make_env
 from relayjax.relay import Protocol, RelayResult, StateSet
-from relayjax.tables import read_csv, write_csv
+from relayjax.tables import csv_bool, read_csv, write_csv
 from relayjax.train import jsonable
 
 # which reset source a policy was trained with -> the suffix of its group name
@@ -393,10 +393,10 @@ def detect_from_matrix(
     strangers = {
         r["stranger"]: agent(r["stranger"], r["file"], r["group"], True)
         for r in stranger_csv
-        if _truthy(r["included"])
+        if csv_bool(r["included"])
     }
     all_strangers = {r["stranger"]: r for r in stranger_csv}
-    test_rows = {r["test"]: r for r in pair_csv if not _truthy(r["self"])}
+    test_rows = {r["test"]: r for r in pair_csv if not csv_bool(r["self"])}
     chosen = []
     wanted = set(tests or ())
     for label, r in test_rows.items():
@@ -472,10 +472,6 @@ def _own_states(
     if path is not None:
         relay.save_states(path, st[0])
     return st[0]
-
-
-def _truthy(x: Any) -> bool:
-    return str(x).strip().lower() in ("true", "1", "yes")
 
 
 def _wanted(wanted: set[str], label: str, file: str) -> bool:
