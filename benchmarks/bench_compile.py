@@ -29,6 +29,7 @@ from common import device_info, print_table, write_json  # noqa: E402
 
 from relayjax import checkpoint, relay  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
+from relayjax.relay import generate, kernels  # noqa: E402
 
 
 def stages(jitted, *args, **static) -> dict[str, float]:
@@ -63,22 +64,22 @@ def main(argv=None) -> None:
         random_policies(env, args.agents, (256, 256), jax.random.PRNGKey(0))
     )
     arch = checkpoint.arch_of(stack.meta)
-    snaps = relay._abstract(env.snapshot_spec(), (args.agents, args.states))
+    snaps = kernels.abstract(env.snapshot_spec(), (args.agents, args.states))
     keys = jax.ShapeDtypeStruct((args.agents, 2), jnp.uint32)
     episodes = (args.agents, args.episodes)
-    starts = relay._abstract(env.snapshot_spec(), episodes)
-    time_keys = relay._abstract(keys, episodes, 1)  # one key per episode, as _d0_kernel's
+    starts = kernels.abstract(env.snapshot_spec(), episodes)
+    time_keys = kernels.abstract(keys, episodes, 1)  # one key per episode, as d0_kernel's
     rows = [
         {
             "program": "d0",
             "shape": f"{args.agents} x {args.episodes} resets",
-            **stages(relay._d0_kernel, keys, env=env, episodes=args.episodes),
+            **stages(generate.d0_kernel, keys, env=env, episodes=args.episodes),
         },
         {
             "program": "generate",
             "shape": f"{args.agents} x {args.episodes} episodes x {proto.horizon} steps",
             **stages(
-                relay._generate_kernel,
+                generate.generate_kernel,
                 stack.params,
                 stack.normalizer,
                 starts,
@@ -94,11 +95,11 @@ def main(argv=None) -> None:
             "program": "relay",
             "shape": f"{args.agents} x {args.states} states x {proto.length} steps",
             **stages(
-                relay._relay_kernel,
+                kernels.relay_kernel,
                 stack.params,
                 stack.normalizer,
                 snaps,
-                **relay._relay_statics(env, stack.meta, proto.length, proto.checkpoints, None),
+                **kernels.relay_statics(env, stack.meta, proto.length, proto.checkpoints, None),
             ),
         },
     ]

@@ -22,9 +22,9 @@
 4. --paper: the same at 40 x 40 agents (400M env steps). Goal: < 15 min.
 
 `--generate-option KEY=VALUE` (repeatable) compiles the generation program with these XLA
-options on top of `relay._GENERATE_COMPILER_OPTIONS`, to try cheaper compiles of that program
-(its compile, not its few seconds of stepping, is on a cold matrix's critical path) without
-touching the relay program's, e.g. `xla_backend_optimization_level=0`.
+options on top of `relay.generate.GENERATE_COMPILER_OPTIONS`, to try cheaper compiles of that
+program (its compile, not its few seconds of stepping, is on a cold matrix's critical path)
+without touching the relay program's, e.g. `xla_backend_optimization_level=0`.
 
 Throughput figures are only comparable on the same card: the script prints the device.
 """
@@ -46,6 +46,7 @@ import numpy as np
 from relayjax import checkpoint, networks, relay, relay_matrix
 from relayjax.checkpoint import Policy
 from relayjax.envs import make_env, snapshot
+from relayjax.relay import generate
 
 ALGOS = ("sac", "td3", "ppo", "sappo")
 
@@ -142,13 +143,13 @@ def parse_option(text: str) -> tuple[str, bool | int | str]:
 
 
 def use_generate_options(options: dict) -> dict:
-    """Recompile `relay._generate_kernel` with `options` over its own compiler options, for
+    """Recompile `relay.generate.generate_kernel` with `options` over its own compiler options, for
     this process (`relay.sample_states` looks the kernel up at call time). Returns the options
     the generation program now compiles with."""
-    merged = {**relay._GENERATE_COMPILER_OPTIONS, **options}
-    relay._generate_kernel = jax.jit(
-        relay._generate_kernel.__wrapped__,
-        static_argnames=relay._GENERATE_STATICS,
+    merged = {**generate.GENERATE_COMPILER_OPTIONS, **options}
+    generate.generate_kernel = jax.jit(
+        generate.generate_kernel.__wrapped__,
+        static_argnames=generate.GENERATE_STATICS,
         compiler_options=merged,
     )
     return merged

@@ -12,7 +12,17 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from relayjax import checkpoint, evaluate, nonfinite, outputs, relay, relay_matrix, statefile, train
+from relayjax import (
+    checkpoint,
+    evaluate,
+    nonfinite,
+    outputs,
+    relay,
+    relay_matrix,
+    statefile,
+    train,
+    zoo,
+)
 from relayjax.envs import make_env
 from relayjax.naive import NaiveSource
 
@@ -315,7 +325,7 @@ def test_damaged_protocol_file_is_named(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------
 # state files (relayjax's own format), checked where they are read
 
-ZOO_STATES = sorted((Path(relay.__file__).parent / "zoo" / "hopper" / "states").glob("sac_*.npz"))
+ZOO_STATES = sorted((Path(zoo.__file__).parent / "hopper" / "states").glob("sac_*.npz"))
 
 
 def _state_arrays():

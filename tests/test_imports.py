@@ -122,8 +122,10 @@ def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_graph_sees_relayjax_imports():
     edges, _ = graph()
-    assert "relayjax.envs" in edges["relayjax.relay"]  # `from relayjax.envs import ...`
-    assert "relayjax.checkpoint" in edges["relayjax.relay"]  # `from relayjax import checkpoint`
+    gen = edges["relayjax.relay.generate"]
+    assert "relayjax.envs" in gen  # `from relayjax.envs import ...`
+    assert "relayjax.checkpoint" in gen  # `from relayjax import checkpoint`
+    assert "relayjax.relay.kernels" in gen  # `from relayjax.relay import kernels`
 
 
 def test_no_import_circles():

@@ -18,7 +18,7 @@ import relay_helpers as H
 from relayjax import checkpoint, networks, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import snapshot
-from relayjax.relay import Protocol
+from relayjax.relay import Protocol, generate
 
 PROTO = Protocol(
     episodes=4,
@@ -233,7 +233,7 @@ def test_precompiled_relay_program_is_the_one_that_runs(pendulum):
     compiles = []
 
     def listen(event, secs, fun_name="", **kw):
-        if event == "/jax/core/compile/backend_compile_duration" and "_relay_kernel" in fun_name:
+        if event == "/jax/core/compile/backend_compile_duration" and "relay_kernel" in fun_name:
             compiles.append(secs)
 
     jax.monitoring.register_event_duration_secs_listener(listen)
@@ -271,13 +271,13 @@ def test_generation_program_is_lowered_first_and_compiled_once(pendulum, monkeyp
         [Policy(info, net.init(jax.random.PRNGKey(0), jnp.ones(obs)))]
     )
     events: list[str] = []
-    generate, d0 = relay._generate_kernel, relay._d0_kernel
+    generate_kernel, d0 = generate.generate_kernel, generate.d0_kernel
 
     def gen_spy(*args, **kwargs):
-        return generate(*args, **kwargs)
+        return generate_kernel(*args, **kwargs)
 
     def lower_spy(*args, **kwargs):
-        lowered = generate.lower(*args, **kwargs)
+        lowered = generate_kernel.lower(*args, **kwargs)
         events.append(f"generate lowered on {threading.current_thread().name}")
         return lowered
 
@@ -286,12 +286,12 @@ def test_generation_program_is_lowered_first_and_compiled_once(pendulum, monkeyp
         return d0.lower(*args, **kwargs)
 
     gen_spy.lower = lower_spy
-    monkeypatch.setattr(relay, "_generate_kernel", gen_spy)
-    monkeypatch.setattr(relay, "_d0_kernel", types.SimpleNamespace(lower=d0_spy))
+    monkeypatch.setattr(generate, "generate_kernel", gen_spy)
+    monkeypatch.setattr(generate, "d0_kernel", types.SimpleNamespace(lower=d0_spy))
     compiles = []
 
     def listen(event, secs, fun_name="", **kw):
-        if event == "/jax/core/compile/backend_compile_duration" and "_generate_kernel" in fun_name:
+        if event == "/jax/core/compile/backend_compile_duration" and "generate_kernel" in fun_name:
             compiles.append(secs)
 
     timings: dict[str, float] = {}

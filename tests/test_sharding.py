@@ -196,6 +196,7 @@ def _run_relay() -> dict:
     from relayjax import networks, relay
     from relayjax.checkpoint import Policy, stack_policies
     from relayjax.envs import make_env
+    from relayjax.relay import generate, kernels
 
     env = make_env("inverted_pendulum")
     obs, act = relay.env_obs_size(env), env.action_size
@@ -221,16 +222,16 @@ def _run_relay() -> dict:
     stack = stack_policies(agents[:1])
     keys = jnp.stack([jax.random.PRNGKey(7)])
     one = jax.devices()[:1]
-    generate = relay._generate_kernel
+    generate_kernel = generate.generate_kernel
     gen_devices: list = []
 
     def gen_spy(*args, **kwargs):
-        res = generate(*args, **kwargs)
+        res = generate_kernel(*args, **kwargs)
         gen_devices.append(len(res["returns"].sharding.device_set))
         return res
 
-    gen_spy.lower = generate.lower  # sample_states compiles the program ahead through it
-    relay._generate_kernel = gen_spy
+    gen_spy.lower = generate_kernel.lower  # sample_states compiles the program ahead through it
+    generate.generate_kernel = gen_spy
     # XLA compiles (or persistent-cache loads) per program: a program compiled ahead on a
     # background thread must be the one the call then runs, or it compiles twice
     compiles: dict[str, int] = {}
@@ -241,16 +242,16 @@ def _run_relay() -> dict:
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     (states,) = relay.sample_states(env, stack, keys, proto)
-    gen_compiles = compiles.get("jit(_generate_kernel)", 0)
+    gen_compiles = compiles.get("jit(generate_kernel)", 0)
     (states1,) = relay.sample_states(env, stack, keys, proto, devices=one)
     snaps = states.snapshots
     assert len(states) == 12, len(states)
     fields = ("snapshots", "episode", "time", "rewards_after", "episode_returns", "kept")
-    relay._generate_kernel = generate
+    generate.generate_kernel = generate_kernel
     generation = _compare(*([getattr(x, f) for f in fields] for x in (states, states1)))
 
     calls: list = []
-    kernel = relay._relay_kernel
+    kernel = kernels.relay_kernel
 
     def spy(*args, **kwargs):
         u = kernel(*args, **kwargs)
@@ -258,10 +259,10 @@ def _run_relay() -> dict:
         return u
 
     spy.lower = kernel.lower  # precompile_relay compiles the program ahead through it
-    relay._relay_kernel = spy
+    kernels.relay_kernel = spy
     # the first case's sharded program, compiled ahead as relay_matrix does during generation
     relay.precompile_relay(env, stack_policies(agents), 12, 10, (5, 10)).result()
-    relay_compiles = [compiles.get("jit(_relay_kernel)", 0)]
+    relay_compiles = [compiles.get("jit(relay_kernel)", 0)]
     cases = []
     # 12 states in one chunk (3 a device); 10 states in chunks of 6, each padded to 8 (2 a
     # device), the second with 4 real rows
@@ -269,7 +270,7 @@ def _run_relay() -> dict:
         sub = jax.tree.map(lambda x, n=n: x[:n], snaps)
         kw = dict(env=env, checkpoints=(5, 10), chunk=chunk)
         sharded = relay.relay_evaluate(agents, sub, 10, **kw)
-        relay_compiles.append(compiles.get("jit(_relay_kernel)", 0))
+        relay_compiles.append(compiles.get("jit(relay_kernel)", 0))
         plain = relay.relay_evaluate(agents, sub, 10, devices=one, **kw)
         assert sharded.terminated.shape == (3, n)
         case = _compare(
@@ -284,7 +285,7 @@ def _run_relay() -> dict:
         )
         failures = int(np.sum(plain.terminated))
         cases.append({"n": n, "chunk": chunk, "failures": failures, **case})
-    relay._relay_kernel = kernel
+    kernels.relay_kernel = kernel
     jax.monitoring.unregister_event_duration_listener(listen)
     sharded_calls = [c for c in calls if c[0]]
     return {

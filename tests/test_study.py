@@ -33,10 +33,15 @@ def _forbid_work(monkeypatch):
     for mod, name in (
         (train, "train"),
         (train, "resume"),
+        # each under the package's name and in its own module, where the package's code calls it
         (relay, "sample_states"),
+        (relay.generate, "sample_states"),
         (relay, "reference_replay"),
+        (relay.generate, "reference_replay"),
         (relay, "iter_relay_chunks"),
+        (relay.evaluate, "iter_relay_chunks"),
         (relay, "relay_evaluate"),
+        (relay.evaluate, "relay_evaluate"),
         (evaluate, "evaluate_policies"),
     ):
         monkeypatch.setattr(mod, name, boom)

@@ -68,7 +68,7 @@ def test_verify_catches_changed_stale_and_stray_state_files(tmp_path):
 
 
 def test_protocol_flags_start_from_the_protocol_of_protocol(tmp_path):
-    base = relay_matrix._protocol_base(["zoo:hopper", "--protocol", "zoo:hopper", "--out", "x"])
+    base = relay_matrix.protocol_base(["zoo:hopper", "--protocol", "zoo:hopper", "--out", "x"])
     assert base == zoo.protocol("hopper") and base != Protocol()
     args = relay_matrix.build_parser(base).parse_args(["a", "--out", "x", "--max-states", "7"])
     assert relay_matrix.protocol_from_args(args, base) == Protocol(
