@@ -85,8 +85,8 @@ def make_variants(args, extra):
         agent,
         cfg,
         {
-            "d0": sources.build_source(env, parser.parse_args([])),
-            "sta": sources.build_source(env, sta_args),
+            "d0": sources.build_source(env, sources.SourceSpec()),
+            "sta": sources.build_source(env, sources.SourceSpec.from_args(sta_args)),
         },
     )
 

@@ -64,18 +64,25 @@ def main(argv: Sequence[str] | None = None) -> Path:
     jobs = args.jobs if args.jobs is not None else _default_jobs()
     if jobs < 1:
         raise SystemExit(f"--jobs = {jobs}; allowed: an int >= 1")
-    common = dict(
-        env_name=args.env, algo="sac", seeds=args.seeds, steps=args.steps, preset=args.preset
-    )
-    todo = [
-        (name, out / "runs" / name, {**common, "source_args": source}) for name, source in METHODS
-    ]
+    try:
+        todo = [
+            (
+                name,
+                out / "runs" / name,
+                train.make_spec(
+                    args.env, "sac", args.seeds, args.steps, args.preset, source_args=source
+                ),
+            )
+            for name, source in METHODS
+        ]
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     for name, run, _ in todo:
         what = "continuing it" if (run / train.RUN_FILE).exists() else f"training {name}"
         print(f"[quickstart] {run}: {what} ({args.seeds} seeds x {args.steps} steps)")
     if jobs == 1:
-        for _, run, kwargs in todo:
-            _train_one(run, kwargs)
+        for _, run, spec in todo:
+            _train_one(run, spec)
     else:
         print(f"[quickstart] {len(todo)} training runs in {jobs} processes side by side")
         _train_side_by_side(todo, jobs, args.compile_cache, args.steps)
@@ -105,16 +112,16 @@ def _default_jobs() -> int:
 
 
 def _train_one(
-    run: Path, kwargs: dict[str, Any], callback: Callable[[dict[str, Any]], None] | None = None
+    run: Path, spec: train.RunSpec, callback: Callable[[dict[str, Any]], None] | None = None
 ) -> Path:
     """Train (or continue) one run: with its own progress bar, or reporting to `callback`."""
     progress = callback is None
     if (run / train.RUN_FILE).exists():
         return train.resume(run, progress=progress, callback=callback)
-    return train.train(out=run, progress=progress, callback=callback, **kwargs)
+    return train.train_spec(spec, run, progress=progress, callback=callback)
 
 
-def _train_in_worker(run: Path, kwargs: dict[str, Any], cache: str, queue: Any) -> Path:
+def _train_in_worker(run: Path, spec: train.RunSpec, cache: str, queue: Any) -> Path:
     """A worker process's whole job: one run, its progress sent to the parent's `queue`."""
     compile_cache.enable(cache)  # a spawned process starts with jax's defaults
     name = run.name
@@ -123,11 +130,11 @@ def _train_in_worker(run: Path, kwargs: dict[str, Any], cache: str, queue: Any) 
         rets = [r["return"] for r in info["rows"] if r.get("return") is not None]
         queue.put((name, int(min(info["env_steps"])), sum(rets) / len(rets) if rets else None))
 
-    return _train_one(run, kwargs, report)
+    return _train_one(run, spec, report)
 
 
 def _train_side_by_side(
-    todo: list[tuple[str, Path, dict[str, Any]]], jobs: int, cache: str, steps: int
+    todo: list[tuple[str, Path, train.RunSpec]], jobs: int, cache: str, steps: int
 ) -> None:
     """The runs in `jobs` spawned processes, with one progress bar per run in this one."""
     from tqdm.auto import tqdm
@@ -152,7 +159,7 @@ def _train_side_by_side(
         shower = threading.Thread(target=show, daemon=True)
         shower.start()
         try:
-            futures = [pool.submit(_train_in_worker, run, kw, cache, queue) for _, run, kw in todo]
+            futures = [pool.submit(_train_in_worker, run, s, cache, queue) for _, run, s in todo]
             for f in futures:
                 f.result()  # a worker's exception is raised here, with its traceback
         finally:

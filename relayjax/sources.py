@@ -1,14 +1,19 @@
-"""Builds the reset source a training run uses from its command-line flags.
+"""Where a training run's episodes restart: its reset-source flags, the frozen `SourceSpec`
+they make, and the reset source that `build_source` builds from one.
 
-The CLI calls `add_source_args(parser)` and `build_source(env, args)`; nothing else
-in train.py knows which source it holds (ordinary d0 resets, the STA pool, or the naive method's
-pool). Every constant of STA and of the naive method is a flag; defaults are the paper's.
+The CLI calls `add_source_args(parser)` and `SourceSpec.from_args(args)`; the run keeps the
+spec (run.json's `source_args`) and calls `build_source(env, spec)`; nothing else in
+relayjax.train knows which source it holds (ordinary d0 resets, the STA pool, or the naive
+method's pool). Every constant of STA and of the naive method is a flag; defaults are the
+paper's.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from relayjax import zoo
@@ -53,6 +58,76 @@ SMALL_STA_ARGS = {
 }
 _POOL_FLAGS = {"pool_p0": 0.9, "pool_steps": 100}
 _NAIVE_FLAGS = {"naive_eta": 0.75}
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceSpec:
+    """The reset-source settings of a run, one field per flag of `add_source_args` (its dest
+    name, in its order). None: not given, the method's default applies (`build_source`), so a
+    flag given for the wrong method can be told apart and refused."""
+
+    sta: bool = False
+    init_states: tuple[str, ...] | None = None  # state files / zoo specs (naive method)
+    pool_p0: float | None = None
+    pool_steps: int | None = None
+    sta_capacity: int | None = None
+    sta_lambda: int | None = None
+    sta_eta: float | None = None
+    sta_candidates: int | None = None
+    sta_gamma: float | None = None
+    sta_min_pool: int | None = None
+    sta_choice: str | None = None
+    sta_score: str | None = None
+    sta_epoch_env_steps: int | None = None
+    sta_history: int | None = None
+    sta_stride: int | None = None
+    sta_avg_horizon: int | None = None
+    sta_sample_prob: float | None = None
+    sta_skip_first: int | None = None
+    sta_evict: str | None = None
+    sta_rescore: bool | None = None
+    naive_eta: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.init_states is not None and not isinstance(self.init_states, tuple):
+            files = self.init_states
+            if isinstance(files, str) or not isinstance(files, Sequence):
+                raise ValueError(f"init_states takes a list of state files, got {files!r}")
+            object.__setattr__(self, "init_states", tuple(str(f) for f in files))
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The field (flag dest) names, in flag order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SourceSpec:
+        """The spec of parsed flags (`args` may hold other flags too)."""
+        return cls(**{k: getattr(args, k) for k in cls.names() if hasattr(args, k)})
+
+    @classmethod
+    def from_dict(cls, given: Mapping[str, Any] | None) -> SourceSpec:
+        """The spec of {dest: value} (run.json's `source_args`, or a caller's e.g. {"sta":
+        True}); the fields left out keep their defaults. ValueError names an unknown key."""
+        given = dict(given or {})
+        bad = sorted(set(given) - set(cls.names()))
+        if bad:
+            raise ValueError(
+                f"unknown reset-source option {bad[0]!r}; allowed: {', '.join(sorted(cls.names()))}"
+            )
+        return cls(**given)
+
+    def to_dict(self) -> dict[str, Any]:
+        """{dest: value} of every field, as run.json's `source_args` holds it."""
+        out = {k: getattr(self, k) for k in self.names()}
+        if self.init_states is not None:
+            out["init_states"] = list(self.init_states)
+        return out
+
+    def given(self) -> dict[str, Any]:
+        """The fields that differ from their defaults."""
+        default = SourceSpec()
+        return {k: v for k, v in self.to_dict().items() if v != getattr(default, k)}
 
 
 def add_source_args(parser: argparse.ArgumentParser) -> None:
@@ -227,59 +302,54 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def _given(args: argparse.Namespace, names: Any) -> list[str]:
-    return [_flag(n) for n in names if getattr(args, n, None) is not None]
+def _given(spec: SourceSpec, names: Any) -> list[str]:
+    return [_flag(n) for n in names if getattr(spec, n) is not None]
 
 
-def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
-    """The reset source the flags ask for (`args` may hold other flags too). Bad flags exit
-    with a one-line error naming the flag and what is allowed."""
-    sta = bool(getattr(args, "sta", False))
-    files = getattr(args, "init_states", None)
-    if sta and files:
-        raise SystemExit("error: --sta and --init-states are mutually exclusive")
+def _check_given(spec: SourceSpec) -> None:
+    """ValueError naming the flags given for a method the spec does not use."""
+    files = spec.init_states
+    if spec.sta and files:
+        raise ValueError("--sta and --init-states are mutually exclusive")
     stray = []
-    if not sta:
-        stray += _given(args, _STA_FLAGS)
+    if not spec.sta:
+        stray += _given(spec, _STA_FLAGS)
     if not files:
-        stray += _given(args, _NAIVE_FLAGS)
-    if not sta and not files:
-        stray += _given(args, _POOL_FLAGS)
+        stray += _given(spec, _NAIVE_FLAGS)
+    if not spec.sta and not files:
+        stray += _given(spec, _POOL_FLAGS)
     if stray:
-        raise SystemExit(f"error: {', '.join(stray)} need --sta or --init-states, as named")
-    pool = {
-        k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in _POOL_FLAGS.items()
-    }
-    try:
-        if sta:
-            kw = {}
-            for name, (default, key) in _STA_FLAGS.items():
-                value = getattr(args, name, None)
-                kw[key] = default if value is None else value
-            if kw["gamma"] is None:
-                kw["gamma"] = DEFAULT_GAMMA.get(env.name, 1.0)
-            if kw["rescore"] is None:
-                kw["rescore"] = kw["score"] == "sum"
-            src = STASource.for_env(
-                env,
-                p0=pool["pool_p0"],
-                segment_steps=pool["pool_steps"],
-                **kw,
-            )
-        elif files:
-            eta = args.naive_eta if getattr(args, "naive_eta", None) is not None else 0.75
-            src = NaiveSource.from_files(
-                env,
-                zoo.expand_state_files(files),
-                eta=eta,
-                p0=pool["pool_p0"],
-                segment_steps=pool["pool_steps"],
-            )
-            for w in src.warnings:
-                print(f"warning: {w}", file=sys.stderr)
-        else:
-            return D0Source()
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
+        raise ValueError(f"{', '.join(stray)} need --sta or --init-states, as named")
+
+
+def _or_default(value: Any, default: Any) -> Any:
+    return default if value is None else value
+
+
+def build_source(env: Env, spec: SourceSpec) -> ResetSource:
+    """The reset source `spec` asks for. Bad settings raise ValueError (a missing state file
+    FileNotFoundError), one line naming the flag and what is allowed."""
+    _check_given(spec)
+    p0 = _or_default(spec.pool_p0, _POOL_FLAGS["pool_p0"])
+    segment_steps = _or_default(spec.pool_steps, _POOL_FLAGS["pool_steps"])
+    if spec.sta:
+        kw = {key: _or_default(getattr(spec, name), d) for name, (d, key) in _STA_FLAGS.items()}
+        if kw["gamma"] is None:
+            kw["gamma"] = DEFAULT_GAMMA.get(env.name, 1.0)
+        if kw["rescore"] is None:
+            kw["rescore"] = kw["score"] == "sum"
+        src: Any = STASource.for_env(env, p0=p0, segment_steps=segment_steps, **kw)
+    elif spec.init_states:
+        src = NaiveSource.from_files(
+            env,
+            zoo.expand_state_files(spec.init_states),
+            eta=_or_default(spec.naive_eta, _NAIVE_FLAGS["naive_eta"]),
+            p0=p0,
+            segment_steps=segment_steps,
+        )
+        for w in src.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+    else:
+        return D0Source()
     print(src.describe(), file=sys.stderr)
     return src

@@ -247,25 +247,13 @@ def test_run_ablation_trains_each_column_and_tabulates(matrix_dir, tmp_path):
     _, stranger_files = matrix_dir
     calls = []
 
-    def fake_train(
-        *,
-        out,
-        env_name,
-        algo,
-        seeds,
-        steps,
-        preset,
-        overrides=None,
-        source_args=None,
-        seed=0,
-        progress=False,
-        tensorboard=False,
-    ):
-        calls.append(dict(out=out, algo=algo, source_args=dict(source_args or {}), seed=seed))
+    def fake_train(spec, out, progress=False, tensorboard=False):
+        algo, seed = spec.algo, spec.seed
+        calls.append(dict(out=out, algo=algo, source_args=spec.source.given(), seed=seed))
         kp = 5.0 + 0.5 * len(calls)
-        for i in range(seeds):
+        for i in range(spec.seeds):
             pol = H.stand(algo, seed + i, kp=kp)
-            pol.meta["source"] = "STASource" if (source_args or {}).get("sta") else "D0Source"
+            pol.meta["source"] = "STASource" if spec.source.sta else "D0Source"
             checkpoint.save_policy(out / "policies" / f"{algo}_s{seed + i}", with_critic(pol, i))
         (out / "summary.json").write_text("[]")
         return out

@@ -67,7 +67,7 @@ def test_pool_of_several_files_through_the_cli(hopper, tmp_path):
     args = parser.parse_args(
         ["--init-states", *map(str, paths), "--naive-eta", "0.25", "--pool-steps", "7"]
     )
-    src = sources.build_source(hopper, args)
+    src = sources.build_source(hopper, sources.SourceSpec.from_args(args))
     assert isinstance(src, NaiveSource)
     assert src.num_agents == 2 and src.segment_steps == 7 and src.p0 == 0.9
     # a: episodes 1 and 3 (2 states each); b (reversed returns): episodes 6 and 4, 1 state each
@@ -91,11 +91,11 @@ def test_bad_files_are_refused_with_a_clear_error(hopper, tmp_path):
     parser = argparse.ArgumentParser()
     sources.add_source_args(parser)
     args = parser.parse_args(["--init-states", str(tmp_path / "missing.npz")])
-    with pytest.raises(SystemExit, match="error: no state file"):
-        sources.build_source(hopper, args)
+    with pytest.raises(FileNotFoundError, match="^no state file"):
+        sources.build_source(hopper, sources.SourceSpec.from_args(args))
     args = parser.parse_args(["--naive-eta", "0.5"])
-    with pytest.raises(SystemExit, match="--naive-eta need --sta or --init-states"):
-        sources.build_source(hopper, args)
+    with pytest.raises(ValueError, match="--naive-eta need --sta or --init-states"):
+        sources.build_source(hopper, sources.SourceSpec.from_args(args))
 
 
 def test_uniform_restarts_with_p0_and_L_r(hopper):
@@ -131,7 +131,8 @@ def test_uniform_restarts_with_p0_and_L_r(hopper):
 def test_the_zoos_shipped_states_by_spec(hopper):
     parser = argparse.ArgumentParser()
     sources.add_source_args(parser)
-    src = sources.build_source(hopper, parser.parse_args(["--init-states", "zoo:hopper/sac"]))
+    args = parser.parse_args(["--init-states", "zoo:hopper/sac"])
+    src = sources.build_source(hopper, sources.SourceSpec.from_args(args))
     assert isinstance(src, NaiveSource) and src.num_agents == 2
     files = zoo.state_files("hopper", "sac")
     want = sum(len(top_episode_states(relay.load_states(f), 0.75)[0]) for f in files)

@@ -510,7 +510,25 @@ def parse(*argv):
 
     parser = argparse.ArgumentParser()
     sources.add_source_args(parser)
-    return parser, parser.parse_args(list(argv))
+    return parser, sources.SourceSpec.from_args(parser.parse_args(list(argv)))
+
+
+def test_source_spec_has_a_field_per_flag_in_flag_order():
+    import argparse
+
+    from relayjax import sources
+
+    parser = argparse.ArgumentParser(add_help=False)
+    sources.add_source_args(parser)
+    defaults = vars(parser.parse_args([]))
+    assert tuple(defaults) == sources.SourceSpec.names()
+    assert sources.SourceSpec().to_dict() == defaults
+    spec = sources.SourceSpec.from_dict({"init_states": ["a.npz"], "pool_steps": 7})
+    again = sources.SourceSpec(init_states=("a.npz",), pool_steps=7)
+    assert spec.init_states == ("a.npz",) and spec == again and hash(spec) == hash(again)
+    assert spec.given() == {"init_states": ["a.npz"], "pool_steps": 7}
+    with pytest.raises(ValueError, match="unknown reset-source option 'sta_lamda'"):
+        sources.SourceSpec.from_dict({"sta_lamda": 3})
 
 
 def test_cli_builds_sta_with_paper_defaults(hopper):
@@ -550,13 +568,13 @@ def test_cli_builds_sta_with_paper_defaults(hopper):
 def test_cli_errors_are_one_line(hopper):
     from relayjax import sources
 
-    with pytest.raises(SystemExit, match="--sta-lambda need --sta"):
+    with pytest.raises(ValueError, match="--sta-lambda need --sta"):
         sources.build_source(hopper, parse("--sta-lambda", "10")[1])
-    with pytest.raises(SystemExit, match=r"error: eta_STA must be in \(0, 1\], got 2.0"):
+    with pytest.raises(ValueError, match=r"^eta_STA must be in \(0, 1\], got 2.0"):
         sources.build_source(hopper, parse("--sta", "--sta-eta", "2")[1])
-    with pytest.raises(SystemExit, match="mutually exclusive"):
+    with pytest.raises(ValueError, match="mutually exclusive"):
         sources.build_source(hopper, parse("--sta", "--init-states", "x.npz")[1])
-    with pytest.raises(SystemExit, match="applies only to score 'avg'"):
+    with pytest.raises(ValueError, match="applies only to score 'avg'"):
         sources.build_source(hopper, parse("--sta", "--sta-avg-horizon", "10")[1])
 
 
@@ -636,11 +654,11 @@ def test_train_cli_with_sta_fills_the_pool_restarts_from_it_and_resumes(tmp_path
 
 @pytest.mark.slow
 def test_sac_training_chunk_with_sta_makes_no_host_transfer():
-    from relayjax import train
+    from relayjax import sources, train
 
     args = train.build_parser().parse_args(STA_ARGV)
-    source_args = {k: getattr(args, k) for k in train.source_defaults()}
-    spec = train.make_spec("hopper", "sac", 1, 40, "tiny", TINY, source_args, evals=0)
+    source = sources.SourceSpec.from_args(args)
+    spec = train.make_spec("hopper", "sac", 1, 40, "tiny", TINY, source, evals=0)
     pop = train.build_population(spec)
     state = pop.init(pop.keys)
     state, _ = pop.chunk(state)  # compile (and a first chunk) outside the guard

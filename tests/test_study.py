@@ -107,13 +107,13 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
 ):
     seen = {}
 
-    def fake_train(**kw):  # records what the study asks for; stops the study at SA-PPO
-        seen[kw["algo"]] = kw["overrides"]
-        if kw["algo"] == "sappo":
+    def fake_train(spec, out, **kw):  # records what the study asks for; stops it at SA-PPO
+        seen[spec.algo] = dict(spec.overrides)
+        if spec.algo == "sappo":
             raise study.BudgetReached("stop")
-        return kw["out"]
+        return out
 
-    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "train_spec", fake_train)
     sets = ["--set-off-policy", "hidden=32,32", "--set-on-policy", "num_updates_per_batch=3"]
     sets += ["--set-on-policy", "sa_kappa=1"]  # SA-PPO's own field: typed as its float
     args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(tmp_path / "s"), *sets]
@@ -148,13 +148,13 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
 def test_a_family_preset_gives_its_runs_their_preset_and_budget(tmp_path, monkeypatch):
     seen = {}
 
-    def fake_train(**kw):  # records what the study asks for; stops the study at SA-PPO
-        seen[kw["algo"]] = (kw["preset"], kw["steps"], kw["overrides"])
-        if kw["algo"] == "sappo":
+    def fake_train(spec, out, **kw):  # records what the study asks for; stops it at SA-PPO
+        seen[spec.algo] = (spec.preset, spec.steps, dict(spec.overrides))
+        if spec.algo == "sappo":
             raise study.BudgetReached("stop")
-        return kw["out"]
+        return out
 
-    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "train_spec", fake_train)
     out = tmp_path / "s"
     sets = ["--preset-on-policy", "paper", "--set-on-policy", "num_updates_per_batch=3"]
     args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(out), *sets]
@@ -174,13 +174,13 @@ def test_a_family_preset_gives_its_runs_their_preset_and_budget(tmp_path, monkey
 def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch):
     seen = []
 
-    def fake_train(**kw):  # a finished run: the later call skips it
-        seen.append(kw["algo"] + ("+sta" if kw["source_args"].get("sta") else ""))
-        (kw["out"] / "policies").mkdir(parents=True)
-        (kw["out"] / "summary.json").write_text("{}")
-        return kw["out"]
+    def fake_train(spec, out, **kw):  # a finished run: the later call skips it
+        seen.append(spec.algo + ("+sta" if spec.source.sta else ""))
+        (out / "policies").mkdir(parents=True)
+        (out / "summary.json").write_text("{}")
+        return out
 
-    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "train_spec", fake_train)
     monkeypatch.setattr(study.pipeline, "is_finished", lambda d: (d / "summary.json").is_file())
     out = tmp_path / "s"
     args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(out)]
@@ -197,24 +197,25 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
 def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatch):
     seen = []
 
-    def fake_train(**kw):  # a run started, then stopped for the budget
+    def fake_train(spec, out, **kw):  # a run started, then stopped for the budget
         seen.append(("train", kw["eval_on_host"]))
-        kw["out"].mkdir(parents=True)
-        (kw["out"] / train.RUN_FILE).write_text("{}")
+        out.mkdir(parents=True)
+        (out / train.RUN_FILE).write_text("{}")
         raise study.BudgetReached("stop")
 
     def fake_resume(run_dir, **kw):
         seen.append(("resume", kw["eval_on_host"]))
         return run_dir
 
-    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "train_spec", fake_train)
     monkeypatch.setattr(train, "resume", fake_resume)
     out = tmp_path / "s"
     assert study.main([*ARGS, "--out", str(out), "--eval-on-host", "on"]) == 3
     assert seen == [("train", True)]
-    # the next call resumes it (the study hands its train.train arguments to ablations'
-    # train_once, which takes train.resume for a started run)
-    ablations.train_once(train.train, out / "runs" / "sac", eval_on_host=True)
+    # the next call resumes it (the study hands its run's spec to ablations' train_once,
+    # which takes train.resume for a started run)
+    spec = train.make_spec("hopper", "sac", preset="tiny")
+    ablations.train_once(out / "runs" / "sac", spec, eval_on_host=True)
     assert seen[-1] == ("resume", True)
     assert study.build_parser().parse_args([*ARGS, "--out", "x"]).eval_on_host == "off"
 
@@ -417,7 +418,7 @@ def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):
     assert study.run_progress(d) is None  # not started
     spec = train.make_spec("hopper", "td3", 2, 800, "tiny")
     d.mkdir(parents=True)
-    (d / train.RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec)))
+    (d / train.RUN_FILE).write_text(json.dumps(spec.to_json()))
     assert study.run_progress(d) == (0, spec.steps)  # started, nothing logged yet
     rows = [{"seed": 100, "step": 160}, {"seed": 101, "step": 160}, {"seed": 100, "step": 320}]
     (d / train.METRICS_FILE).write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -653,7 +654,7 @@ def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     for m, kept in (("sac", True), ("sta", False), ("naive", False)):
         for f in (out / "runs" / m / "policies").glob("*.policy"):
             assert (checkpoint.load_policy(f).critic is not None) == kept, f
-    naive = train.load_spec(out / "runs" / "naive").source_args["init_states"]
+    naive = train.load_spec(out / "runs" / "naive").source.init_states
     assert naive and all("matrix/states" in f for f in naive)
     # b) / c) one matrix with every test group; the naive pairs were added to the same caches
     pairs = (out / "matrix" / "pairs.csv").read_text()

@@ -39,7 +39,7 @@ import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +47,9 @@ from relayjax import compile_cache
 from relayjax.relay import Protocol
 from relayjax.sources import SMALL_STA_ARGS
 from relayjax.tables import Table, csv_bool, csv_float, read_csv, write_csv
+
+if TYPE_CHECKING:
+    from relayjax.train import RunSpec
 
 # A relay protocol small enough for CPU runs of the tiny preset (the paper's is Protocol()).
 TINY_PROTOCOL = Protocol(
@@ -300,24 +303,87 @@ class AblationResult:
     paths: dict[str, Path]
 
 
-def train_once(train_fn: Callable[..., Any], run_dir: Path, **kw: Any) -> Path:
-    """Train into run_dir unless it already holds a finished run; resume a started one."""
+def train_once(
+    run_dir: Path, spec: RunSpec, train_fn: Callable[..., Any] | None = None, **runtime: Any
+) -> Path:
+    """Train the run `spec` into run_dir unless it already holds a finished run; resume a
+    started one (with its own settings, `spec`'s checkpoint interval from now on). train_fn:
+    `relayjax.train.train_spec` (default) or a stand-in with its signature (tests), which
+    never resumes. `runtime`: `relayjax.train.Runtime`'s fields."""
     from relayjax import train
 
     if train.is_finished(run_dir):
         return run_dir
-    if (run_dir / "run.json").is_file() and train_fn is train.train:
-        return Path(
-            train.resume(
-                run_dir,
-                progress=kw.get("progress", False),
-                tensorboard=False,
-                callback=kw.get("callback"),
-                checkpoint_minutes=kw.get("checkpoint_minutes"),
-                eval_on_host=bool(kw.get("eval_on_host", False)),
-            )
+    if train_fn is None and (run_dir / train.RUN_FILE).is_file():
+        minutes = spec.checkpoint_minutes
+        return Path(train.resume(run_dir, checkpoint_minutes=minutes, **runtime))
+    return Path((train_fn or train.train_spec)(spec, run_dir, **runtime))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Runs:
+    """What every training run of one ablation shares: how its `RunSpec`s are made (`spec`)
+    and trained (`train`)."""
+
+    env: str
+    steps: int
+    preset: str
+    overrides: Mapping[str, Any]  # config fields of every run, under a variant's own
+    progress: bool
+    train_fn: Callable[..., Any] | None
+    log: Callable[[str], None]
+
+    def spec(
+        self,
+        algo: str,
+        seeds: int,
+        overrides: Mapping[str, Any] | None = None,
+        source: Mapping[str, Any] | None = None,
+        seed: int = 0,
+    ) -> RunSpec:
+        from relayjax import train
+
+        over = {**self.overrides, **dict(overrides or {})}
+        return train.make_spec(
+            self.env, algo, seeds, self.steps, self.preset, over, source, seed=seed
         )
-    return Path(train_fn(out=run_dir, **kw))
+
+    def train(self, run_dir: Path, spec: RunSpec) -> Path:
+        rt = dict(progress=self.progress, tensorboard=False)
+        return train_once(run_dir, spec, self.train_fn, **rt)
+
+
+def _train_strangers(
+    runs: _Runs, name: str, out: Path, algos: Sequence[str], seeds: int
+) -> list[Path]:
+    dirs = []
+    for k, algo in enumerate(algos):
+        d = out / "strangers" / algo
+        runs.log(f"[{name}] stranger {algo}: {d}")
+        # stranger seeds far from the test agents' so that no test agent is a stranger's twin
+        dirs.append(runs.train(d, runs.spec(algo, seeds, seed=1000 + 100 * k)))
+    return dirs
+
+
+def _pretrained_states(
+    runs: _Runs, name: str, out: Path, n_a: int, protocol: Protocol
+) -> list[Path]:
+    """The state files of `n_a` pretrained SAC agents (the naive method's), trained here."""
+    from relayjax import checkpoint, relay
+
+    d = out / "pretrained"
+    runs.log(f"[{name}] {n_a} pretrained SAC agents for the naive method: {d}")
+    runs.train(d, runs.spec("sac", n_a, seed=2000))
+    state_files = []
+    for f in sorted((d / "policies").glob("*.policy"))[:n_a]:
+        target = out / "pretrained_states" / f"{f.stem}.{protocol.states_digest(runs.env)}.npz"
+        if not target.is_file():
+            pol = checkpoint.load_policy(f)
+            prov = [{"policy_file": str(f), "policy_sha256": relay.file_sha256(f)}]
+            st = relay.controllable_states([pol], protocol, provenance=prov)[0]
+            relay.save_states(target, st)
+        state_files.append(target)
+    return state_files
 
 
 def run_ablation(
@@ -350,12 +416,11 @@ def run_ablation(
     num_pretrained: the naive method's N_a for ablations that do not vary it (l_r).
     sta_args: STA flags (dest names) for every STA column, under the variant's own; default
       `SMALL_STA_ARGS` for the tiny / cpu presets, none otherwise.
-    train_fn: `relayjax.train.train` (default) or a stand-in with its signature (tests).
+    train_fn: `relayjax.train.train_spec` (default) or a stand-in with its signature (tests).
     """
-    from relayjax import relay, relay_matrix, train
+    from relayjax import relay_matrix
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    train_fn = train_fn or train.train
     protocol = protocol or TINY_PROTOCOL
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -367,65 +432,26 @@ def run_ablation(
 
         spec_steps = int(get_agent("sac").default_config(env, preset).total_steps)
     variants = variants_of(name, values, spec_steps)
-    common = dict(
-        env_name=env, steps=spec_steps, preset=preset, progress=progress, tensorboard=False
-    )
-    base_over = dict(overrides or {})
+    runs = _Runs(env, spec_steps, preset, dict(overrides or {}), progress, train_fn, log)
     small = preset in ("tiny", "cpu")
     sta_extra = dict(sta_args) if sta_args is not None else (SMALL_STA_ARGS if small else {})
 
-    # 1. strangers
     if strangers:
         stranger_dirs = [Path(s) for s in strangers]
     else:
-        stranger_dirs = []
-        for k, algo in enumerate(stranger_algos):
-            d = out / "strangers" / algo
-            log(f"[{name}] stranger {algo}: {d}")
-            # stranger seeds far from the test agents' so that no test agent is a stranger's twin
-            stranger_dirs.append(
-                train_once(
-                    train_fn,
-                    d,
-                    algo=algo,
-                    seeds=seeds,
-                    overrides=base_over,
-                    seed=1000 + 100 * k,
-                    **common,
-                )
-            )
-
-    # 2. the naive method's pretrained agents and their state files
+        stranger_dirs = _train_strangers(runs, name, out, stranger_algos, seeds)
     need = [v for v in variants if v.needs_pretrained]
     state_files: list[Path] = []
     if need:
         n_a = max(v.num_pretrained if v.num_pretrained > 0 else num_pretrained for v in need)
-        d = out / "pretrained"
-        log(f"[{name}] {n_a} pretrained SAC agents for the naive method: {d}")
-        train_once(train_fn, d, algo="sac", seeds=n_a, overrides=base_over, seed=2000, **common)
-        from relayjax import checkpoint
+        state_files = _pretrained_states(runs, name, out, n_a, protocol)
 
-        files = sorted((d / "policies").glob("*.policy"))[:n_a]
-        for f in files:
-            target = out / "pretrained_states" / f"{f.stem}.{protocol.states_digest(env)}.npz"
-            if not target.is_file():
-                pol = checkpoint.load_policy(f)
-                prov = [{"policy_file": str(f), "policy_sha256": relay.file_sha256(f)}]
-                st = relay.controllable_states([pol], protocol, provenance=prov)[0]
-                relay.save_states(target, st)
-            state_files.append(target)
-
-    # 3. the columns
+    # the columns
     cols: list[tuple[str, Path]] = []
     if baseline:
         d = out / "variants" / "SAC"
         log(f"[{name}] baseline SAC: {d}")
-        cols.append(
-            (
-                "SAC",
-                train_once(train_fn, d, algo="sac", seeds=seeds, overrides=base_over, **common),
-            )
-        )
+        cols.append(("SAC", runs.train(d, runs.spec("sac", seeds))))
     for v in variants:
         d = out / "variants" / v.slug
         src = dict(v.source_args)
@@ -435,18 +461,9 @@ def run_ablation(
             k = v.num_pretrained if v.num_pretrained > 0 else num_pretrained
             src["init_states"] = [str(f) for f in state_files[:k]]
         log(f"[{name}] {v.label}: {d}")
-        run = train_once(
-            train_fn,
-            d,
-            algo=v.algo,
-            seeds=seeds,
-            overrides={**base_over, **dict(v.overrides)},
-            source_args=src,
-            **common,
-        )
-        cols.append((v.label, run))
+        cols.append((v.label, runs.train(d, runs.spec(v.algo, seeds, dict(v.overrides), src))))
 
-    # 4. relay evaluation: the strangers' states, every column's agents as test-only agents
+    # relay evaluation: the strangers' states, every column's agents as test-only agents
     mdir = out / "matrix"
     result = relay_matrix.relay_matrix(
         [str(p) for p in stranger_dirs],
@@ -458,23 +475,29 @@ def run_ablation(
         agents_per_call=agents_per_call,
         log=log,
     )
+    table = _column_table(name, env, protocol, result, cols)
+    paths = table.write(out)
+    return AblationResult(table, mdir, dict(cols), stranger_dirs, paths)
 
-    # 5. the table: a pair belongs to the column whose run directory holds its test agent
+
+def _column_table(
+    name: str, env: str, protocol: Protocol, result: Any, cols: list[tuple[str, Path]]
+) -> AblationTable:
+    """The table of a relay_matrix `result`: a pair belongs to the column whose run directory
+    holds its test agent."""
+
     def under(run: Path) -> Callable[[Mapping[str, Any]], bool]:
         root = run.resolve()
         return lambda p: root in Path(p["test_file"]).resolve().parents
 
     columns = [(label, under(run), "failure_rate") for label, run in cols]
-    ab = ABLATIONS[name]
-    table = table_from_pairs(
+    return table_from_pairs(
         name,
-        f"{env}: relay failure rate (%) of {ab.title} (L = {protocol.length})",
+        f"{env}: relay failure rate (%) of {ABLATIONS[name].title} (L = {protocol.length})",
         result.pairs,
         columns,
         row_order=[r for r in result.failure.rows],
     )
-    paths = table.write(out)
-    return AblationResult(table, mdir, dict(cols), stranger_dirs, paths)
 
 
 # --------------------------------------------------------------------------------------------

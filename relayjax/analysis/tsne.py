@@ -322,7 +322,7 @@ def load_sta_pool(run_dir: str | os.PathLike, seed_index: int = 0) -> dict[str, 
 
     run_dir = Path(run_dir)
     spec = train.load_spec(run_dir)
-    if not spec.source_args.get("sta"):
+    if not spec.source.sta:
         raise ValueError(f"{run_dir} was not trained with --sta: it has no STA pool")
     if not 0 <= seed_index < spec.seeds:
         raise ValueError(f"seed_index = {seed_index}; the run has seeds 0 .. {spec.seeds - 1}")

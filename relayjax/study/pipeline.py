@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from relayjax import compile_cache
+from relayjax.sources import SourceSpec
 from relayjax.study.budget import (
     BUDGET_MESSAGE,
     EXIT_BUDGET,
@@ -33,10 +34,10 @@ from relayjax.study.report import write_report
 from relayjax.study.training import (
     drop_unread_critics,
     process_pool,
-    source_args_of,
+    run_spec,
+    source_of,
     train_estimate,
     train_job,
-    train_kwargs,
     train_run,
 )
 from relayjax.train import is_finished, jsonable
@@ -125,10 +126,13 @@ class Study:
 
     # ---------------------------------------------------------------- training
 
-    def _train(self, m: Method, source_args: dict[str, Any]) -> Path:
+    def _train(self, m: Method, source: SourceSpec) -> Path:
         d = self.run_dir(m.name)
-        kwargs = train_kwargs(self.config, m, source_args, self.log)
-        return train_run(d, kwargs, self.config.progress, self.clock.train_callback(d))
+        spec = run_spec(self.config, m, source, self.log)
+        callback = self.clock.train_callback(d)
+        return train_run(
+            d, spec, callback, progress=self.config.progress, eval_on_host=self.config.eval_on_host
+        )
 
     def _train_estimate(self, m: Method) -> float:
         return train_estimate(self.config, m, self.state["stages"])
@@ -146,7 +150,7 @@ class Study:
     def _train_one_after_another(self, methods: Sequence[Method]) -> None:
         for m in methods:
             done = is_finished(self.run_dir(m.name))
-            run = functools.partial(self._train, m, source_args_of(self.config, m))
+            run = functools.partial(self._train, m, source_of(self.config, m))
             self._stage(f"train:{m.name}", self._train_estimate(m), done, run)
             self._drop_unread_critics(m.name)
 
@@ -190,12 +194,13 @@ class Study:
             raise stop
 
     def _job(self, m: Method, cache: str | None) -> dict[str, Any]:
-        """`train_job`'s job for method `m`: plain values, for a process of its own."""
+        """`train_job`'s job for method `m`: picklable values, for a process of its own."""
         budget = self.config.budget_s
         return {
             "name": f"train:{m.name}",
             "run_dir": str(self.run_dir(m.name)),
-            "kwargs": train_kwargs(self.config, m, source_args_of(self.config, m), self.log),
+            "spec": run_spec(self.config, m, source_of(self.config, m), self.log),
+            "eval_on_host": self.config.eval_on_host,
             "budget_s": None if budget is None else budget - self.clock.elapsed(),
             "checkpoint_s": self.clock.checkpoint_s,
             "compile_cache": cache,
@@ -299,7 +304,7 @@ class Study:
     def _train_naive(self) -> Path:
         files = self.naive_state_files()
         self.log(f"naive method: N_a = {len(files)} SAC strangers' state files")
-        return self._train(NAIVE, {"init_states": [str(f) for f in files]})
+        return self._train(NAIVE, SourceSpec(init_states=tuple(str(f) for f in files)))
 
     # ---------------------------------------------------------------- ordinary, analyses
 

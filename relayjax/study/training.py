@@ -1,4 +1,4 @@
-"""How the study trains a method: train.train's arguments, where its episodes restart, how
+"""How the study trains a method: its run's `RunSpec`, where its episodes restart, how
 long it should have left to start, one run in this process or in a process of its own, and
 what an exported policy sheds once trained."""
 
@@ -16,10 +16,10 @@ import numpy as np
 
 from relayjax import compile_cache
 from relayjax.analysis.ablations import train_once
-from relayjax.sources import SMALL_STA_ARGS
+from relayjax.sources import SMALL_STA_ARGS, SourceSpec
 from relayjax.study.budget import STAGE_ESTIMATE_S, BudgetReached, Clock
 from relayjax.study.config import SEED_BASE, Method, StudyConfig, algo_overrides, family_of
-from relayjax.train import RUN_FILE, is_finished, jsonable
+from relayjax.train import RUN_FILE, RunSpec, is_finished
 
 # Methods whose critics the study never reads (Q detection takes SAC's, as the paper's Table 2):
 # their exported policies lose the critic once trained, before a relay cache names their files,
@@ -27,11 +27,11 @@ from relayjax.train import RUN_FILE, is_finished, jsonable
 CRITICS_UNREAD = ("td3", "sta", "naive")
 
 
-def train_kwargs(
-    config: StudyConfig, m: Method, source_args: dict[str, Any], log: Callable[[str], None]
-) -> dict[str, Any]:
-    """train.train's arguments for method `m` of the (resolved) `config`; a note in `log` where
-    its run was started with other settings, which it keeps."""
+def run_spec(
+    config: StudyConfig, m: Method, source: SourceSpec, log: Callable[[str], None]
+) -> RunSpec:
+    """The run of method `m` of the (resolved) `config`, its episodes restarting as `source`
+    says; a note in `log` where its run was started with other settings, which it keeps."""
     from relayjax import train
 
     d = config.run_dir(m.name)
@@ -44,31 +44,30 @@ def train_kwargs(
             log(f"note: {d} was started with {had.steps} steps; it keeps them")
         if had.preset != preset:
             log(f"note: {d} was started with preset {had.preset}; it keeps it")
-        if had.overrides != jsonable(overrides):
-            log(f"note: {d} was started with overrides {had.overrides}; it keeps them")
-    return {
-        "env_name": config.env,
-        "algo": m.algo,
-        "seeds": config.seeds,
-        "steps": steps,
-        "preset": preset,
-        "overrides": dict(overrides),
-        "source_args": source_args,
-        "seed": SEED_BASE[m.name],
-        "eval_steps": 200 if preset == "tiny" else None,
-        "checkpoint_minutes": config.checkpoint_minutes,
-        "checkpoint_replay": config.checkpoint_replay,
-        "eval_on_host": config.eval_on_host,
-    }
+        if dict(had.overrides) != dict(train.frozen_items(overrides)):
+            log(f"note: {d} was started with overrides {dict(had.overrides)}; it keeps them")
+    return train.make_spec(
+        config.env,
+        m.algo,
+        config.seeds,
+        steps,
+        preset,
+        overrides,
+        source,
+        seed=SEED_BASE[m.name],
+        eval_steps=200 if preset == "tiny" else None,
+        checkpoint_minutes=config.checkpoint_minutes,
+        checkpoint_replay=config.checkpoint_replay,
+    )
 
 
-def source_args_of(config: StudyConfig, m: Method) -> dict[str, Any]:
-    """Where method `m`'s episodes restart (train's source args) among the runs that wait
-    for nothing: STA's pool (smaller at the CPU presets), d0 for every population."""
+def source_of(config: StudyConfig, m: Method) -> SourceSpec:
+    """Where method `m`'s episodes restart among the runs that wait for nothing: STA's pool
+    (smaller at the CPU presets), d0 for every population."""
     if m.name != "sta":
-        return {}
+        return SourceSpec()
     small = config.presets["off"] in ("tiny", "cpu")
-    return {"sta": True, **(SMALL_STA_ARGS if small else {})}
+    return SourceSpec.from_dict({"sta": True, **(SMALL_STA_ARGS if small else {})})
 
 
 def train_estimate(config: StudyConfig, m: Method, stages: dict[str, dict[str, Any]]) -> float:
@@ -120,20 +119,20 @@ def drop_unread_critics(run: Path, method: str, mdir: Path, log: Callable[[str],
 
 def train_run(
     run_dir: Path,
-    kwargs: dict[str, Any],
-    progress: bool,
+    spec: RunSpec,
     callback: Callable[[dict[str, Any]], None] | None,
+    *,
+    progress: bool,
+    eval_on_host: bool,
 ) -> Path:
-    """Train (or resume) the run in `run_dir` with train.train's `kwargs`."""
-    from relayjax import train
-
+    """Train (or resume) the run `spec` in `run_dir`, without TensorBoard logs."""
     return train_once(
-        train.train,
         run_dir,
-        **kwargs,
+        spec,
         progress=progress,
         tensorboard=False,
         callback=callback,
+        eval_on_host=eval_on_host,
     )
 
 
@@ -146,7 +145,7 @@ def train_job(job: dict[str, Any]) -> str:
     run_dir, name = Path(job["run_dir"]), job["name"]
     clock = Clock(job["budget_s"], job["checkpoint_s"])
     stop = clock.train_callback(run_dir)
-    total, last = int(job["kwargs"]["steps"]), {"t": time.monotonic(), "eval": None}
+    total, last = job["spec"].steps, {"t": time.monotonic(), "eval": None}
 
     def callback(info: dict[str, Any]) -> None:
         evals = [r["eval_return"] for r in info["rows"] if r.get("eval_return") is not None]
@@ -162,7 +161,7 @@ def train_job(job: dict[str, Any]) -> str:
             stop(info)
 
     try:
-        train_run(run_dir, job["kwargs"], False, callback)
+        train_run(run_dir, job["spec"], callback, progress=False, eval_on_host=job["eval_on_host"])
     except BudgetReached as e:
         return f"budget: {e}"
     return "done"

@@ -6,9 +6,10 @@
 
 Generic over algorithms: everything algorithm-specific sits behind `relayjax.agents.get_agent`
 (init / train_chunk / env_steps / export), and everything about where episodes restart behind
-`relayjax.sources` (`add_source_args` / `build_source`). `--seeds N` vmaps init and train_chunk
-over a leading seed axis, so N agents (own keys, params, buffers, envs) train in one program;
-on several devices the seed axis is sharded over them when they divide N (relayjax.sharding).
+`relayjax.sources` (`add_source_args` / `SourceSpec` / `build_source`). `--seeds N` vmaps init
+and train_chunk over a leading seed axis, so N agents (own keys, params, buffers, envs) train in
+one program; on several devices the seed axis is sharded over them when they divide N
+(relayjax.sharding).
 
 A run directory holds
   run.json             what was asked for (env, algo, preset, resolved config, seeds, ...)
@@ -22,8 +23,9 @@ A run directory holds
   learning_curve.png   training and evaluation return per seed
   summary.json         final evaluation per seed and the policy paths
 
-The Python entry points are `train(...)` and `resume(...)`, both returning the run directory
-(`train_spec(spec, out)` trains a `RunSpec` from `make_spec`).
+A run is described by one frozen `RunSpec` (made by `make_spec`, saved as run.json); the
+Python entry points are `train_spec(spec, out)`, `resume(run_dir)` and `train(...)` (make_spec
+and train_spec in one call), all returning the run directory, all played as `Runtime` says.
 
 The package, one module per idea: `spec` (what a run is: RunSpec, run.json, --set overrides),
 `population` (the compiled programs over seeds), `buffers` (what checkpoints keep of a state),
@@ -62,7 +64,7 @@ from relayjax.train.logs import (
     plot_learning_curve,
     read_metrics,
 )
-from relayjax.train.loop import StopTraining, resume, train, train_spec
+from relayjax.train.loop import Runtime, StopTraining, resume, train, train_spec
 from relayjax.train.population import (
     Population,
     build_population,
@@ -86,8 +88,6 @@ from relayjax.train.spec import (
     parse_overrides,
     resumed_spec,
     save_spec,
-    source_defaults,
-    source_namespace,
 )
 
 __all__ = [
@@ -103,6 +103,7 @@ __all__ = [
     "MetricsLogger",
     "Population",
     "RunSpec",
+    "Runtime",
     "StopTraining",
     "add_overrides_flag",
     "buffer_nodes",
@@ -137,8 +138,6 @@ __all__ = [
     "resume",
     "resumed_spec",
     "save_spec",
-    "source_defaults",
-    "source_namespace",
     "train",
     "train_spec",
     "unstack",

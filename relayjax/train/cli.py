@@ -17,7 +17,7 @@ from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, replace_config
 from relayjax.envs import ENV_NAMES, make_env
 from relayjax.relay_probe import RelayProbe
-from relayjax.sources import add_source_args
+from relayjax.sources import SourceSpec, add_source_args
 from relayjax.train.buffers import BUFFERS_DIR, REPLAY_AUTO_LIMIT
 from relayjax.train.export import SUMMARY_FILE
 from relayjax.train.loop import resume, train_spec
@@ -30,7 +30,6 @@ from relayjax.train.spec import (
     load_spec,
     make_spec,
     parse_overrides,
-    source_defaults,
 )
 
 
@@ -227,13 +226,14 @@ def check_resume_flags(given: dict[str, Any], spec: RunSpec) -> None:
     one that would change the run (its env, algorithm, seeds, config, reset source,
     evaluation or checkpoint contents), or one that means another command (--out,
     --list-config)."""
-    source = set(source_defaults())
+    run = spec.to_json()  # its settings as run.json shows them
+    source = run["source_args"]
     bad = []
     for dest in sorted(given):
         if dest in RESUME_APPLIES or dest in RESUME_RUNTIME:
             continue
-        have = spec.source_args.get(dest) if dest in source else getattr(spec, dest, None)
-        was = f" (the run has {have})" if dest in source or hasattr(spec, dest) else ""
+        have = source.get(dest) if dest in source else run.get(dest)
+        was = f" (the run has {have})" if dest in source or dest in run else ""
         bad.append(f"{_flag(dest)}{was}")
     if bad:
         raise ValueError(
@@ -325,7 +325,7 @@ def _train(args: argparse.Namespace, steps: int | None, runtime: dict[str, Any])
         steps,
         args.preset,
         overrides,
-        {k: getattr(args, k) for k in source_defaults()},
+        SourceSpec.from_args(args),
         seed=args.seed,
         evals=args.evals,
         eval_episodes=args.eval_episodes,

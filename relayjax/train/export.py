@@ -40,6 +40,7 @@ def export_run(
     per metric) and the env steps where the run went on without its buffers."""
     summary: list[dict[str, Any]] = []
     source_name = type(pop.source).__name__
+    run = spec.to_json()  # the policies record the run's settings as run.json holds them
     method = checkpoint.method_name(spec.algo, getattr(pop.source, "method", None))
     for i in range(spec.seeds):
         s = spec.seed + i
@@ -60,8 +61,8 @@ def export_run(
             train_steps=int(steps_now[i]),
             source=source_name,
             method=method,
-            source_args=spec.source_args,
-            config=spec.config,
+            source_args=run["source_args"],
+            config=run["config"],
             run_dir=str(run_dir),
             buffers_lost=list(buffers_lost),
         )

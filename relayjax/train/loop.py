@@ -1,11 +1,11 @@
-"""The training loop: `train` / `train_spec` start a run, `resume` continues one from its newest
-intact checkpoint, and both play it to the end in named steps (a chunk, an evaluation, a
-checkpoint) over two small objects: `_Setup`, what the loop works with, and `_Progress`, what it
-has done so far and checkpoints."""
+"""The training loop: `train_spec` starts the run of a `RunSpec` (`train`: of a request, through
+`make_spec`), `resume` continues one from its newest intact checkpoint, and both play it to the
+end, as `Runtime` says, in named steps (a chunk, an evaluation, a checkpoint) over two small
+objects: `_Setup`, what the loop works with, and `_Progress`, what it has done so far and
+checkpoints."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os
@@ -54,8 +54,17 @@ class StopTraining(Exception):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Runtime:
-    """How a run is played, as opposed to what it is (`RunSpec`): not in run.json."""
+class Runtime:
+    """How a run is played, as opposed to what it is (`RunSpec`): not in run.json.
+
+    callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
+    metrics); for live plots in notebooks. `StopTraining` raised in it stops the run after a
+    checkpoint of that chunk; any other exception stops it like a crash.
+    eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
+    training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
+    relay_probe: also measure relay failure from its states at each evaluation
+    (relayjax.relay_probe; `train --relay-states`).
+    """
 
     progress: bool = True
     tensorboard: bool = True
@@ -74,74 +83,25 @@ def train(
     seeds: int = 1,
     steps: int | None = None,
     out: str | os.PathLike | None = None,
-    preset: str = "default",
-    overrides: dict[str, Any] | None = None,
-    source_args: dict[str, Any] | argparse.Namespace | None = None,
-    *,
-    seed: int = 0,
-    evals: int | None = None,
-    eval_episodes: int | None = None,
-    eval_steps: int | None = None,
-    checkpoint_minutes: float = 5.0,
-    checkpoint_replay: str = "auto",
-    on_nonfinite: str = "stop",
-    progress: bool = True,
-    tensorboard: bool = True,
-    callback: Callback | None = None,
-    eval_on_host: bool = False,
-    relay_probe: RelayProbe | None = None,
+    **kwargs: Any,
 ) -> Path:
     """Train `seeds` agents of `algo` on `env_name` for `steps` env steps each; returns the run
-    directory (see `relayjax.train` for what it holds). `make_spec` and then `train_spec`.
-
-    overrides: config fields to change, e.g. {"hidden": (64, 64), "num_envs": 16}.
-    source_args: reset-source options by dest name, e.g. {"sta": True} (see relayjax.sources).
-    callback(info): called after every chunk with chunk, env_steps [N] and rows (per-seed
-    metrics); for live plots in notebooks. `StopTraining` raised in it stops the run after a
-    checkpoint of that chunk; any other exception stops it like a crash.
-    eval_on_host: play the training's evaluations on the host CPU beside the accelerator's
-    training (`relayjax.host_eval`; off by default: slower than the card on the hosts timed).
-    on_nonfinite: a seed whose losses or parameters go non-finite stops the run with
-    `nonfinite.NonFiniteError` ("stop") or is dropped, the others going on ("drop").
-    relay_probe: also measure relay failure from its states at each evaluation
-    (relayjax.relay_probe; `train --relay-states`).
-    """
-    spec = make_spec(
-        env_name,
-        algo,
-        seeds,
-        steps,
-        preset,
-        overrides,
-        source_args,
-        seed=seed,
-        evals=evals,
-        eval_episodes=eval_episodes,
-        eval_steps=eval_steps,
-        checkpoint_minutes=checkpoint_minutes,
-        checkpoint_replay=checkpoint_replay,
-        on_nonfinite=on_nonfinite,
-    )
-    runtime = _Runtime(progress, tensorboard, callback, eval_on_host, relay_probe)
-    return _train(spec, out, runtime)
+    directory (see `relayjax.train` for what it holds): `make_spec` and then `train_spec`.
+    The keyword arguments are `make_spec`'s (preset, overrides, source_args, seed, evals,
+    eval_episodes, eval_steps, checkpoint_minutes, checkpoint_replay, on_nonfinite) and
+    `Runtime`'s (progress, tensorboard, callback, eval_on_host, relay_probe)."""
+    played = {f.name for f in dataclasses.fields(Runtime)}
+    runtime = {k: kwargs.pop(k) for k in list(kwargs) if k in played}
+    return train_spec(make_spec(env_name, algo, seeds, steps, **kwargs), out, **runtime)
 
 
-def train_spec(
-    spec: RunSpec,
-    out: str | os.PathLike | None = None,
-    *,
-    progress: bool = True,
-    tensorboard: bool = True,
-    callback: Callback | None = None,
-    eval_on_host: bool = False,
-    relay_probe: RelayProbe | None = None,
-) -> Path:
+def train_spec(spec: RunSpec, out: str | os.PathLike | None = None, **runtime: Any) -> Path:
     """Train the run `spec` (from `make_spec`) into `out` (default: `default_run_dir`), which
-    must not hold a run yet; returns the run directory. The other arguments as in `train`."""
-    return _train(spec, out, _Runtime(progress, tensorboard, callback, eval_on_host, relay_probe))
+    must not hold a run yet; returns the run directory. `runtime`: `Runtime`'s fields."""
+    return _train(spec, out, Runtime(**runtime))
 
 
-def _train(spec: RunSpec, out: str | os.PathLike | None, runtime: _Runtime) -> Path:
+def _train(spec: RunSpec, out: str | os.PathLike | None, runtime: Runtime) -> Path:
     run_dir = Path(out) if out is not None else default_run_dir(spec)
     if (run_dir / RUN_FILE).exists():
         raise FileExistsError(
@@ -159,25 +119,21 @@ def resume(
     run_dir: str | os.PathLike,
     steps: int | None = None,
     *,
-    progress: bool = True,
-    tensorboard: bool = True,
-    callback: Callback | None = None,
     checkpoint_minutes: float | None = None,
     evals: int | None = None,
     on_nonfinite: str | None = None,
-    eval_on_host: bool = False,
-    relay_probe: RelayProbe | None = None,
+    **runtime: Any,
 ) -> Path:
     """Continue the run in `run_dir` from its newest intact checkpoint (to `steps`, default its
     own, never fewer than it has done; saving every `checkpoint_minutes` from now on, default
     its own: a caller that stops the run for a deadline must know when the next checkpoint
     falls due; `evals` evaluations over the whole run; `on_nonfinite` from now on). run.json
-    takes the changes only once the checkpoint has restored and they are checked."""
+    takes the changes only once the checkpoint has restored and they are checked. `runtime`:
+    `Runtime`'s fields."""
     run_dir = Path(run_dir)
     spec = resumed_spec(load_spec(run_dir), steps, checkpoint_minutes, evals, on_nonfinite)
     pop = build_population(spec)
-    runtime = _Runtime(progress, tensorboard, callback, eval_on_host, relay_probe)
-    return _run(run_dir, spec, pop, True, runtime)
+    return _run(run_dir, spec, pop, True, Runtime(**runtime))
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,7 +183,7 @@ class _Setup:
     run_dir: Path
     spec: RunSpec
     pop: Population
-    runtime: _Runtime
+    runtime: Runtime
     save_replay: bool  # checkpoints hold the buffers (replay, STA's pool)
     ckpt: checkpoint.TrainCheckpointer
     bufs: checkpoint.TrainCheckpointer | None  # --checkpoint-replay local's buffers
@@ -271,7 +227,7 @@ class _Progress:
     recent: list[float | None]  # [N] the newest training return of each seed
 
 
-def _run(run_dir: Path, spec: RunSpec, pop: Population, resuming: bool, runtime: _Runtime) -> Path:
+def _run(run_dir: Path, spec: RunSpec, pop: Population, resuming: bool, runtime: Runtime) -> Path:
     """Play the run from its start (or, `resuming`, its newest checkpoint) to `spec.steps`,
     then export its policies and plot its learning curve."""
     _note_start(spec, runtime.progress)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from collections.abc import Callable
 from functools import partial
 from typing import Any
@@ -17,8 +16,8 @@ from relayjax import checkpoint, nonfinite, rollout, sharding
 from relayjax.agents import get_agent
 from relayjax.agents.base import env_sizes, start_envs
 from relayjax.envs import Env, make_env
-from relayjax.sources import build_source
-from relayjax.train.spec import RunSpec, config_from_dict, source_namespace
+from relayjax.sources import SourceSpec, build_source
+from relayjax.train.spec import RunSpec
 
 _EVAL_TAG = 0x5EED  # folded into each seed's key for evaluation keys, apart from training keys
 
@@ -51,13 +50,7 @@ def build_population(spec: RunSpec) -> Population:
     # the seed axis over all devices when they divide --seeds (else one device, with a note)
     shard = sharding.is_sharded(sharding.seed_sharding(spec.seeds))
     progs = _programs(
-        spec.env,
-        spec.algo,
-        json.dumps(spec.config, sort_keys=True),
-        json.dumps(spec.source_args, sort_keys=True),
-        spec.eval_episodes,
-        spec.eval_steps,
-        shard,
+        spec.env, spec.algo, spec.config, spec.source, spec.eval_episodes, spec.eval_steps, shard
     )
     seeds = [spec.seed + i for i in range(spec.seeds)]
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
@@ -65,20 +58,21 @@ def build_population(spec: RunSpec) -> Population:
     return dataclasses.replace(progs, keys=keys, eval_keys=eval_keys)
 
 
+# keyed by the spec's fields the programs depend on (all hashable), not by the whole spec: runs
+# that differ only in their seeds, steps or checkpointing share them
 @functools.lru_cache(maxsize=8)
 def _programs(
     env_name: str,
     algo: str,
-    config_json: str,
-    source_json: str,
+    cfg: Any,
+    source_spec: SourceSpec,
     eval_episodes: int,
     eval_steps: int,
     shard: bool,
 ) -> Population:
     env = make_env(env_name)
     agent = get_agent(algo)
-    cfg = config_from_dict(agent, json.loads(config_json))
-    source = build_source(env, source_namespace(json.loads(source_json)))
+    source = build_source(env, source_spec)
     # An explicit sharding even on one device: the state is then always *committed* to it, from
     # init and from a checkpoint alike, and jit does not recompile the chunk after a resume.
     placement: Any = jax.sharding.SingleDeviceSharding(jax.devices()[0])

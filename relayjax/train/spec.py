@@ -1,5 +1,5 @@
-"""What a run is: the `RunSpec` saved as run.json, built from a request (`make_spec`) or read
-back (`load_spec`), and the `--set KEY=VALUE` config overrides."""
+"""What a run is: the frozen `RunSpec` saved as run.json, built from a request (`make_spec`)
+or read back (`load_spec`), and the `--set KEY=VALUE` config overrides."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ from relayjax import nonfinite
 from relayjax.agents import get_agent
 from relayjax.agents.base import check_preset, replace_config
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH
-from relayjax.sources import add_source_args
+from relayjax.sources import SourceSpec
 
 RUN_FILE = "run.json"
 SMALL_PRESETS = ("cpu", "tiny")
@@ -29,8 +29,10 @@ REPLAY_MODES = ("auto", "always", "never", "local")
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """Everything that determines a run; saved as run.json and reloaded by --resume (which
-    changes a few fields with `resumed_spec`)."""
+    """Everything that determines a run, checked when made: built by `make_spec` (the CLI, the
+    study, the ablations, `train`), saved as run.json (`to_json`) and read back by --resume
+    (`load_spec`), which changes a few fields with `resumed_spec`. Frozen and hashable, so the
+    compiled programs of a run are memoised by the parts of its spec they depend on."""
 
     env: str
     algo: str
@@ -38,9 +40,9 @@ class RunSpec:
     seeds: int
     seed: int  # seeds are seed, seed + 1, ..., seed + seeds - 1 (PRNGKey(seed + i))
     steps: int  # env steps per seed (rounded up to whole chunks)
-    config: dict[str, Any]  # the agent's resolved config
-    overrides: dict[str, Any]
-    source_args: dict[str, Any]
+    config: Any  # the agent's resolved config (a frozen dataclass, as run.json gives it back)
+    overrides: tuple[tuple[str, Any], ...]  # the config fields asked for, (name, value) pairs
+    source: SourceSpec  # where episodes restart (run.json's "source_args")
     evals: int  # evaluations over the run besides the one before training; 0 = none
     eval_episodes: int
     eval_steps: int
@@ -48,23 +50,56 @@ class RunSpec:
     checkpoint_replay: str
     on_nonfinite: str = "stop"  # a seed gone non-finite: stop the run, or drop it (nonfinite)
 
+    def __post_init__(self) -> None:
+        for name, low in (("seeds", 1), ("seed", 0), ("steps", 1), ("evals", 0)):
+            if getattr(self, name) < low:
+                raise ValueError(f"--{name} must be >= {low}, got {getattr(self, name)}")
+        for name in ("eval_episodes", "eval_steps"):
+            if getattr(self, name) < 1:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag} must be >= 1, got {getattr(self, name)}")
+        check_checkpoint_minutes(self.checkpoint_minutes)
+        check_on_nonfinite(self.on_nonfinite)
+        if self.checkpoint_replay not in REPLAY_MODES:
+            raise ValueError(
+                f"unknown --checkpoint-replay {self.checkpoint_replay!r}; choose one of "
+                + ", ".join(REPLAY_MODES)
+            )
 
-def source_defaults() -> dict[str, Any]:
-    """{dest: default} of the reset-source flags (`relayjax.sources.add_source_args`)."""
-    p = argparse.ArgumentParser(add_help=False)
-    add_source_args(p)
-    return vars(p.parse_args([]))
+    def to_json(self) -> dict[str, Any]:
+        """run.json's object: the fields in order, the config and overrides as json objects,
+        the source settings under "source_args"."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "config":
+                value = jsonable(dataclasses.asdict(value))
+            elif f.name == "overrides":
+                value = jsonable(dict(value))
+            elif f.name == "source":
+                out["source_args"] = jsonable(value.to_dict())
+                continue
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RunSpec:
+        """Undo `to_json`; ValueError naming a bad value."""
+        d = dict(d)
+        d["config"] = config_from_dict(get_agent(d["algo"]), d["config"])
+        d["overrides"] = frozen_items(d["overrides"])
+        d["source"] = SourceSpec.from_dict(d.pop("source_args"))
+        return cls(**d)
 
 
-def source_namespace(source_args: dict[str, Any] | argparse.Namespace | None) -> argparse.Namespace:
-    """The namespace `build_source` expects, from a dict of reset-source flags (dest names)."""
-    ns = source_defaults()
-    given = vars(source_args) if isinstance(source_args, argparse.Namespace) else source_args
-    for k, v in (given or {}).items():
-        if k not in ns:
-            raise ValueError(f"unknown reset-source option {k!r}; allowed: {', '.join(sorted(ns))}")
-        ns[k] = v
-    return argparse.Namespace(**ns)
+def _frozen(x: Any) -> Any:
+    """json lists as tuples (hashable)."""
+    return tuple(_frozen(v) for v in x) if isinstance(x, list | tuple) else x
+
+
+def frozen_items(d: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
+    """{name: value} as the (name, value) pairs of a spec, as run.json gives them back."""
+    return tuple((str(k), _frozen(v)) for k, v in jsonable(dict(d)).items())
 
 
 def jsonable(x: Any) -> Any:
@@ -163,8 +198,8 @@ def make_spec(
     seeds: int = 1,
     steps: int | None = None,
     preset: str = "default",
-    overrides: dict[str, Any] | None = None,
-    source_args: dict[str, Any] | argparse.Namespace | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    source_args: SourceSpec | Mapping[str, Any] | None = None,
     *,
     seed: int = 0,
     evals: int | None = None,
@@ -174,57 +209,45 @@ def make_spec(
     checkpoint_replay: str = "auto",
     on_nonfinite: str = "stop",
 ) -> RunSpec:
-    """Validate a request and resolve its config; raises ValueError naming the bad value."""
+    """The `RunSpec` of a request, its config resolved; raises ValueError naming the bad value.
+
+    overrides: config fields to change, e.g. {"hidden": (64, 64), "num_envs": 16}.
+    source_args: where episodes restart, a `SourceSpec` or its fields by flag dest name, e.g.
+    {"sta": True} (see relayjax.sources). evals / eval_episodes: default 10 / 16, or 4 / 4
+    with the cpu / tiny presets; eval_steps: default the episode length.
+    on_nonfinite: a seed whose losses or parameters go non-finite stops the run with
+    `nonfinite.NonFiniteError` ("stop") or is dropped, the others going on ("drop").
+    """
     if env_name not in ENV_NAMES:
         raise ValueError(f"unknown env {env_name!r}; choose one of {', '.join(ENV_NAMES)}")
     agent = get_agent(algo)
     check_preset(preset)
-    cfg = replace_config(agent.default_config(env_name, preset), dict(overrides or {}))
+    overrides = dict(overrides or {})
+    cfg = replace_config(agent.default_config(env_name, preset), overrides)
     # An explicit --steps is the run's budget: schedules that read cfg.total_steps (PPO's LR
     # annealing, SA-PPO's eps ramp) must plan for it, unless total_steps was set on its own.
     has_total = "total_steps" in {f.name for f in dataclasses.fields(cfg)}
-    if steps is not None and steps >= 1 and has_total and "total_steps" not in (overrides or {}):
+    if steps is not None and steps >= 1 and has_total and "total_steps" not in overrides:
         cfg = replace_config(cfg, {"total_steps": int(steps)})
     if hasattr(agent, "check"):
         cfg = agent.check(cfg)
-    if seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {seeds}")
-    if seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {seed}")
-    steps = int(steps if steps is not None else getattr(cfg, "total_steps", 1_000_000))
-    if steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {steps}")
     small = preset in SMALL_PRESETS
-    evals = (4 if small else 10) if evals is None else int(evals)
-    eval_episodes = (4 if small else 16) if eval_episodes is None else int(eval_episodes)
-    if evals < 0:
-        raise ValueError(f"--evals must be >= 0, got {evals}")
-    if eval_episodes < 1:
-        raise ValueError(f"--eval-episodes must be >= 1, got {eval_episodes}")
-    eval_steps = int(eval_steps or EPISODE_LENGTH)
-    if eval_steps < 1:
-        raise ValueError(f"--eval-steps must be >= 1, got {eval_steps}")
-    check_checkpoint_minutes(checkpoint_minutes)
-    check_on_nonfinite(on_nonfinite)
-    if checkpoint_replay not in REPLAY_MODES:
-        raise ValueError(
-            f"unknown --checkpoint-replay {checkpoint_replay!r}; choose one of "
-            + ", ".join(REPLAY_MODES)
-        )
-    ns = source_namespace(source_args)
+    given = source_args
+    source = given if isinstance(given, SourceSpec) else SourceSpec.from_dict(given)
     return RunSpec(
         env=env_name,
         algo=algo,
         preset=preset,
         seeds=int(seeds),
         seed=int(seed),
-        steps=steps,
-        config=jsonable(dataclasses.asdict(cfg)),
-        overrides=jsonable(dict(overrides or {})),
-        source_args=jsonable(vars(ns)),
-        evals=evals,
-        eval_episodes=eval_episodes,
-        eval_steps=eval_steps,
+        steps=int(steps if steps is not None else getattr(cfg, "total_steps", 1_000_000)),
+        # as run.json gives it back, so that a resumed run compiles the programs it had
+        config=config_from_dict(agent, jsonable(dataclasses.asdict(cfg))),
+        overrides=frozen_items(overrides),
+        source=source,
+        evals=(4 if small else 10) if evals is None else int(evals),
+        eval_episodes=(4 if small else 16) if eval_episodes is None else int(eval_episodes),
+        eval_steps=int(eval_steps or EPISODE_LENGTH),
         checkpoint_minutes=float(checkpoint_minutes),
         checkpoint_replay=checkpoint_replay,
         on_nonfinite=on_nonfinite,
@@ -242,16 +265,15 @@ def check_on_nonfinite(mode: str) -> None:
 
 
 def default_run_dir(spec: RunSpec) -> Path:
-    # tag the directory with the reset-source options that differ from their defaults
-    defaults = source_defaults()
-    tags = [k for k, v in spec.source_args.items() if v not in (None, False, defaults.get(k))]
+    # tagged with the reset-source options given (every one defaults to None or False)
+    tags = [k for k, v in spec.source.to_dict().items() if v not in (None, False)]
     name = "-".join([spec.algo, *tags, time.strftime("%Y%m%d-%H%M%S")])
     return Path("runs") / spec.env / name
 
 
 def save_spec(run_dir: Path, spec: RunSpec) -> None:
     """Write `spec` as the run.json of `run_dir`."""
-    (run_dir / RUN_FILE).write_text(json.dumps(dataclasses.asdict(spec), indent=1))
+    (run_dir / RUN_FILE).write_text(json.dumps(spec.to_json(), indent=1))
 
 
 def resumed_spec(
@@ -263,22 +285,35 @@ def resumed_spec(
 ) -> RunSpec:
     """`spec` with the changes a resume may make (None: keep the run's own); ValueError naming
     a bad one."""
-    changes: dict[str, Any] = {}
-    if steps is not None:
-        if steps < 1:
-            raise ValueError(f"--steps must be >= 1, got {steps}")
-        changes["steps"] = int(steps)
-    if checkpoint_minutes is not None:
-        check_checkpoint_minutes(checkpoint_minutes)
-        changes["checkpoint_minutes"] = float(checkpoint_minutes)
-    if evals is not None:
-        if evals < 0:
-            raise ValueError(f"--evals must be >= 0, got {evals}")
-        changes["evals"] = int(evals)
-    if on_nonfinite is not None:
-        check_on_nonfinite(on_nonfinite)
-        changes["on_nonfinite"] = on_nonfinite
-    return dataclasses.replace(spec, **changes)
+    changes: dict[str, Any] = dict(on_nonfinite=on_nonfinite)
+    for name, value, kind in (
+        ("steps", steps, int),
+        ("checkpoint_minutes", checkpoint_minutes, float),
+        ("evals", evals, int),
+    ):
+        changes[name] = None if value is None else kind(value)
+    return dataclasses.replace(spec, **{k: v for k, v in changes.items() if v is not None})
+
+
+# run.json's fields (`RunSpec.to_json`) and the json types each must have
+_JSON_TYPES: dict[str, Any] = {
+    "env": str,
+    "algo": str,
+    "preset": str,
+    "seeds": int,
+    "seed": int,
+    "steps": int,
+    "config": dict,
+    "overrides": dict,
+    "source_args": dict,
+    "evals": int,
+    "eval_episodes": int,
+    "eval_steps": int,
+    "checkpoint_minutes": (int, float),
+    "checkpoint_replay": str,
+    "on_nonfinite": str,
+}
+_JSON_OPTIONAL = ("on_nonfinite",)  # absent from older run folders
 
 
 def load_spec(run_dir: str | os.PathLike) -> RunSpec:
@@ -290,18 +325,18 @@ def load_spec(run_dir: str | os.PathLike) -> RunSpec:
         d = json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid json ({e})") from None
-    fields = {f.name: f for f in dataclasses.fields(RunSpec)}
     if not isinstance(d, dict):
         raise ValueError(f"{path}: not a json object")
-    required = {k for k, f in fields.items() if f.default is dataclasses.MISSING}
-    if set(d) - set(fields) or required - set(d):
-        bad = sorted(set(d) - set(fields)) + sorted(required - set(d))
+    required = set(_JSON_TYPES) - set(_JSON_OPTIONAL)
+    if set(d) - set(_JSON_TYPES) or required - set(d):
+        bad = sorted(set(d) - set(_JSON_TYPES)) + sorted(required - set(d))
         raise ValueError(f"{path}: unknown or missing fields {bad}")
-    types = {"int": int, "float": (int, float), "str": str}
     for k, v in d.items():
-        want = types.get(str(fields[k].type))
-        if want is not None and (not isinstance(v, want) or isinstance(v, bool)):
-            raise ValueError(f"{path}: field {k!r} is {v!r}, not a {fields[k].type}")
-        if str(fields[k].type).startswith("dict") and not isinstance(v, dict):
-            raise ValueError(f"{path}: field {k!r} is {v!r}, not a json object")
-    return RunSpec(**d)
+        want = _JSON_TYPES[k]
+        if not isinstance(v, want) or isinstance(v, bool):
+            kind = "json object" if want is dict else getattr(want, "__name__", "float")
+            raise ValueError(f"{path}: field {k!r} is {v!r}, not a {kind}")
+    try:
+        return RunSpec.from_json(d)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
