@@ -99,6 +99,11 @@ N_c 5, choice rule 3, gamma 1.6).
   the eligible ones, up to N_c; p0 = 0.9, the code's 1000 / (1000 + L_r) = 0.909. The code reads
   Q at the observation one step before the stored state (its `trajs` pair a state with the
   observation the step was taken from); we read it at the state's own observation.
+
+Modules: the history and its scoring (steps 1 to 3 of observe, re-scoring) are in
+`relayjax.sta_history`, the pool's rows and eviction in `relayjax.sta_pool`; this module holds
+the source, its state, admission, epochs and the restarts, and re-exports `History`, `Geometry`
+and `Pool`.
 """
 
 from __future__ import annotations
@@ -116,6 +121,7 @@ from flax import struct
 from relayjax import sta_pool
 from relayjax.envs import Env, Snapshot
 from relayjax.resets import EnvState, ResetPlan, Transition
+from relayjax.sta_history import Geometry, History, after, empty_history, rescore, take_step
 from relayjax.sta_pool import EVICTIONS, Pool
 
 ValueFn = Callable[[jax.Array], jax.Array]
@@ -124,25 +130,6 @@ Layout = tuple[tuple[str, tuple[int, ...], str], ...]
 SCORES = ("sum", "avg")
 CHOICES = ("q_rate", "q")
 SNAPSHOT_FIELDS = tuple(f.name for f in dataclasses.fields(Snapshot))
-
-
-@struct.dataclass
-class History:
-    """States waiting for their score, P rows; with B envs, block j = rows [j*B, (j+1)*B) holds
-    one state of each env (env = row % B), written at collector step t0.
-
-    The last five arrays are per-env slots for re-scoring, indexed by env in their first B rows
-    (P >= B always holds, see `STASource.geometry`), so that no array's size depends on B."""
-
-    snap: Snapshot  # [P]
-    acc: jax.Array  # [P] float32: sum of rewards since the state (its own reward included)
-    alive: jax.Array  # [P] bool: still waiting (its segment has not ended, not yet scored)
-    t0: jax.Array  # [P] int32: collector step at which the row was written
-    origin: jax.Array  # [P] int32: 1 + the pool row the env's segment started from, 0: none
-    stamp: jax.Array  # [P] int32: that row's `Pool.step` then (a row replaced since differs)
-    racc: jax.Array  # [P] float32: rewards of the env's segment so far
-    next_origin: jax.Array  # [P] int32: `origin` of the env's next segment if it ends now
-    next_stamp: jax.Array  # [P] int32
 
 
 @struct.dataclass
@@ -193,20 +180,6 @@ def snapshot_layout(env: Env) -> Layout:
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)
-
-
-@dataclasses.dataclass(frozen=True)
-class Geometry:
-    """What depends on the number of envs B, resolved at trace time."""
-
-    num_envs: int  # B
-    stride: int  # k: every k-th collector step, each env's state becomes a candidate
-    slots: int  # S: blocks of B rows in use (S * B <= history)
-    epoch_steps: int  # collector steps per epoch
-
-    @property
-    def rows(self) -> int:
-        return self.slots * self.num_envs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -355,17 +328,7 @@ class STASource:
         zi = lambda *shape: jnp.zeros(shape, jnp.int32)  # noqa: E731
         return STAState(
             pool=sta_pool.empty(self._zeros((c,))),
-            hist=History(
-                self._zeros((p,)),
-                zf(p),
-                jnp.zeros((p,), bool),
-                zi(p),
-                zi(p),
-                zi(p),
-                zf(p),
-                zi(p),
-                zi(p),
-            ),
+            hist=empty_history(self._zeros((p,))),
             step=zi(),
             epoch=zi(),
             omega=jnp.asarray(jnp.inf, jnp.float32),
@@ -461,79 +424,25 @@ class STASource:
         state = source_state
         b = int(trans.reward.shape[0])
         g = self.geometry(b)
-        k, s, used = g.stride, g.slots, g.rows
         c = state.step
-        hist = state.hist
-        done = trans.done
-        reward = trans.reward.astype(jnp.float32)
-
-        # 1. every k-th step each env's state enters block j of the history; the first state of
-        # a pool segment is a copy of a pool row, so it waits for nothing, and no segment's first
-        # `skip_first` states are candidates (prev is the segment's state ep_length - 1)
-        write = (c % k) == 0
-        j = (c // k) % s
-        fresh = ~(trans.from_pool & (trans.ep_length == 1)) & (trans.ep_length > self.skip_first)
-
-        def put(buf: jax.Array, x: jax.Array) -> jax.Array:
-            x = x.astype(buf.dtype)
-            if k > 1:
-                old = jax.lax.dynamic_slice_in_dim(buf, j * b, b)
-                x = jnp.where(_bcast(write, x), x, old)
-            return jax.lax.dynamic_update_slice_in_dim(buf, x, j * b, 0)
-
-        snap = jax.tree.map(put, hist.snap, prev)
-
-        # the small per-row arrays: as [S, B] (env = column), updated elementwise, written once
-        def blocks(x: jax.Array) -> jax.Array:
-            return x[:used].reshape(s, b)
-
-        def unblock(full: jax.Array, x: jax.Array) -> jax.Array:
-            return jax.lax.dynamic_update_slice_in_dim(full, x.reshape(used), 0, 0)
-
-        new_row = write & (jnp.arange(s) == j)[:, None]  # [S, 1]
-        acc_b = jnp.where(new_row, 0.0, blocks(hist.acc))
-        alive_b = jnp.where(new_row, fresh[None, :], blocks(hist.alive))
-        t0_b = jnp.where(new_row, c, blocks(hist.t0))
-        # 2. this step's reward belongs to the window of every waiting state of the env
-        acc_b = acc_b + reward[None, :]
-
-        # 3. states whose score is now known
-        if self.score == "sum":
-            c_r = c - (self.horizon - 1)  # step at which the now complete window started
-            ready = (c_r >= 0) & ((c_r % k) == 0)
-            j_r = (c_r // k) % s
-            cand_mask = ready & alive_b[j_r]
-            cand_score = acc_b[j_r]
-            cand_snap = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, j_r * b, b), snap)
-            alive_b = alive_b & ~(ready & (jnp.arange(s) == j_r))[:, None]
-            alive_b = alive_b & ~done[None, :]  # the rest of an ended segment's states: unscored
-            dropped = jnp.zeros((), jnp.float32)
-        else:
-            n = (c - t0_b + 1).astype(jnp.float32)  # rewards summed by each row
-            ready = alive_b & (done[None, :] | (n >= self.horizon))  # [S, B]
-            alive_b = alive_b & ~ready
-            flat = ready.reshape(-1)
-            m = min(used, max(4 * b, 256))  # most states admitted in one step
-            (sel,) = jnp.nonzero(flat, size=m, fill_value=0)
-            n_ready = jnp.sum(flat.astype(jnp.int32))
-            cand_mask = jnp.arange(m) < n_ready
-            dropped = jnp.maximum(n_ready - m, 0).astype(jnp.float32)
-            cand_score = (acc_b / jnp.maximum(n, 1.0)).reshape(-1)[sel]
-            cand_snap = jax.tree.map(lambda x: x[sel], snap)
+        # 1.-3. the states enter the history, and those whose window is complete are scored
+        hist, got = take_step(
+            state.hist, prev, trans, c, g, self.score, self.horizon, self.skip_first
+        )
 
         # 4. admission to the pool, after this step's plan has read it: a scored state is drawn
         # with probability keep_prob (the authors keep about one state per lambda steps)
         key, k_draw, k_evict = jax.random.split(state.key, 3)
-        drawn = cand_mask & (jax.random.uniform(k_draw, cand_mask.shape) < self.keep_prob)
-        admit = _after(drawn & (cand_score > state.omega), state.plan_token)
-        hist_slots, pool, rescored, read = self._rescore(
-            hist, state.pool, reward, trans, _after(jnp.ones((), bool), state.plan_token)
+        drawn = got.mask & (jax.random.uniform(k_draw, got.mask.shape) < self.keep_prob)
+        admit = after(drawn & (got.score > state.omega), state.plan_token)
+        hist, pool, rescored, read = self._rescore(
+            hist, state.pool, trans, after(jnp.ones((), bool), state.plan_token)
         )
-        admit = _after(admit, read)  # the pool's writes after the re-scoring's reads too
+        admit = after(admit, read)  # the pool's writes after the re-scoring's reads too
         pool = sta_pool.insert(
             pool,
-            cand_snap,
-            cand_score,
+            got.snap,
+            got.score,
             admit,
             state.epoch,
             c * b,
@@ -542,7 +451,7 @@ class STASource:
         )
 
         # 5. scores of this epoch, for the next omega
-        scores, count = _append(state.epoch_scores, state.epoch_count, cand_score, cand_mask)
+        scores, count = _append(state.epoch_scores, state.epoch_count, got.score, got.mask)
 
         # 6. logging: segment starts are seen at their first step (ep_length == 1)
         start = trans.ep_length == 1
@@ -551,20 +460,15 @@ class STASource:
         cur = cur.replace(
             starts=cur.starts + f(start),
             pool_starts=cur.pool_starts + f(start & trans.from_pool),
-            scored=cur.scored + f(cand_mask),
+            scored=cur.scored + f(got.mask),
             sampled=cur.sampled + f(drawn),
             admitted=cur.admitted + f(admit),
             rescored=cur.rescored + rescored,
-            dropped=cur.dropped + dropped,
+            dropped=cur.dropped + got.dropped,
         )
         state = state.replace(
             pool=pool,
-            hist=hist_slots.replace(
-                snap=snap,
-                acc=unblock(hist.acc, acc_b),
-                alive=unblock(hist.alive, alive_b),
-                t0=unblock(hist.t0, t0_b),
-            ),
+            hist=hist,
             epoch_scores=scores,
             epoch_count=count,
             cur=cur,
@@ -579,40 +483,14 @@ class STASource:
         return self.rescore and self.lam >= 2
 
     def _rescore(
-        self, hist: History, pool: Pool, reward: jax.Array, trans: Transition, gate: jax.Array
+        self, hist: History, pool: Pool, trans: Transition, gate: jax.Array
     ) -> tuple[History, Pool, jax.Array, jax.Array]:
-        """The authors' re-scoring: once a segment started from pool row i has lasted
-        lambda - 1 steps, score_i = max(score_i, its first lambda - 1 rewards) (gsac2.py's
-        `update_check_points` sums the segment's first lambda rewards of which the first, the
-        restored state's own, is recorded as 0). Returns the history with its per-env slots
-        moved on, the pool, the rows raised and a token of what was read (for `_after`); without
-        re-scoring nothing reads the slots, and nothing is done."""
+        """`sta_history.rescore` where it runs (`rescores`); without it nothing reads the
+        per-env slots, and nothing is done (no rows raised, a zero token)."""
         zero = jnp.zeros((), jnp.float32)
         if not self.rescores:
             return hist, pool, zero, zero
-        b, cap = int(reward.shape[0]), self.capacity
-        first = lambda x: x[:b]  # noqa: E731
-        origin, stamp = first(hist.origin), first(hist.stamp)
-        racc = first(hist.racc) + reward
-        row = jnp.maximum(origin - 1, 0)
-        row_step, row_score = pool.step[row], pool.score[row]
-        read = jnp.sum(row_step.astype(jnp.float32)) + jnp.sum(
-            jnp.where(jnp.isfinite(row_score), row_score, 0.0)
-        )
-        hit = (origin > 0) & (trans.ep_length == self.lam - 1) & (row_step == stamp)
-        hit = _after(hit & gate, read)  # the scatter after its own gathers (see plan)
-        raised = hit & (racc > row_score)
-        pos = sta_pool.unique_rows(jnp.where(raised, row, cap), cap)
-        new = jnp.maximum(racc, row_score)
-        pool = pool.replace(score=pool.score.at[pos].set(new, mode="drop"))
-        done = trans.done
-        put = lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, 0, 0)  # noqa: E731
-        hist = hist.replace(
-            origin=put(hist.origin, jnp.where(done, first(hist.next_origin), origin)),
-            stamp=put(hist.stamp, jnp.where(done, first(hist.next_stamp), stamp)),
-            racc=put(hist.racc, jnp.where(done, 0.0, racc)),
-        )
-        return hist, pool, jnp.sum(raised.astype(jnp.float32)), read
+        return rescore(hist, pool, trans, gate, self.lam)
 
     def _maybe_close_epoch(self, state: STAState, epoch_steps: int) -> STAState:
         end = (state.step % epoch_steps) == 0
@@ -691,16 +569,6 @@ def choice_rank(
         return values
     rate = scores / (lam if score == "sum" else 1.0)
     return jnp.where(rate > 0, values / jnp.where(rate > 0, rate, 1.0), jnp.inf)
-
-
-def _after(mask: jax.Array, token: jax.Array) -> jax.Array:
-    """mask, made data-dependent on `token` (see plan_and_update): |token| < -1 is never true,
-    also for NaN, but XLA cannot fold it away."""
-    return mask & ~(jnp.abs(token) < -1.0)
-
-
-def _bcast(mask: jax.Array, x: jax.Array) -> jax.Array:
-    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
 
 
 def _append(
