@@ -164,6 +164,20 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         metavar="L_R",
         help="steps played from a pool state; the cut is a truncation, bootstrapped (default 100)",
     )
+    _add_sta_sizes(g)
+    _add_sta_rules(g)
+    g.add_argument(
+        "--naive-eta",
+        type=float,
+        default=None,
+        metavar="ETA",
+        help="naive method: keep the states of each agent's top ETA episodes by return "
+        "(default 0.75)",
+    )
+
+
+def _add_sta_sizes(g: Any) -> None:
+    """STA's pool, score window, admission threshold and candidates."""
     g.add_argument(
         "--sta-capacity",
         type=int,
@@ -210,6 +224,10 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         help="STA: no pool restart until N rows are candidates (default 2000, the authors' "
         "code: half of its 4000-state trajectory buffer)",
     )
+
+
+def _add_sta_rules(g: Any) -> None:
+    """How STA chooses, scores, epochs, subsamples and evicts."""
     g.add_argument(
         "--sta-choice",
         choices=CHOICES,
@@ -287,14 +305,6 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="STA: after a pool segment, raise its row's score to what the segment earned "
         "(default on for --sta-score sum, the authors' code; off for avg)",
-    )
-    g.add_argument(
-        "--naive-eta",
-        type=float,
-        default=None,
-        metavar="ETA",
-        help="naive method: keep the states of each agent's top ETA episodes by return "
-        "(default 0.75)",
     )
 
 

@@ -1,6 +1,7 @@
 """The train CLI end to end on a tiny config: outputs, exported policies, crash + resume equal to
 an uninterrupted run, a population equal to single-seed runs, and one-line errors."""
 
+import dataclasses
 import json
 import shutil
 
@@ -343,6 +344,34 @@ def test_help_explains_every_flag():
         assert action.help, action.option_strings
         for opt in action.option_strings:
             assert opt in text
+
+
+def test_run_spec_is_frozen_hashable_and_reads_back_from_run_json(tmp_path):
+    from relayjax.sources import SourceSpec
+
+    over = {"hidden": [32, 32]}  # a json list: frozen as the config holds it
+    spec = train.make_spec(ENV, "sac", 2, STEPS, "tiny", over, {"sta": True}, eval_steps=200)
+    assert spec.config.hidden == (32, 32) and spec.overrides == (("hidden", (32, 32)),)
+    assert spec.source == SourceSpec(sta=True) and spec.config.total_steps == STEPS
+    assert hash(spec) == hash(dataclasses.replace(spec))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.steps = 1  # type: ignore[misc]
+    train.save_spec(tmp_path, spec)
+    d = json.loads((tmp_path / train.RUN_FILE).read_text())
+    assert d["overrides"] == over and d["config"]["hidden"] == [32, 32]
+    assert d["source_args"] == SourceSpec(sta=True).to_dict() and "source" not in d
+    assert train.load_spec(tmp_path) == spec
+    del d["on_nonfinite"]  # a run folder from before that field
+    (tmp_path / train.RUN_FILE).write_text(json.dumps(d))
+    assert train.load_spec(tmp_path).on_nonfinite == "stop"
+    with pytest.raises(ValueError, match="--evals must be >= 0, got -1"):
+        dataclasses.replace(spec, evals=-1)
+    with pytest.raises(ValueError, match="--steps must be >= 1, got 0"):
+        train.resumed_spec(spec, steps=0)
+    d["source_args"]["sta_lamda"] = 3
+    (tmp_path / train.RUN_FILE).write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="run.json: unknown reset-source option 'sta_lamda'"):
+        train.load_spec(tmp_path)
 
 
 def test_list_config_and_typed_overrides(capsys):

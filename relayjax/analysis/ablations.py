@@ -386,6 +386,20 @@ def _pretrained_states(
     return state_files
 
 
+def _variant_source(
+    v: Variant, sta_extra: Mapping[str, Any], state_files: Sequence[Path], num_pretrained: int
+) -> dict[str, Any]:
+    """The reset-source settings of variant `v`: its own over `sta_extra` for an STA column,
+    the first N_a pretrained agents' `state_files` for a naive one."""
+    src = dict(v.source_args)
+    if src.get("sta"):
+        src = {**dict(sta_extra), **src}
+    if v.needs_pretrained:
+        k = v.num_pretrained if v.num_pretrained > 0 else num_pretrained
+        src["init_states"] = [str(f) for f in state_files[:k]]
+    return src
+
+
 def run_ablation(
     name: str,
     out: str | os.PathLike,
@@ -454,12 +468,7 @@ def run_ablation(
         cols.append(("SAC", runs.train(d, runs.spec("sac", seeds))))
     for v in variants:
         d = out / "variants" / v.slug
-        src = dict(v.source_args)
-        if src.get("sta"):
-            src = {**dict(sta_extra), **src}
-        if v.needs_pretrained:
-            k = v.num_pretrained if v.num_pretrained > 0 else num_pretrained
-            src["init_states"] = [str(f) for f in state_files[:k]]
+        src = _variant_source(v, sta_extra, state_files, num_pretrained)
         log(f"[{name}] {v.label}: {d}")
         cols.append((v.label, runs.train(d, runs.spec(v.algo, seeds, dict(v.overrides), src))))
 
