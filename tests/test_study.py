@@ -412,6 +412,30 @@ def test_agents_whose_training_lost_its_buffers_are_marked(tmp_path):
     assert "sta_s0: 1290000" in md
 
 
+def test_a_started_run_keeps_its_own_settings_and_says_where_they_differ(tmp_path):
+    from relayjax.study.config import SEED_BASE
+    from relayjax.study.training import run_spec, source_of
+
+    over = {"off": {"hidden": [32, 32]}}
+    config = study.StudyConfig("hopper", tmp_path, preset="tiny", overrides_off=over["off"])
+    config = config.resolved()
+    sta = study.methods_of(config.algos)[-1]
+    notes: list[str] = []
+    spec = run_spec(config, sta, source_of(config, sta), notes.append)
+    assert notes == [] and spec.source.sta and spec.overrides == (("hidden", (32, 32)),)
+    assert (spec.algo, spec.seed, spec.eval_steps) == ("sac", SEED_BASE["sta"], 200)
+    d = config.run_dir("sta")
+    d.mkdir(parents=True)
+    train.save_spec(d, spec)
+    assert run_spec(config, sta, source_of(config, sta), notes.append) == spec and notes == []
+    train.save_spec(d, dataclasses.replace(spec, steps=spec.steps + 1, overrides=()))
+    run_spec(config, sta, source_of(config, sta), notes.append)
+    assert [n.split(" was started with ")[1] for n in notes] == [
+        f"{spec.steps + 1} steps; it keeps them",
+        "overrides {}; it keeps them",
+    ]
+
+
 def test_the_stage_table_shows_how_far_each_training_run_has_come(tmp_path):
     s = study.Study(study.StudyConfig("hopper", tmp_path, preset="tiny"))
     d = s.run_dir("td3")

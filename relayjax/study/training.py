@@ -35,30 +35,29 @@ def run_spec(
     from relayjax import train
 
     d = config.run_dir(m.name)
-    steps = config.steps[m.family]
     preset = config.presets[m.family]
-    overrides = algo_overrides(config.env, preset, m.algo, config.overrides[m.family])
-    if (d / RUN_FILE).is_file():
-        had = train.load_spec(d)
-        if had.steps != steps:
-            log(f"note: {d} was started with {had.steps} steps; it keeps them")
-        if had.preset != preset:
-            log(f"note: {d} was started with preset {had.preset}; it keeps it")
-        if dict(had.overrides) != dict(train.frozen_items(overrides)):
-            log(f"note: {d} was started with overrides {dict(had.overrides)}; it keeps them")
-    return train.make_spec(
+    spec = train.make_spec(
         config.env,
         m.algo,
         config.seeds,
-        steps,
+        config.steps[m.family],
         preset,
-        overrides,
+        algo_overrides(config.env, preset, m.algo, config.overrides[m.family]),
         source,
         seed=SEED_BASE[m.name],
         eval_steps=200 if preset == "tiny" else None,
         checkpoint_minutes=config.checkpoint_minutes,
         checkpoint_replay=config.checkpoint_replay,
     )
+    if (d / RUN_FILE).is_file():
+        had = train.load_spec(d)
+        if had.steps != spec.steps:
+            log(f"note: {d} was started with {had.steps} steps; it keeps them")
+        if had.preset != spec.preset:
+            log(f"note: {d} was started with preset {had.preset}; it keeps it")
+        if dict(had.overrides) != dict(spec.overrides):
+            log(f"note: {d} was started with overrides {dict(had.overrides)}; it keeps them")
+    return spec
 
 
 def source_of(config: StudyConfig, m: Method) -> SourceSpec:
