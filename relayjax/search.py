@@ -27,7 +27,31 @@ on which the test agent fails is kept (the first found, replaced by one where it
 The constraint is checked again on every returned state by a separate reference replay, whose
 result the state file records (`passed`), as relay_matrix's reference replay does.
 
-Not built yet: gradients through `mjx.step` with a smooth surrogate of the termination.
+The gradient method (`--method grad`): projected Adam on the same delta [k, A], `candidates`
+deltas per seed from the same first draw, descending a smooth surrogate differentiated through
+the physics (`jax.grad` through the k perturbed reference steps and then H = `horizon` steps of
+each agent's deterministic policy from the candidate state):
+
+    loss = softmin(test margins) + ref_weight * relu(ref_margin - softmin(reference margins))
+
+where a margin is the signed distance of a state to one bound of the env's own termination box
+(`relayjax.health`: Hopper's torso height 0.7 and angle 0.2, ...), and the soft minimum (tau =
+`temperature`) runs over the bounds and the H steps (for the reference, the k perturbed steps
+too). Each candidate's gradient is clipped to `clip_norm`, non-finite ones zeroed, delta
+projected onto the box after each step. Two choices make the derivative exist and stay useful:
+MJX's constraint solver loops with a `while_loop`, which has no reverse-mode derivative, unless it
+runs one iteration, so the differentiated dynamics (`surrogate_env`) run one solver iteration
+(Hopper's true physics: 4) and `surrogate_ls_iterations` line-search steps; and H is short
+(gradients through long MJX rollouts explode and are slow), so the surrogate sees failures
+within H of the candidate while the true objective looks L ahead. Every `grad_steps` steps
+(one iteration) all candidates are played by the same relay evaluation as CEM's and the best
+feasible failing one per seed is kept, so the surrogate only proposes: what is returned is
+judged by the true physics, and checked again by the reference replay. The state file's meta
+records the method and its settings (`search_method`, `search`).
+
+Which method finds more failing states per second: measured on the CPU only, for a tiny case
+(see below); to be measured on the GPU, where the batch is large enough for the gradient's
+extra cost to matter less than its direction.
 
     python -m relayjax.search --test zoo:hopper/sta_s0 --reference zoo:hopper/sac_s1 \\
         --seeds zoo:hopper/sac_s1 --length 500 --out searched/sta_s0.npz
@@ -36,6 +60,7 @@ Not built yet: gradients through `mjx.step` with a smooth surrogate of the termi
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import sys
 import time
@@ -46,25 +71,48 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
-from relayjax import checkpoint, compile_cache, outputs, relay
+from relayjax import checkpoint, compile_cache, health, outputs, relay
 from relayjax.checkpoint import Policy
 from relayjax.envs import Env, Snapshot, make_env, snapshot
 from relayjax.zoo import specs as zoo_specs
 
+METHODS = ("cem", "grad")
+# the fields each method reads; the others are recorded nowhere (see SearchConfig.settings)
+_COMMON = ("method", "length", "perturb_steps", "epsilon", "candidates", "iterations")
+_METHOD_FIELDS = {
+    "cem": _COMMON + ("elite_frac", "init_sigma", "seed"),
+    "grad": _COMMON
+    + ("init_sigma", "seed", "grad_steps", "horizon", "learning_rate", "temperature")
+    + ("ref_weight", "ref_margin", "clip_norm", "surrogate_ls_iterations"),
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
+    method: str = "cem"  # 'cem' or 'grad' (see the module docstring)
     length: int = 500  # L: steps the reference must survive and the test agent should not
     perturb_steps: int = 10  # k: perturbed reference steps from a seed to a candidate
     epsilon: float = 0.3  # bound on each action perturbation (actions lie in [-1, 1])
-    candidates: int = 32  # per seed and iteration
-    iterations: int = 4
+    candidates: int = 32  # per seed: CEM's draws per iteration, grad's parallel deltas
+    iterations: int = 4  # rounds, each ending in a true evaluation of every candidate
     elite_frac: float = 0.125
     init_sigma: float = 0.5  # of the perturbation's first distribution, times epsilon
     seed: int = 0
+    # grad only
+    grad_steps: int = 5  # Adam steps per iteration, before its true evaluation
+    horizon: int = 30  # H: differentiable steps of each agent after the k perturbed ones
+    learning_rate: float = 0.05  # Adam's, in action units
+    temperature: float = 0.02  # tau of the soft minimum (margin units: metres, radians)
+    ref_weight: float = 10.0  # weight of the reference's penalty
+    ref_margin: float = 0.02  # the reference's soft margin is pushed above this
+    clip_norm: float = 1.0  # each candidate's gradient is clipped to this L2 norm
+    surrogate_ls_iterations: int = 4  # line-search steps of the differentiated solver
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"search method {self.method!r}; choose one of {', '.join(METHODS)}")
         checks = {
             "length": self.length >= 1,
             "perturb_steps": self.perturb_steps >= 1,
@@ -73,6 +121,13 @@ class SearchConfig:
             "iterations": self.iterations >= 1,
             "elite_frac": 0.0 < self.elite_frac <= 1.0,
             "init_sigma": self.init_sigma > 0.0,
+            "grad_steps": self.grad_steps >= 1,
+            "horizon": self.horizon >= 1,
+            "learning_rate": self.learning_rate > 0.0,
+            "temperature": self.temperature > 0.0,
+            "ref_weight": self.ref_weight >= 0.0,
+            "clip_norm": self.clip_norm > 0.0,
+            "surrogate_ls_iterations": self.surrogate_ls_iterations >= 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -82,6 +137,10 @@ class SearchConfig:
     @property
     def elites(self) -> int:
         return max(1, int(round(self.elite_frac * self.candidates)))
+
+    def settings(self) -> dict[str, Any]:
+        """The fields its method reads (what a state file's meta records)."""
+        return {k: getattr(self, k) for k in _METHOD_FIELDS[self.method]}
 
 
 @dataclasses.dataclass
@@ -134,6 +193,164 @@ def _score(test: relay.RelayResult, ref: relay.RelayResult, ok: np.ndarray, L: i
     return np.where(ok & ~ref.terminated, s, -np.inf)
 
 
+class _Best:
+    """Per seed, the best feasible candidate on which the test agent failed (the first found,
+    replaced by one where it fails earlier)."""
+
+    def __init__(self, n: int) -> None:
+        self.score = np.full(n, -np.inf)
+        self.snap: list[dict[str, np.ndarray] | None] = [None] * n
+        self.step = np.zeros(n, np.int64)
+
+    def update(self, score: np.ndarray, fails: np.ndarray, snaps: Snapshot, length: np.ndarray):
+        """score, fails [n, C]; snaps, length [n * C] (seed-major)."""
+        c = score.shape[1]
+        arrays = snaps.to_numpy()
+        for i, j in enumerate(np.argmax(score, axis=1)):
+            if fails[i, j] and score[i, j] > self.score[i]:
+                self.score[i] = score[i, j]
+                self.snap[i] = {k: v[i * c + j] for k, v in arrays.items()}
+                self.step[i] = int(length[i * c + j])
+
+    @property
+    def found(self) -> int:
+        return int(np.isfinite(self.score).sum())
+
+
+class _CEM:
+    """Cross-entropy method over delta [n, C, k, A]: draws from N(mu, sigma) clipped to the box;
+    mu, sigma move to the feasible elites."""
+
+    def __init__(self, cfg: SearchConfig, n: int, a_size: int) -> None:
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.mu = np.zeros((n, cfg.perturb_steps, a_size), np.float32)
+        self.sigma = np.full_like(self.mu, cfg.init_sigma * cfg.epsilon)
+        self.surrogate_steps = 0  # env steps besides the true evaluations
+
+    def propose(self) -> np.ndarray:
+        cfg, mu = self.cfg, self.mu
+        noise = self.rng.standard_normal((mu.shape[0], cfg.candidates) + mu.shape[1:])
+        d = mu[:, None] + self.sigma[:, None] * noise.astype(np.float32)
+        return np.clip(d, -cfg.epsilon, cfg.epsilon)
+
+    def tell(self, deltas: np.ndarray, score: np.ndarray) -> None:
+        top = np.argsort(-score, axis=1)[:, : self.cfg.elites]
+        for i in range(score.shape[0]):
+            elite = [j for j in top[i] if np.isfinite(score[i, j])]
+            if elite:
+                self.mu[i] = deltas[i, elite].mean(0)
+                self.sigma[i] = np.maximum(deltas[i, elite].std(0), 0.05 * self.cfg.epsilon)
+
+
+def surrogate_env(env: Env, ls_iterations: int) -> Env:
+    """`env` with one constraint-solver iteration and `ls_iterations` line-search steps per
+    physics substep: the dynamics the gradient method differentiates. MJX's solver loops with a
+    `while_loop` (no reverse-mode derivative) unless it runs one iteration. The options tuple
+    names the change, so jit never mistakes it for `env` (Env compares by name and options)."""
+    brax_env = copy.copy(env.brax_env)
+    brax_env.sys = env.brax_env.sys.tree_replace(
+        {"opt.iterations": 1, "opt.ls_iterations": ls_iterations}
+    )
+    options = env.options + (("search_surrogate_solver", (1, ls_iterations)),)
+    return dataclasses.replace(env, brax_env=brax_env, options=options)
+
+
+def _surrogate_loss(env: Env, arch_t: tuple, arch_r: tuple, cfg: SearchConfig):
+    """(params_t, norm_t, params_r, norm_r, seeds [N], deltas [N, C, k, A]) -> (loss summed,
+    (test soft margin [N * C], reference soft margin [N * C])): differentiable in deltas."""
+    act_t, act_r = checkpoint.act_of_arch(arch_t), checkpoint.act_of_arch(arch_r)
+    tau, name = cfg.temperature, env.name
+
+    def step_margin(core, action):
+        nxt, _ = jax.vmap(env.step)(core, action)
+        return nxt, health.margins(name, nxt.pipeline_state)  # [M, K]
+
+    def rollout(act, params, norm, core):
+        body = jax.checkpoint(lambda c, _: step_margin(c, act(params, norm, c.obs)))
+        return jax.lax.scan(body, core, None, length=cfg.horizon)[1]  # [H, M, K]
+
+    def loss(p_t, n_t, p_r, n_r, seeds: Snapshot, deltas: jax.Array):
+        n, c = deltas.shape[:2]
+        core = jax.vmap(env.restore)(jax.tree.map(lambda x: jnp.repeat(x, c, axis=0), seeds))
+        flat = jnp.swapaxes(deltas.reshape((n * c,) + deltas.shape[2:]), 0, 1)  # [k, M, A]
+        perturb = jax.checkpoint(
+            lambda co, d: step_margin(co, jnp.clip(act_r(p_r, n_r, co.obs) + d, -1.0, 1.0))
+        )
+        core, m_k = jax.lax.scan(perturb, core, flat)
+        m_t = health.soft_min(rollout(act_t, p_t, n_t, core), tau, axis=(0, 2))
+        # the reference must stay healthy through the perturbed steps and its own H steps
+        m_r = health.soft_min(
+            jnp.concatenate([m_k, rollout(act_r, p_r, n_r, core)]), tau, axis=(0, 2)
+        )
+        per = m_t + cfg.ref_weight * jax.nn.relu(cfg.ref_margin - m_r)
+        return jnp.sum(jnp.where(jnp.isfinite(per), per, 0.0)), (m_t, m_r)
+
+    return loss
+
+
+def _descend_impl(env, arch_t, arch_r, cfg: SearchConfig, args, seeds, deltas, opt_state):
+    """`grad_steps` projected Adam steps on deltas [N, C, k, A] (see `_Gradient`); returns
+    (deltas, opt_state, (test soft margins, reference soft margins) of the last step's start)."""
+    senv = surrogate_env(env, cfg.surrogate_ls_iterations)
+    grad = jax.grad(_surrogate_loss(senv, arch_t, arch_r, cfg), argnums=5, has_aux=True)
+    opt = optax.adam(cfg.learning_rate)
+
+    def body(_, carry):
+        d, st, _ = carry
+        g, aux = grad(*args, seeds, d)
+        norm = jnp.sqrt(jnp.sum(jnp.square(g), axis=(2, 3), keepdims=True))
+        g = g * jnp.minimum(1.0, cfg.clip_norm / jnp.maximum(norm, 1e-12))
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        upd, st = opt.update(g, st)
+        return jnp.clip(d + upd, -cfg.epsilon, cfg.epsilon), st, aux
+
+    m = deltas.shape[0] * deltas.shape[1]
+    zero = (jnp.zeros((m,)), jnp.zeros((m,)))
+    return jax.lax.fori_loop(0, cfg.grad_steps, body, (deltas, opt_state, zero))
+
+
+# static: env, the two architectures and the config, so that searches with other params or
+# seeds (of the same sizes) reuse the compiled program
+_descend = jax.jit(_descend_impl, static_argnums=(0, 1, 2, 3))
+
+
+class _Gradient:
+    """Projected Adam on delta [n, C, k, A], descending the surrogate of `_surrogate_loss`
+    through the surrogate dynamics; each candidate's gradient clipped to `clip_norm`, non-finite
+    gradients zeroed, delta projected onto the box after every step."""
+
+    def __init__(self, env: Env, test: Policy, ref: Policy, seeds: Snapshot, cfg: SearchConfig):
+        if env.name not in health.ENVS:
+            raise ValueError(
+                f"search --method grad has no health margin for env {env.name!r}; "
+                f"known: {', '.join(health.ENVS)}"
+            )
+        self.static = (env, test.arch(), ref.arch(), cfg)
+        self.args = (test.params, test.normalizer, ref.params, ref.normalizer)
+        self.seeds = jax.tree.map(jnp.asarray, seeds)
+        rng = np.random.default_rng(cfg.seed)
+        shape = (len(seeds), cfg.candidates, cfg.perturb_steps, env.action_size)
+        draw = rng.standard_normal(shape).astype(np.float32) * (cfg.init_sigma * cfg.epsilon)
+        self.deltas = jnp.asarray(np.clip(draw, -cfg.epsilon, cfg.epsilon))
+        self.opt_state = optax.adam(cfg.learning_rate).init(self.deltas)
+        self.margins: tuple[np.ndarray, np.ndarray] | None = None  # of the latest step
+        per_step = cfg.perturb_steps + 2 * cfg.horizon
+        self.surrogate_steps = 0
+        self._steps_per_round = int(np.prod(shape[:2])) * cfg.grad_steps * per_step
+
+    def propose(self) -> np.ndarray:
+        self.deltas, self.opt_state, aux = _descend(
+            *self.static, self.args, self.seeds, self.deltas, self.opt_state
+        )
+        self.margins = jax.tree.map(np.asarray, aux)
+        self.surrogate_steps += self._steps_per_round
+        return np.asarray(self.deltas)
+
+    def tell(self, deltas: np.ndarray, score: np.ndarray) -> None:
+        del deltas, score  # the descent goes on from where it is; the keeper holds the best
+
+
 def search(
     env: Env,
     test: Policy,
@@ -145,62 +362,49 @@ def search(
     log: Any = None,
 ) -> SearchResult:
     """Search near `seeds` [N] (numpy or jax Snapshot) for states where `test` fails within L
-    steps and `reference` survives them (see the module docstring)."""
+    steps and `reference` survives them, by `config.method` (see the module docstring)."""
     t0 = time.perf_counter()
     cfg, L = config, config.length
     n, a_size = len(seeds), env.action_size
-    rng = np.random.default_rng(cfg.seed)
     program = _perturbed_program(env, reference, cfg.perturb_steps)
     play = lambda snaps: relay.relay_evaluate(  # noqa: E731
         [test, reference], snaps, L, env=env, checkpoints=(L,), max_batch=max_batch
     )
     base = play(seeds)
-    env_steps = 2 * n * L
-    mu = np.zeros((n, cfg.perturb_steps, a_size), np.float32)
-    sigma = np.full_like(mu, cfg.init_sigma * cfg.epsilon)
-    best = np.full(n, -np.inf)
-    best_snap: list[dict[str, np.ndarray] | None] = [None] * n
-    best_step = np.zeros(n, np.int64)
+    if cfg.method == "grad":
+        method: Any = _Gradient(env, test, reference, seeds, cfg)
+    else:
+        method = _CEM(cfg, n, a_size)
+    best = _Best(n)
     for it in range(cfg.iterations):
-        noise = rng.standard_normal((n, cfg.candidates) + mu.shape[1:]).astype(np.float32)
-        deltas = np.clip(mu[:, None] + sigma[:, None] * noise, -cfg.epsilon, cfg.epsilon)
+        deltas = method.propose()
         snaps, ok = program(reference.params, reference.normalizer, seeds, jnp.asarray(deltas))
         snaps = jax.tree.map(np.asarray, snaps)
         res = play(snaps)
-        env_steps += n * cfg.candidates * (cfg.perturb_steps + 2 * L)
         score = _score(res[0], res[1], np.asarray(ok), L).reshape(n, cfg.candidates)
-        fails = (res[0].terminated.reshape(n, -1)) & np.isfinite(score)
-        top = np.argsort(-score, axis=1)[:, : cfg.elites]
-        for i in range(n):
-            elite = [j for j in top[i] if np.isfinite(score[i, j])]
-            if elite:
-                mu[i] = deltas[i, elite].mean(0)
-                sigma[i] = np.maximum(deltas[i, elite].std(0), 0.05 * cfg.epsilon)
-            j = int(top[i, 0])
-            if fails[i, j] and score[i, j] > best[i]:
-                best[i] = score[i, j]
-                row = i * cfg.candidates + j
-                best_snap[i] = {k: v[row] for k, v in snaps.to_numpy().items()}
-                best_step[i] = int(res[0].length[row])
+        fails = res[0].terminated.reshape(n, -1) & np.isfinite(score)
+        method.tell(deltas, score)
+        best.update(score, fails, snaps, res[0].length)
         if log is not None:
             log(
                 f"iteration {it + 1}/{cfg.iterations}: feasible "
                 f"{np.isfinite(score).mean():.0%}, test fails on {fails.sum() / fails.size:.0%}; "
-                f"seeds with a failing state so far: {int(np.isfinite(best).sum())}/{n}"
+                f"seeds with a failing state so far: {best.found}/{n}"
             )
-    found = [i for i in range(n) if best_snap[i] is not None]
+    found = [i for i in range(n) if best.snap[i] is not None]
     if found:
-        stacked = {k: np.stack([best_snap[i][k] for i in found]) for k in best_snap[found[0]]}
+        stacked = {k: np.stack([best.snap[i][k] for i in found]) for k in best.snap[found[0]]}
     else:
         stacked = {k: v[:0] for k, v in jax.tree.map(np.asarray, seeds).to_numpy().items()}
+    evaluated = n * cfg.candidates * cfg.iterations
     return SearchResult(
         states=Snapshot(**stacked),
         seed_index=np.asarray(found, np.int64),
-        test_failure_step=best_step[found],
+        test_failure_step=best.step[found],
         seeds_test_failure_rate=float(base[0].terminated.mean()),
         seeds_reference_failure_rate=float(base[1].terminated.mean()),
-        evaluated=n * cfg.candidates * cfg.iterations,
-        env_steps=int(env_steps),
+        evaluated=evaluated,
+        env_steps=int(2 * n * L + evaluated * (cfg.perturb_steps + 2 * L) + method.surrogate_steps),
         seconds=time.perf_counter() - t0,
     )
 
@@ -232,7 +436,8 @@ def to_state_set(
         meta={
             "agent": reference.name,
             "source": "relayjax.search",
-            "search": dataclasses.asdict(config),
+            "search_method": config.method,
+            "search": config.settings(),
             "search_test": test.name,
             "search_test_params_sha256": checkpoint.params_sha256(test),
             "seed_index": [int(x) for x in result.seed_index],
@@ -280,13 +485,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", required=True, help="state files or zoo:ENV[/AGENT]")
     p.add_argument("--out", required=True, help="the state file to write (.npz)")
     p.add_argument("--max-seeds", type=int, default=None, help="use the first N seed states")
+    p.add_argument("--method", choices=METHODS, default=d.method, help="cem (default) or grad")
     p.add_argument("--length", type=int, default=d.length, help=f"L ({d.length})")
     p.add_argument("--perturb-steps", type=int, default=d.perturb_steps, help="k")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="action perturbation bound")
-    p.add_argument("--candidates", type=int, default=d.candidates, help="per seed, iteration")
-    p.add_argument("--iterations", type=int, default=d.iterations)
-    p.add_argument("--elite-frac", type=float, default=d.elite_frac)
+    p.add_argument(
+        "--candidates", type=int, default=d.candidates, help="per seed (cem: per iteration)"
+    )
+    p.add_argument(
+        "--iterations", type=int, default=d.iterations, help="rounds, each a true evaluation"
+    )
+    p.add_argument("--elite-frac", type=float, default=d.elite_frac, help="cem")
+    p.add_argument("--init-sigma", type=float, default=d.init_sigma, help="times epsilon")
     p.add_argument("--seed", type=int, default=d.seed)
+    g = p.add_argument_group("--method grad")
+    g.add_argument("--grad-steps", type=int, default=d.grad_steps, help="Adam steps per round")
+    g.add_argument("--horizon", type=int, default=d.horizon, help="H: differentiable steps")
+    g.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    g.add_argument("--temperature", type=float, default=d.temperature, help="soft-min tau")
+    g.add_argument("--ref-weight", type=float, default=d.ref_weight)
+    g.add_argument(
+        "--ref-margin", type=float, default=d.ref_margin, help="the reference's margin target"
+    )
+    g.add_argument("--clip-norm", type=float, default=d.clip_norm, help="per candidate")
+    g.add_argument(
+        "--surrogate-ls-iterations",
+        type=int,
+        default=d.surrogate_ls_iterations,
+        help="line-search steps of the differentiated solver",
+    )
     p.add_argument("--max-batch", type=int, default=8192)
     compile_cache.add_argument(p)
     return p
@@ -298,15 +525,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out = Path(args.out)
         outputs.check_writable(out.parent)
-        config = SearchConfig(
-            length=args.length,
-            perturb_steps=args.perturb_steps,
-            epsilon=args.epsilon,
-            candidates=args.candidates,
-            iterations=args.iterations,
-            elite_frac=args.elite_frac,
-            seed=args.seed,
-        )
+        names = [f.name for f in dataclasses.fields(SearchConfig)]
+        config = SearchConfig(**{k: getattr(args, k) for k in names})
         test, ref = checkpoint.load_policy(args.test), checkpoint.load_policy(args.reference)
         if test.meta["env"] != ref.meta["env"]:
             raise ValueError(
@@ -323,8 +543,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         raise SystemExit(f"error: {outputs.os_error_line(e)}") from None
     print(
-        f"{res.found} of {len(seeds)} seeds gave a state where {test.name} fails within "
-        f"{config.length} steps and {ref.name} survives (the test agent fails from "
+        f"{config.method}: {res.found} of {len(seeds)} seeds gave a state where {test.name} "
+        f"fails within {config.length} steps and {ref.name} survives (the test agent fails from "
         f"{res.seeds_test_failure_rate:.0%} of the seeds themselves); {res.evaluated} candidates, "
         f"{res.env_steps:,} env steps, {res.seconds:.0f} s; wrote {out}"
     )

@@ -2,7 +2,8 @@
 
 The CLI calls `add_source_args(parser)` and `build_source(env, args)`; nothing else
 in train.py knows which source it holds (ordinary d0 resets, the STA pool, or the naive method's
-pool). Every constant of STA and of the naive method is a flag; defaults are the paper's.
+pool, or STA with a share of its restarts from state files, `relayjax.sta_mix`). Every constant
+of STA and of the naive method is a flag; defaults are the paper's.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from relayjax.envs import Env
 from relayjax.naive import NaiveSource
 from relayjax.rollout import D0Source, ResetSource
 from relayjax.sta import CHOICES, EVICTIONS, SCORES, STASource
+from relayjax.sta_mix import STAMixSource
 
 # gamma (candidates need score * gamma >= omega_max): the paper's 1.0 for Humanoid and 1.6 for
 # Walker2d / Hopper (appendix A, Table C). Ant was not tried by the paper; ours is 1.6: Ant
@@ -53,6 +55,7 @@ SMALL_STA_ARGS = {
 }
 _POOL_FLAGS = {"pool_p0": 0.9, "pool_steps": 100}
 _NAIVE_FLAGS = {"naive_eta": 0.75}
+_MIX_FLAGS = {"init_states_frac": None}
 
 
 def add_source_args(parser: argparse.ArgumentParser) -> None:
@@ -73,7 +76,17 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         default=None,
         help="naive method: relay state files (.npz) of N_a pretrained agents to restart from, "
-        "or zoo:ENV[/METHOD] (the zoo's shipped ones)",
+        "or zoo:ENV[/METHOD] (the zoo's shipped ones); with --sta, states to mix into STA's "
+        "restarts (e.g. relayjax.search's), see --init-states-frac",
+    )
+    g.add_argument(
+        "--init-states-frac",
+        type=float,
+        default=None,
+        metavar="P",
+        help="with --sta and --init-states (required there): the share of ended segments that "
+        "restart from a uniformly random state of the files (every state of them) for L_r "
+        "steps; the others restart as STA plans",
     )
     g.add_argument(
         "--pool-p0",
@@ -236,17 +249,26 @@ def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
     with a one-line error naming the flag and what is allowed."""
     sta = bool(getattr(args, "sta", False))
     files = getattr(args, "init_states", None)
-    if sta and files:
-        raise SystemExit("error: --sta and --init-states are mutually exclusive")
+    frac = getattr(args, "init_states_frac", None)
+    if sta and files and frac is None:
+        raise SystemExit(
+            "error: --sta with --init-states mixes the files' states into STA's restarts; "
+            "give the share of restarts from them with --init-states-frac P"
+        )
     stray = []
     if not sta:
         stray += _given(args, _STA_FLAGS)
-    if not files:
+    if not files or sta:
         stray += _given(args, _NAIVE_FLAGS)
     if not sta and not files:
         stray += _given(args, _POOL_FLAGS)
+    if not (sta and files):
+        stray += _given(args, _MIX_FLAGS)
     if stray:
-        raise SystemExit(f"error: {', '.join(stray)} need --sta or --init-states, as named")
+        raise SystemExit(
+            f"error: {', '.join(stray)} need --sta or --init-states, as named (--naive-eta: "
+            "--init-states alone; --init-states-frac: both)"
+        )
     pool = {
         k: v if getattr(args, k, None) is None else getattr(args, k) for k, v in _POOL_FLAGS.items()
     }
@@ -266,6 +288,12 @@ def build_source(env: Env, args: argparse.Namespace) -> ResetSource:
                 segment_steps=pool["pool_steps"],
                 **kw,
             )
+            if files:
+                # every state of the files: searched suites rank no episodes by return
+                fixed = NaiveSource.from_files(
+                    env, zoo.expand_state_files(files), eta=1.0, segment_steps=pool["pool_steps"]
+                )
+                src = STAMixSource(sta=src, files=fixed, frac=frac)
         elif files:
             eta = args.naive_eta if getattr(args, "naive_eta", None) is not None else 0.75
             src = NaiveSource.from_files(

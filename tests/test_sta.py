@@ -554,7 +554,7 @@ def test_cli_errors_are_one_line(hopper):
         sources.build_source(hopper, parse("--sta-lambda", "10")[1])
     with pytest.raises(SystemExit, match=r"error: eta_STA must be in \(0, 1\], got 2.0"):
         sources.build_source(hopper, parse("--sta", "--sta-eta", "2")[1])
-    with pytest.raises(SystemExit, match="mutually exclusive"):
+    with pytest.raises(SystemExit, match="give the share of restarts from them"):
         sources.build_source(hopper, parse("--sta", "--init-states", "x.npz")[1])
     with pytest.raises(SystemExit, match="applies only to score 'avg'"):
         sources.build_source(hopper, parse("--sta", "--sta-avg-horizon", "10")[1])
