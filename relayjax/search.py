@@ -55,6 +55,7 @@ extra cost to matter less than its direction.
 
     python -m relayjax.search --test zoo:hopper/sta_s0 --reference zoo:hopper/sac_s1 \\
         --seeds zoo:hopper/sac_s1 --length 500 --out searched/sta_s0.npz
+    python -m relayjax.search --method grad --horizon 30 --grad-steps 5 ... (the same)
 """
 
 from __future__ import annotations
@@ -103,10 +104,10 @@ class SearchConfig:
     # grad only
     grad_steps: int = 5  # Adam steps per iteration, before its true evaluation
     horizon: int = 30  # H: differentiable steps of each agent after the k perturbed ones
-    learning_rate: float = 0.05  # Adam's, in action units
-    temperature: float = 0.02  # tau of the soft minimum (margin units: metres, radians)
-    ref_weight: float = 10.0  # weight of the reference's penalty
-    ref_margin: float = 0.02  # the reference's soft margin is pushed above this
+    learning_rate: float = 0.1  # Adam's, in action units
+    temperature: float = 0.01  # tau of the soft minimum (margin units: metres, radians)
+    ref_weight: float = 4.0  # weight of the reference's penalty
+    ref_margin: float = 0.0  # the reference's soft margin is pushed above this
     clip_norm: float = 1.0  # each candidate's gradient is clipped to this L2 norm
     surrogate_ls_iterations: int = 4  # line-search steps of the differentiated solver
 
@@ -485,7 +486,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", required=True, help="state files or zoo:ENV[/AGENT]")
     p.add_argument("--out", required=True, help="the state file to write (.npz)")
     p.add_argument("--max-seeds", type=int, default=None, help="use the first N seed states")
-    p.add_argument("--method", choices=METHODS, default=d.method, help="cem (default) or grad")
+    p.add_argument(
+        "--method",
+        choices=METHODS,
+        default=d.method,
+        help="cem: cross-entropy method over the perturbations (default); grad: projected Adam "
+        "on a soft health margin differentiated through H steps of the physics, candidates "
+        "judged by the true relay evaluation every --grad-steps steps",
+    )
     p.add_argument("--length", type=int, default=d.length, help=f"L ({d.length})")
     p.add_argument("--perturb-steps", type=int, default=d.perturb_steps, help="k")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="action perturbation bound")
@@ -498,14 +506,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elite-frac", type=float, default=d.elite_frac, help="cem")
     p.add_argument("--init-sigma", type=float, default=d.init_sigma, help="times epsilon")
     p.add_argument("--seed", type=int, default=d.seed)
-    g = p.add_argument_group("--method grad")
+    g = p.add_argument_group(
+        "--method grad", "loss = softmin(test margins) + W * relu(M - softmin(reference margins))"
+    )
     g.add_argument("--grad-steps", type=int, default=d.grad_steps, help="Adam steps per round")
     g.add_argument("--horizon", type=int, default=d.horizon, help="H: differentiable steps")
     g.add_argument("--learning-rate", type=float, default=d.learning_rate)
     g.add_argument("--temperature", type=float, default=d.temperature, help="soft-min tau")
-    g.add_argument("--ref-weight", type=float, default=d.ref_weight)
+    g.add_argument("--ref-weight", type=float, default=d.ref_weight, help="W")
     g.add_argument(
-        "--ref-margin", type=float, default=d.ref_margin, help="the reference's margin target"
+        "--ref-margin", type=float, default=d.ref_margin, help="M: the reference's margin target"
     )
     g.add_argument("--clip-norm", type=float, default=d.clip_norm, help="per candidate")
     g.add_argument(
