@@ -49,9 +49,15 @@ feasible failing one per seed is kept, so the surrogate only proposes: what is r
 judged by the true physics, and checked again by the reference replay. The state file's meta
 records the method and its settings (`search_method`, `search`).
 
-Which method finds more failing states per second: measured on the CPU only, for a tiny case
-(see below); to be measured on the GPU, where the batch is large enough for the gradient's
-extra cost to matter less than its direction.
+Which method finds more failing states per second, measured on the CPU only (a shared, loaded
+2-core machine), for a tiny case: Hopper, the zoo's `sac_s1` as reference and its 8 first
+shipped states as seeds, test agent `sac_s1` with its action head scaled by 0.4 (it falls from 1
+of the 8 seeds), L = 100, k = 10, epsilon = 0.5, 8 candidates, 3 iterations; grad with 3 steps
+per iteration, H = 20, the other defaults. CEM found a failing state for 1 seed in 24.7 s (35 s
+with its first compile), grad for 2 seeds in 32.6 s with its program compiled (398 s with the
+first compile: differentiating MJX compiles slowly), so grad 0.06 states/s, CEM 0.04 once
+compiled; with the zoo's `ppo_s200` as test agent both found the same single state. One tiny
+run each, so no ranking: to be measured on the GPU, at suite sizes.
 
     python -m relayjax.search --test zoo:hopper/sta_s0 --reference zoo:hopper/sac_s1 \\
         --seeds zoo:hopper/sac_s1 --length 500 --out searched/sta_s0.npz
