@@ -4,8 +4,8 @@ they make, and the reset source that `build_source` builds from one.
 The CLI calls `add_source_args(parser)` and `SourceSpec.from_args(args)`; the run keeps the
 spec (run.json's `source_args`) and calls `build_source(env, spec)`; nothing else in
 relayjax.train knows which source it holds (ordinary d0 resets, the STA pool, or the naive
-method's pool). Every constant of STA and of the naive method is a flag; defaults are the
-paper's.
+method's pool, or STA with a share of its restarts from state files, `relayjax.sta_mix`). Every
+constant of STA and of the naive method is a flag; defaults are the paper's.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from relayjax.envs import Env
 from relayjax.naive import NaiveSource
 from relayjax.rollout import D0Source, ResetSource
 from relayjax.sta import CHOICES, EVICTIONS, SCORES, STASource
+from relayjax.sta_mix import STAMixSource
 
 # gamma (candidates need score * gamma >= omega_max): the paper's 1.0 for Humanoid and 1.6 for
 # Walker2d / Hopper (appendix A, Table C). Ant was not tried by the paper; ours is 1.6: Ant
@@ -58,6 +59,7 @@ SMALL_STA_ARGS = {
 }
 _POOL_FLAGS = {"pool_p0": 0.9, "pool_steps": 100}
 _NAIVE_FLAGS = {"naive_eta": 0.75}
+_MIX_FLAGS = {"init_states_frac": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +70,7 @@ class SourceSpec:
 
     sta: bool = False
     init_states: tuple[str, ...] | None = None  # state files / zoo specs (naive method)
+    init_states_frac: float | None = None  # with sta: share of restarts from the files
     pool_p0: float | None = None
     pool_steps: int | None = None
     sta_capacity: int | None = None
@@ -148,7 +151,17 @@ def add_source_args(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         default=None,
         help="naive method: relay state files (.npz) of N_a pretrained agents to restart from, "
-        "or zoo:ENV[/METHOD] (the zoo's shipped ones)",
+        "or zoo:ENV[/METHOD] (the zoo's shipped ones); with --sta, states to mix into STA's "
+        "restarts (e.g. relayjax.search's), see --init-states-frac",
+    )
+    g.add_argument(
+        "--init-states-frac",
+        type=float,
+        default=None,
+        metavar="P",
+        help="with --sta and --init-states (required there): the share of ended segments that "
+        "restart from a uniformly random state of the files (every state of them) for L_r "
+        "steps; the others restart as STA plans",
     )
     g.add_argument(
         "--pool-p0",
@@ -319,17 +332,25 @@ def _given(spec: SourceSpec, names: Any) -> list[str]:
 def _check_given(spec: SourceSpec) -> None:
     """ValueError naming the flags given for a method the spec does not use."""
     files = spec.init_states
-    if spec.sta and files:
-        raise ValueError("--sta and --init-states are mutually exclusive")
+    if spec.sta and files and spec.init_states_frac is None:
+        raise ValueError(
+            "--sta with --init-states mixes the files' states into STA's restarts; "
+            "give the share of restarts from them with --init-states-frac P"
+        )
     stray = []
     if not spec.sta:
         stray += _given(spec, _STA_FLAGS)
-    if not files:
+    if not files or spec.sta:
         stray += _given(spec, _NAIVE_FLAGS)
     if not spec.sta and not files:
         stray += _given(spec, _POOL_FLAGS)
+    if not (spec.sta and files):
+        stray += _given(spec, _MIX_FLAGS)
     if stray:
-        raise ValueError(f"{', '.join(stray)} need --sta or --init-states, as named")
+        raise ValueError(
+            f"{', '.join(stray)} need --sta or --init-states, as named (--naive-eta: "
+            "--init-states alone; --init-states-frac: both)"
+        )
 
 
 def _or_default(value: Any, default: Any) -> Any:
@@ -349,6 +370,12 @@ def build_source(env: Env, spec: SourceSpec) -> ResetSource:
         if kw["rescore"] is None:
             kw["rescore"] = kw["score"] == "sum"
         src: Any = STASource.for_env(env, p0=p0, segment_steps=segment_steps, **kw)
+        if spec.init_states:
+            # every state of the files: searched suites rank no episodes by return
+            fixed = NaiveSource.from_files(
+                env, zoo.expand_state_files(spec.init_states), eta=1.0, segment_steps=segment_steps
+            )
+            src = STAMixSource(sta=src, files=fixed, frac=spec.init_states_frac)
     elif spec.init_states:
         src = NaiveSource.from_files(
             env,

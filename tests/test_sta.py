@@ -572,7 +572,7 @@ def test_cli_errors_are_one_line(hopper):
         sources.build_source(hopper, parse("--sta-lambda", "10")[1])
     with pytest.raises(ValueError, match=r"^eta_STA must be in \(0, 1\], got 2.0"):
         sources.build_source(hopper, parse("--sta", "--sta-eta", "2")[1])
-    with pytest.raises(ValueError, match="mutually exclusive"):
+    with pytest.raises(ValueError, match="give the share of restarts from them"):
         sources.build_source(hopper, parse("--sta", "--init-states", "x.npz")[1])
     with pytest.raises(ValueError, match="applies only to score 'avg'"):
         sources.build_source(hopper, parse("--sta", "--sta-avg-horizon", "10")[1])
