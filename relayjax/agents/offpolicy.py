@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from relayjax import networks, replay, resets
+from relayjax.agents import fused
 from relayjax.agents.base import (
     ExportParts,
     check_preset,
@@ -67,6 +68,12 @@ class OffPolicyConfig:
     # iteration costs a host round trip for its condition, so unrolling trades compile time for
     # fewer of them (see benchmarks/bench_sac.py --unroll)
     update_unroll: int = 1
+    # the fused update (relayjax.agents.fused): the same math in fewer, larger kernels; all three
+    # False is the plain update, line for line
+    ensemble_critic: bool = True  # both Q heads as one ensemble: one matmul per layer for both
+    fused_optimizer: bool = True  # Adam and polyak over flat parameter vectors
+    fused_actor_pass: bool = True  # SAC: one actor forward over [next_obs; obs] (TD3: no-op)
+    matmul_precision: str = "default"  # of the update's matmuls: fused.PRECISIONS
     # networks
     hidden: tuple[int, ...] = (256, 256)
     activation: str = "relu"
@@ -107,7 +114,13 @@ def check_config(cfg: OffPolicyConfig) -> OffPolicyConfig:
             raise ValueError(f"hidden sizes must be positive integers, got {h}")
     networks.check_activation(cfg.activation)
     networks.check_activation(cfg.q_activation)
+    fused.check_precision(cfg.matmul_precision)
     return cfg
+
+
+def fused_update(cfg: OffPolicyConfig) -> bool:
+    """Whether any lever of the fused update is on (else the plain update runs)."""
+    return bool(cfg.ensemble_critic or cfg.fused_optimizer or cfg.fused_actor_pass)
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from relayjax.agents import offpolicy
+from relayjax.agents import fused, offpolicy
 from relayjax.agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from relayjax.replay import Batch
 
@@ -170,6 +170,153 @@ def update_step(
 
 
 # --------------------------------------------------------------------------------------------
+# The fused update (relayjax.agents.fused): the same update in fewer, larger kernels
+
+METRICS = ("critic_loss", "actor_loss", "q_mean", "entropy", "alpha")
+
+
+class FusedSAC(NamedTuple):
+    """The fused update's scan carry: SACLearner in the layout the levers of cfg ask for."""
+
+    critic: fused.Group  # the critic (its heads stacked if ensemble_critic)
+    actor: fused.Group  # the actor and, if learn_alpha, log_alpha
+    target_critic: Any  # flat or a 1-tuple of trees (fused.targets_init)
+    log_alpha: jax.Array  # used when the temperature is fixed (else the actor group's)
+
+
+class Layout(NamedTuple):
+    """Static templates (shapes) of the groups' networks, to read the flat vectors."""
+
+    critic: tuple[Any, ...]
+    actor: tuple[Any, ...]
+
+
+def to_fused(cfg: SACConfig, lr: SACLearner) -> tuple[FusedSAC, Layout]:
+    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
+    critic = fused.stack_heads(lr.critic) if ens else lr.critic
+    target = fused.stack_heads(lr.target_critic) if ens else lr.target_critic
+    critic_opt = fused.stack_adam(lr.critic_opt) if ens else lr.critic_opt
+    actor = (lr.actor, lr.log_alpha) if cfg.learn_alpha else (lr.actor,)
+    actor_opt = (lr.actor_opt, lr.alpha_opt) if cfg.learn_alpha else (lr.actor_opt,)
+    carry = FusedSAC(
+        critic=fused.group_init(flat, [critic], [critic_opt]),
+        actor=fused.group_init(flat, actor, actor_opt),
+        target_critic=fused.targets_init(flat, [target]),
+        log_alpha=lr.log_alpha,
+    )
+    return carry, Layout((fused.shapes(critic),), tuple(fused.shapes(x) for x in actor))
+
+
+def from_fused(cfg: SACConfig, c: FusedSAC, layout: Layout, like: SACLearner) -> SACLearner:
+    """The inverse of `to_fused`; `like` is the learner it was made from (its structure)."""
+    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
+    opt_like = fused.stack_adam(like.critic_opt) if ens else like.critic_opt
+    (critic,), (critic_opt,) = fused.group_export(flat, c.critic, layout.critic, [opt_like])
+    actor_like = (like.actor_opt, like.alpha_opt) if cfg.learn_alpha else (like.actor_opt,)
+    actor, actor_opt = fused.group_export(flat, c.actor, layout.actor, actor_like)
+    (target,) = fused.targets_trees(flat, c.target_critic, layout.critic)
+    return SACLearner(
+        actor=actor[0],
+        critic=fused.unstack_heads(critic) if ens else critic,
+        target_critic=fused.unstack_heads(target) if ens else target,
+        actor_opt=actor_opt[0],
+        critic_opt=fused.unstack_adam(critic_opt) if ens else critic_opt,
+        log_alpha=actor[1] if cfg.learn_alpha else c.log_alpha,
+        alpha_opt=actor_opt[1] if cfg.learn_alpha else like.alpha_opt,
+    )
+
+
+def fused_update_step(
+    cfg: SACConfig,
+    layout: Layout,
+    c: FusedSAC,
+    batch: Batch,
+    eps_next: jax.Array,
+    eps_pi: jax.Array,
+) -> tuple[FusedSAC, jax.Array]:
+    """`update_step`'s math on the fused layout; returns (carry, METRICS as a vector [5])."""
+    a_size = eps_pi.shape[-1]
+    actor, critic, *_ = _nets(cfg, a_size)
+    flat = cfg.fused_optimizer
+    if cfg.ensemble_critic:
+        q_fn = lambda p, o, a: fused.ensemble_q(p, o, a, cfg.q_activation)  # noqa: E731
+    else:
+        q_fn = critic.apply
+    (critic_p,) = fused.group_params(flat, c.critic, layout.critic)
+    actor_p, *la = fused.group_params(flat, c.actor, layout.actor)
+    log_alpha = la[0] if cfg.learn_alpha else c.log_alpha
+    (target_p,) = fused.targets_trees(flat, c.target_critic, layout.critic)
+    alpha = jnp.exp(log_alpha)
+    b = batch.obs.shape[0]
+    if cfg.fused_actor_pass:
+        # the actor's params are the same for a' ~ pi(s') and the policy loss at s: one forward
+        both = jnp.concatenate([batch.next_obs, batch.obs])
+        out, actor_vjp = jax.vjp(lambda p: actor.apply(p, both), actor_p)
+        out_next, out_obs = out[:b], out[b:]
+    else:
+        out_next = actor.apply(actor_p, batch.next_obs)
+
+    a_next, logp_next = tanh_gaussian(out_next, a_size, eps_next)
+    q_next = q_fn(target_p, batch.next_obs, a_next)
+    target = jax.lax.stop_gradient(
+        soft_target(
+            batch.reward, batch.terminated, q_next, logp_next, alpha, cfg.gamma, cfg.reward_scale
+        )
+    )
+
+    def critic_loss(p):
+        q = q_fn(p, batch.obs, batch.action)
+        return jnp.sum(jnp.mean((q - target[:, None]) ** 2, 0)), q
+
+    (loss_q, q), g = jax.value_and_grad(critic_loss, has_aux=True)(critic_p)
+    critic_g = fused.group_adam(flat, c.critic, [g], layout.critic, [cfg.critic_lr])
+    (critic_new,) = fused.group_params(flat, critic_g, layout.critic)
+
+    def policy_loss(o):  # o: the actor's output at s
+        a, logp = tanh_gaussian(o, a_size, eps_pi)
+        return jnp.mean(alpha * logp - jnp.min(q_fn(critic_new, batch.obs, a), -1)), logp
+
+    if cfg.fused_actor_pass:
+        (loss_pi, logp), g_out = jax.value_and_grad(policy_loss, has_aux=True)(out_obs)
+        (g_actor,) = actor_vjp(jnp.concatenate([jnp.zeros_like(out_next), g_out]))
+    else:
+        pi_of_params = lambda p: policy_loss(actor.apply(p, batch.obs))  # noqa: E731
+        (loss_pi, logp), g_actor = jax.value_and_grad(pi_of_params, has_aux=True)(actor_p)
+
+    logp = jax.lax.stop_gradient(logp)
+    target_entropy = cfg.target_entropy_per_dim * a_size
+    grads, lrs = [g_actor], [cfg.actor_lr]
+    if cfg.learn_alpha:
+        alpha_loss = lambda la: jnp.mean(-jnp.exp(la) * (logp + target_entropy))  # noqa: E731
+        grads, lrs = [g_actor, jax.grad(alpha_loss)(log_alpha)], [cfg.actor_lr, cfg.alpha_lr]
+    actor_g = fused.group_adam(flat, c.actor, grads, layout.actor, lrs)
+    online = [critic_g.params] if flat else critic_g.params
+    target_new = fused.polyak_targets(flat, c.target_critic, online, cfg.polyak)
+    new = FusedSAC(critic_g, actor_g, target_new, c.log_alpha)
+    metrics = jnp.stack([loss_q, loss_pi, jnp.mean(q), -jnp.mean(logp), alpha])
+    return new, metrics
+
+
+def fused_updates(
+    cfg: SACConfig, learner: SACLearner, batches: Batch, eps: jax.Array
+) -> tuple[SACLearner, dict[str, jax.Array]]:
+    """U fused updates on batches [U, B, ...] with noise eps [U, 2, B, A]: the learner into the
+    fused layout once, U steps, and back; metrics are means over the U updates."""
+    carry, layout = to_fused(cfg, learner)
+
+    def body(state, xs):
+        c, total = state
+        batch, e = xs
+        c, m = fused_update_step(cfg, layout, c, batch, e[0], e[1])
+        return (c, total + m), None
+
+    init = (carry, jnp.zeros((len(METRICS),), jnp.float32))
+    (c, total), _ = jax.lax.scan(body, init, (batches, eps), unroll=cfg.update_unroll)
+    mean = total / batches.reward.shape[0]
+    return from_fused(cfg, c, layout, learner), {k: mean[i] for i, k in enumerate(METRICS)}
+
+
+# --------------------------------------------------------------------------------------------
 # The Learner plugged into the shared loop
 
 
@@ -220,13 +367,16 @@ class SACLearnerFns:
         u, b = batches.reward.shape
         a_size = batches.action.shape[-1]
         eps = jax.random.normal(key, (u, 2, b, a_size))
+        with fused.precision_scope(cfg.matmul_precision):
+            if offpolicy.fused_update(cfg):
+                return fused_updates(cfg, learner, batches, eps)
 
-        def body(lr, xs):
-            batch, e = xs
-            return update_step(cfg, lr, batch, e[0], e[1])
+            def body(lr, xs):
+                batch, e = xs
+                return update_step(cfg, lr, batch, e[0], e[1])
 
-        learner, metrics = jax.lax.scan(body, learner, (batches, eps), unroll=cfg.update_unroll)
-        return learner, jax.tree.map(jnp.mean, metrics)
+            learner, metrics = jax.lax.scan(body, learner, (batches, eps), unroll=cfg.update_unroll)
+            return learner, jax.tree.map(jnp.mean, metrics)
 
 
 def _presets(env_name: str, preset: str) -> dict[str, Any]:
