@@ -233,11 +233,13 @@ def targets_trees(flat: bool, t: Any, templates: Sequence[Any]) -> list[Any]:
     return unravel_all(t, templates) if flat else list(t)
 
 
-def polyak_targets(flat: bool, t: Any, online: Sequence[Any], polyak: float) -> Any:
-    """target <- polyak * target + (1 - polyak) * online; `online` the matching networks (flat
-    vectors when `flat`, trees otherwise), one elementwise step when flat."""
+def polyak_targets(flat: bool, t: Any, groups: Sequence[Group], polyak: float) -> Any:
+    """target <- polyak * target + (1 - polyak) * online, the online networks being those of
+    `groups` in order (as `targets_init` was given their targets); one elementwise step when
+    flat."""
     if flat:
-        return polyak * t + (1.0 - polyak) * jnp.concatenate(list(online))
+        return polyak * t + (1.0 - polyak) * jnp.concatenate([g.params for g in groups])
+    online = [p for g in groups for p in g.params]
     return tuple(
         jax.tree.map(lambda a, b: polyak * a + (1.0 - polyak) * b, x, o)
         for x, o in zip(t, online, strict=True)

@@ -290,8 +290,7 @@ def fused_update_step(
         alpha_loss = lambda la: jnp.mean(-jnp.exp(la) * (logp + target_entropy))  # noqa: E731
         grads, lrs = [g_actor, jax.grad(alpha_loss)(log_alpha)], [cfg.actor_lr, cfg.alpha_lr]
     actor_g = fused.group_adam(flat, c.actor, grads, layout.actor, lrs)
-    online = [critic_g.params] if flat else critic_g.params
-    target_new = fused.polyak_targets(flat, c.target_critic, online, cfg.polyak)
+    target_new = fused.polyak_targets(flat, c.target_critic, [critic_g], cfg.polyak)
     new = FusedSAC(critic_g, actor_g, target_new, c.log_alpha)
     metrics = jnp.stack([loss_q, loss_pi, jnp.mean(q), -jnp.mean(logp), alpha])
     return new, metrics

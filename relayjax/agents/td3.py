@@ -17,6 +17,8 @@ counter keeps the same schedule across vectorised steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 import optax
 
 from relayjax import networks
-from relayjax.agents import offpolicy
+from relayjax.agents import fused, offpolicy
 from relayjax.agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from relayjax.replay import Batch
 
@@ -129,18 +131,24 @@ def actor_step(
 
 def run_updates(
     cfg: TD3Config,
-    learner: TD3Learner,
+    learner: Any,
     batches: Batch,
     noise: jax.Array,
     grad_steps: jax.Array,
     grouped: bool,
-) -> tuple[TD3Learner, dict[str, jax.Array]]:
+    critic_fn: Callable[..., tuple[Any, dict[str, jax.Array]]] | None = None,
+    actor_fn: Callable[..., tuple[Any, jax.Array]] | None = None,
+) -> tuple[Any, dict[str, jax.Array]]:
     """U updates on batches [U, B, ...] with smoothing noise [U, B, A]; grad_steps = updates done
     before. `grouped` (needs U % policy_delay == 0 and grad_steps % policy_delay == 0) and the
-    cond path follow the same schedule and give the same result."""
+    cond path follow the same schedule and give the same result. `critic_fn(learner, batch,
+    noise)` and `actor_fn(learner, batch)` are the two steps (default: `critic_step` and
+    `actor_step` on a TD3Learner; the fused update passes its own on its own carry)."""
     u = batches.reward.shape[0]
     a_size = noise.shape[-1]
     d = int(cfg.policy_delay)
+    critic_fn = critic_fn or functools.partial(critic_step, cfg)
+    actor_fn = actor_fn or (lambda lr, batch: actor_step(cfg, lr, batch, a_size))
     if grouped:
         if u % d:
             raise ValueError("grouped TD3 updates need updates_per_step % policy_delay == 0")
@@ -151,11 +159,11 @@ def run_updates(
             bs, ns = g
 
             def crit(lr2, x):
-                return critic_step(cfg, lr2, x[0], x[1])
+                return critic_fn(lr2, x[0], x[1])
 
             lr, m = jax.lax.scan(crit, lr, (bs, ns))
             last = jax.tree.map(lambda x: x[-1], bs)
-            lr, loss_pi = actor_step(cfg, lr, last, a_size)
+            lr, loss_pi = actor_fn(lr, last)
             return lr, (m, loss_pi)
 
         learner, (m, loss_pi) = jax.lax.scan(group, learner, xs, unroll=cfg.update_unroll)
@@ -166,11 +174,11 @@ def run_updates(
     def step(carry, x):
         lr, n = carry
         batch, nz = x
-        lr, m = critic_step(cfg, lr, batch, nz)
+        lr, m = critic_fn(lr, batch, nz)
         due = (n + 1) % d == 0
         lr, loss_pi = jax.lax.cond(
             due,
-            lambda v: actor_step(cfg, v, batch, a_size),
+            lambda v: actor_fn(v, batch),
             lambda v: (v, jnp.zeros((), jnp.float32)),
             lr,
         )
@@ -182,6 +190,106 @@ def run_updates(
     metrics = jax.tree.map(jnp.mean, m)
     metrics["actor_loss"] = offpolicy.masked_mean(loss_pi, due)
     return learner, metrics
+
+
+# --------------------------------------------------------------------------------------------
+# The fused update (relayjax.agents.fused): the same update in fewer, larger kernels
+
+
+class FusedTD3(NamedTuple):
+    """The fused update's scan carry: TD3Learner in the layout the levers of cfg ask for."""
+
+    critic: fused.Group  # its heads stacked if ensemble_critic
+    actor: fused.Group
+    targets: Any  # (target_actor, target_critic), flat or trees (fused.targets_init)
+
+
+class Layout(NamedTuple):
+    """Static templates (shapes) of the networks, to read the flat vectors."""
+
+    critic: tuple[Any, ...]
+    actor: tuple[Any, ...]
+
+
+def to_fused(cfg: TD3Config, lr: TD3Learner) -> tuple[FusedTD3, Layout]:
+    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
+    critic = fused.stack_heads(lr.critic) if ens else lr.critic
+    target = fused.stack_heads(lr.target_critic) if ens else lr.target_critic
+    critic_opt = fused.stack_adam(lr.critic_opt) if ens else lr.critic_opt
+    carry = FusedTD3(
+        critic=fused.group_init(flat, [critic], [critic_opt]),
+        actor=fused.group_init(flat, [lr.actor], [lr.actor_opt]),
+        targets=fused.targets_init(flat, [lr.target_actor, target]),
+    )
+    return carry, Layout((fused.shapes(critic),), (fused.shapes(lr.actor),))
+
+
+def from_fused(cfg: TD3Config, c: FusedTD3, layout: Layout, like: TD3Learner) -> TD3Learner:
+    """The inverse of `to_fused`; `like` is the learner it was made from (its structure)."""
+    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
+    opt_like = fused.stack_adam(like.critic_opt) if ens else like.critic_opt
+    (critic,), (critic_opt,) = fused.group_export(flat, c.critic, layout.critic, [opt_like])
+    (actor,), (actor_opt,) = fused.group_export(flat, c.actor, layout.actor, [like.actor_opt])
+    target_actor, target = fused.targets_trees(flat, c.targets, layout.actor + layout.critic)
+    return TD3Learner(
+        actor=actor,
+        critic=fused.unstack_heads(critic) if ens else critic,
+        target_actor=target_actor,
+        target_critic=fused.unstack_heads(target) if ens else target,
+        actor_opt=actor_opt,
+        critic_opt=fused.unstack_adam(critic_opt) if ens else critic_opt,
+    )
+
+
+def _q_fn(cfg: TD3Config) -> Callable[[Any, jax.Array, jax.Array], jax.Array]:
+    if cfg.ensemble_critic:
+        return lambda p, o, a: fused.ensemble_q(p, o, a, cfg.q_activation)
+    return offpolicy.critic_network(cfg).apply
+
+
+def fused_critic_step(
+    cfg: TD3Config, layout: Layout, c: FusedTD3, batch: Batch, noise: jax.Array
+) -> tuple[FusedTD3, dict[str, jax.Array]]:
+    """`critic_step`'s math on the fused layout."""
+    actor = offpolicy.actor_network(POLICY_KIND, cfg, noise.shape[-1])
+    q_fn, flat = _q_fn(cfg), cfg.fused_optimizer
+    target_actor, target_critic = fused.targets_trees(flat, c.targets, layout.actor + layout.critic)
+    a_next = smoothed_action(
+        actor.apply(target_actor, batch.next_obs), noise, cfg.target_noise, cfg.noise_clip
+    )
+    q_next = q_fn(target_critic, batch.next_obs, a_next)
+    target = jax.lax.stop_gradient(
+        td3_target(batch.reward, batch.terminated, q_next, cfg.gamma, cfg.reward_scale)
+    )
+
+    def loss(p):
+        q = q_fn(p, batch.obs, batch.action)
+        return jnp.sum(jnp.mean((q - target[:, None]) ** 2, 0)), q
+
+    (critic_p,) = fused.group_params(flat, c.critic, layout.critic)
+    (loss_q, q), g = jax.value_and_grad(loss, has_aux=True)(critic_p)
+    critic_g = fused.group_adam(flat, c.critic, [g], layout.critic, [cfg.critic_lr])
+    return c._replace(critic=critic_g), {"critic_loss": loss_q, "q_mean": jnp.mean(q)}
+
+
+def fused_actor_step(
+    cfg: TD3Config, layout: Layout, action_size: int, c: FusedTD3, batch: Batch
+) -> tuple[FusedTD3, jax.Array]:
+    """`actor_step`'s math on the fused layout: the policy step, then one polyak step of both
+    targets."""
+    actor = offpolicy.actor_network(POLICY_KIND, cfg, action_size)
+    q_fn, flat = _q_fn(cfg), cfg.fused_optimizer
+    (critic_p,) = fused.group_params(flat, c.critic, layout.critic)
+    (actor_p,) = fused.group_params(flat, c.actor, layout.actor)
+
+    def loss(p):
+        a = networks.deterministic_action(actor.apply(p, batch.obs), action_size)
+        return -jnp.mean(q_fn(critic_p, batch.obs, a)[..., 0])
+
+    loss_pi, g = jax.value_and_grad(loss)(actor_p)
+    actor_g = fused.group_adam(flat, c.actor, [g], layout.actor, [cfg.actor_lr])
+    targets = fused.polyak_targets(flat, c.targets, [actor_g, c.critic], cfg.polyak)
+    return FusedTD3(c.critic, actor_g, targets), loss_pi
 
 
 # --------------------------------------------------------------------------------------------
@@ -234,7 +342,22 @@ class TD3LearnerFns:
         noise = jax.random.normal(key, batches.action.shape)
         # updates_per_step % delay == 0 keeps grad_steps a multiple of delay at every call
         grouped = cfg.updates_per_step % cfg.policy_delay == 0
-        return run_updates(cfg, learner, batches, noise, grad_steps, grouped)
+        with fused.precision_scope(cfg.matmul_precision):
+            if not offpolicy.fused_update(cfg):
+                return run_updates(cfg, learner, batches, noise, grad_steps, grouped)
+            carry, layout = to_fused(cfg, learner)
+            a_size = batches.action.shape[-1]
+            carry, metrics = run_updates(
+                cfg,
+                carry,
+                batches,
+                noise,
+                grad_steps,
+                grouped,
+                critic_fn=functools.partial(fused_critic_step, cfg, layout),
+                actor_fn=functools.partial(fused_actor_step, cfg, layout, a_size),
+            )
+            return from_fused(cfg, carry, layout, learner), metrics
 
 
 def _presets(env_name: str, preset: str) -> dict[str, Any]:
