@@ -4,6 +4,7 @@
     python benchmarks/bench_sac.py --envs hopper --parts brax,ours --out results/sac.json
     python benchmarks/bench_sac.py --envs hopper --parts pop,profile --out results/sac.json
     python benchmarks/bench_sac.py --quick --out /tmp/sac_quick.json            # CPU smoke test
+    python benchmarks/bench_sac.py --envs hopper,humanoid --parts kernels --out results/k.json
 
 Each call adds its results to the JSON file at --out (so the parts can run as separate commands
 under a per-command time limit) and prints a compact table. Parts that ran in separate calls
@@ -22,9 +23,17 @@ Parts (per env):
            extra time between the physics of more envs and the seeds' updates.
   profile  where our time goes: a chunk with 64 updates per vectorised step vs one with 1
            (env step + collection + 1 update), giving the cost of one gradient update.
+  kernels  the plain against the fused update (relayjax.agents.fused), 1 and --pop-seeds seeds:
+           HLO kernels launched per gradient update of one compiled update call
+           (benchmarks/update_kernels.py states the counting rule) and ms per update over
+           --kernel-calls chained calls, for the --kernel-variants of SAC (and TD3's plain and
+           fused with --kernel-algos sac,td3). Needs no physics: seconds per variant.
   brax_profile  the same split for brax: a short `sac.train` run with 1 update per vectorised
            step (--profile-steps env steps); with the brax part's steps/s it gives brax's cost
            of one update, to set against ours.
+
+brax and ours run --run-seeds times (seeds 0, 1, ...); their env steps/s are printed as
+mean ± std over those runs.
 
 Timing: steady-state env steps/s after compilation (block_until_ready around whole chunks /
 epochs); compile time separately; "train wall" excludes evaluation for both. The return
@@ -36,6 +45,7 @@ Differences that remain: brax's tanh-Gaussian uses softplus(std) + 0.001, ours a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -48,8 +58,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_info, print_table, time_population  # noqa: E402
+from update_kernels import profile_update  # noqa: E402
 
 from relayjax import train as rtrain  # noqa: E402
+from relayjax.agents import get_agent  # noqa: E402
+from relayjax.agents.base import replace_config  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
 
 # The brax notebook's SAC Hopper setting; used for both implementations and both envs.
@@ -76,6 +89,23 @@ QUICK = {
 }
 
 
+# the update variants of the 'kernels' part: config fields over our_overrides' settings
+PLAIN = {"ensemble_critic": False, "fused_optimizer": False, "fused_actor_pass": False}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "plain": PLAIN,
+    "fused": {},
+    "ensemble": {**PLAIN, "ensemble_critic": True},
+    "optimizer": {**PLAIN, "fused_optimizer": True},
+    "actor_pass": {**PLAIN, "fused_actor_pass": True},
+    "fused_unroll4": {"update_unroll": 4},
+    "plain_highest": {**PLAIN, "matmul_precision": "highest"},
+    "fused_highest": {"matmul_precision": "highest"},
+    "fused_tf32": {"matmul_precision": "tensorfloat32"},
+    "fused_bf16": {"matmul_precision": "bfloat16"},
+}
+TD3_VARIANTS = ("plain", "fused", "ensemble", "optimizer", "fused_unroll4")
+
+
 def _shim_device_put_replicated() -> None:
     # brax's trainers call jax.device_put_replicated, removed in jax 0.10
     if not hasattr(jax, "device_put_replicated"):
@@ -88,7 +118,9 @@ def _shim_device_put_replicated() -> None:
 # brax
 
 
-def run_brax(env_name: str, s: dict[str, Any], steps: int, evals: int, eval_envs: int) -> dict:
+def run_brax(
+    env_name: str, s: dict[str, Any], steps: int, evals: int, eval_envs: int, seed: int = 0
+) -> dict:
     import functools
 
     from brax import envs as brax_envs
@@ -131,7 +163,7 @@ def run_brax(env_name: str, s: dict[str, Any], steps: int, evals: int, eval_envs
         network_factory=network_factory,
         max_devices_per_host=1,
         progress_fn=progress,
-        seed=0,
+        seed=seed,
     )
     trained = [r for r in curve if "walltime" in r]
     # the first epoch's time includes compiling it; later epochs are steady state
@@ -177,7 +209,7 @@ def our_overrides(s: dict[str, Any], chunk_iters: int) -> dict[str, Any]:
     }
 
 
-def _population(env_name, s, steps, seeds, chunk_iters, eval_episodes):
+def _population(env_name, s, steps, seeds, chunk_iters, eval_episodes, seed=0):
     spec = rtrain.make_spec(
         env_name,
         "sac",
@@ -187,14 +219,21 @@ def _population(env_name, s, steps, seeds, chunk_iters, eval_episodes):
         our_overrides(s, chunk_iters),
         evals=1,
         eval_episodes=eval_episodes,
+        seed=seed,
     )
     return rtrain.build_population(spec)
 
 
 def run_ours(
-    env_name: str, s: dict[str, Any], steps: int, evals: int, chunk_iters: int, eval_eps: int
+    env_name: str,
+    s: dict[str, Any],
+    steps: int,
+    evals: int,
+    chunk_iters: int,
+    eval_eps: int,
+    seed: int = 0,
 ) -> dict:
-    pop = _population(env_name, s, steps, 1, chunk_iters, eval_eps)
+    pop = _population(env_name, s, steps, 1, chunk_iters, eval_eps, seed)
     state = jax.block_until_ready(pop.init(pop.keys))
     per_chunk = s["num_envs"] * chunk_iters
     eval_every = steps / evals
@@ -252,6 +291,63 @@ def split_update_cost(
     }
 
 
+def run_kernels(
+    env_name: str,
+    s: dict[str, Any],
+    algos: list[str],
+    variants: list[str],
+    seeds: list[int],
+    calls: int,
+    repeats: int,
+) -> dict[str, Any]:
+    """{algo: {variant: {seeds: profile_update(...)}}} at the matched settings."""
+    env = make_env(env_name)
+    out: dict[str, Any] = {}
+    for algo in algos:
+        agent = get_agent(algo)
+        names = [v for v in variants if algo == "sac" or v in TD3_VARIANTS]
+        fields = {f.name for f in dataclasses.fields(agent.config_cls)}
+        matched = {k: x for k, x in our_overrides(s, 1).items() if k in fields}
+        for v in names:
+            cfg = replace_config(agent.default_config(env_name), {**matched, **VARIANTS[v]})
+            cfg = agent.check(cfg)
+            for n in seeds:
+                r = profile_update(agent, cfg, env.obs_size, env.action_size, n, calls, repeats)
+                out.setdefault(algo, {}).setdefault(v, {})[str(n)] = r
+                print(
+                    f"  {env_name} {algo} {v} seeds {n}: {r['kernels_per_update']:.1f} kernels, "
+                    f"{r['update_ms']:.3f} ms per update (compile {r['compile_s']:.1f} s)",
+                    flush=True,
+                )
+    return out
+
+
+def kernel_rows(env_name: str, k: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = []
+    for algo, per_variant in k.items():
+        for v, per_seeds in per_variant.items():
+            base = per_variant.get("plain", {})
+            for n, r in per_seeds.items():
+                row = {"env": env_name, "algo": algo, "update": v, "seeds": int(n)}
+                row.update(kernels=r["kernels_per_update"], launches=r["launches_per_update"])
+                row.update({"ms/update": r["update_ms"], "compile s": r["compile_s"]})
+                if n in base:
+                    row["speedup vs plain"] = base[n]["update_ms"] / r["update_ms"]
+                rows.append(row)
+    return rows
+
+
+def with_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The first run's record, with steps/s the mean over all runs (each run's kept)."""
+    sps = [x["steps_per_s"] for x in runs]
+    return {**runs[0], "steps_per_s": float(np.mean(sps)), "steps_per_s_runs": sps}
+
+
+def mean_std(values: list[float]) -> str:
+    sd = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return f"{np.mean(values):,.0f} ± {sd:,.0f} ({len(values)})"
+
+
 def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:
     before = [r["return"] for r in curve if r["wall_s"] <= wall + 1e-9]
     return before[-1] if before else None
@@ -263,7 +359,11 @@ def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--envs", default="hopper,humanoid", help="comma-separated env names")
-    p.add_argument("--parts", default="brax,ours,pop,profile", help="brax, ours, pop, profile")
+    p.add_argument(
+        "--parts",
+        default="brax,ours,pop,profile",
+        help="brax, ours, pop, profile, brax_profile, kernels",
+    )
     p.add_argument("--steps", type=float, default=1e6, help="env steps per training run")
     p.add_argument("--evals", type=int, default=10, help="evaluations per training run")
     p.add_argument("--eval-episodes", type=int, default=16)
@@ -284,7 +384,29 @@ def main(argv: list[str] | None = None) -> None:
         "--merge", nargs="*", default=[], help="JSON files of earlier calls whose runs to add"
     )
     p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
+    p.add_argument("--run-seeds", type=int, default=1, help="brax / ours runs per env (seeds)")
+    p.add_argument(
+        "--kernel-variants",
+        default="plain,fused,ensemble,optimizer,actor_pass,fused_tf32",
+        help=f"update variants of the kernels part, from {', '.join(VARIANTS)}",
+    )
+    p.add_argument("--kernel-algos", default="sac,td3", help="sac, td3")
+    p.add_argument(
+        "--kernel-calls", type=int, default=20, help="chained update calls per timed loop"
+    )
     args = p.parse_args(argv)
+    variants = [v.strip() for v in args.kernel_variants.split(",") if v.strip()]
+    bad_v = sorted(set(variants) - set(VARIANTS))
+    if bad_v:
+        raise SystemExit(
+            f"error: unknown --kernel-variants {bad_v}; choose from {', '.join(VARIANTS)}"
+        )
+    kernel_algos = [a.strip() for a in args.kernel_algos.split(",") if a.strip()]
+    if set(kernel_algos) - {"sac", "td3"} or args.run_seeds < 1:
+        raise SystemExit(
+            f"error: --kernel-algos {args.kernel_algos!r} must name sac and/or td3, and "
+            f"--run-seeds ({args.run_seeds}) must be >= 1"
+        )
 
     unrolls = [int(u) for u in args.unroll.split(",") if u.strip()]
     s = {**(QUICK if args.quick else MATCHED), "unroll": unrolls[0]}
@@ -296,7 +418,7 @@ def main(argv: list[str] | None = None) -> None:
     repeats = 2 if args.quick else args.repeats
     envs = ["hopper"] if args.quick else [e.strip() for e in args.envs.split(",") if e.strip()]
     parts = [x.strip() for x in args.parts.split(",") if x.strip()]
-    allowed = ("brax", "ours", "pop", "profile", "brax_profile")
+    allowed = ("brax", "ours", "pop", "profile", "brax_profile", "kernels")
     bad = sorted(set(parts) - set(allowed))
     if bad:
         raise SystemExit(f"error: unknown parts {bad}; choose from {', '.join(allowed)}")
@@ -347,17 +469,22 @@ def main(argv: list[str] | None = None) -> None:
     for env_name in envs if parts else []:
         r = results["runs"].setdefault(env_name, {})
         if "brax" in parts:
-            print(f"[{env_name}] brax SAC, {steps} steps", flush=True)
-            r["brax"] = run_brax(env_name, s, steps, evals, 128 if not args.quick else 4)
+            runs = []
+            for seed in range(args.run_seeds):
+                print(f"[{env_name}] brax SAC, {steps} steps, seed {seed}", flush=True)
+                eval_envs = 128 if not args.quick else 4
+                runs.append(run_brax(env_name, s, steps, evals, eval_envs, seed))
+            r["brax"] = with_seeds(runs)
             save()
         if "ours" in parts:
             for i, u in enumerate(unrolls):
-                print(f"[{env_name}] relayjax SAC, {steps} steps, unroll {u}", flush=True)
+                runs = []
+                for seed in range(args.run_seeds):
+                    print(f"[{env_name}] relayjax SAC, {steps} steps, unroll {u}, seed {seed}")
+                    su = {**s, "unroll": u}
+                    runs.append(run_ours(env_name, su, steps, evals, chunk_iters, eval_eps, seed))
                 key = "ours" if i == 0 else f"ours_unroll{u}"
-                r[key] = {
-                    **run_ours(env_name, {**s, "unroll": u}, steps, evals, chunk_iters, eval_eps),
-                    "unroll": u,
-                }
+                r[key] = {**with_seeds(runs), "unroll": u}
                 save()
         if "pop" in parts:
             print(f"[{env_name}] population: {pop_seeds} seeds vs 1", flush=True)
@@ -379,6 +506,14 @@ def main(argv: list[str] | None = None) -> None:
             full, lean = timed_sps(env_name, ups, 1), timed_sps(env_name, 1, 1)
             r["profile"] = split_update_cost(full["chunk_s"], lean["chunk_s"], chunk_iters, ups)
             save()
+        if "kernels" in parts:
+            print(f"[{env_name}] kernels of one update: {', '.join(variants)}", flush=True)
+            seeds = sorted({1, pop_seeds})
+            calls = 2 if args.quick else args.kernel_calls
+            r["kernels"] = run_kernels(
+                env_name, s, kernel_algos, variants, seeds, calls, 3 if not args.quick else 2
+            )
+            save()
         if "brax_profile" in parts:
             print(f"[{env_name}] brax SAC with 1 update per vectorised step", flush=True)
             psteps = int(2_000 if args.quick else args.profile_steps)
@@ -392,8 +527,14 @@ def main(argv: list[str] | None = None) -> None:
         row: dict[str, Any] = {"env": env_name}
         if b:
             row["brax sps"] = b["steps_per_s"]
+            row["brax sps mean±std (runs)"] = mean_std(
+                b.get("steps_per_s_runs", [b["steps_per_s"]])
+            )
         if o:
             row["ours sps"] = o["steps_per_s"]
+            row["ours sps mean±std (runs)"] = mean_std(
+                o.get("steps_per_s_runs", [o["steps_per_s"]])
+            )
             row["ours compile s"] = o["compile_s"]
         if b and o:
             row["speedup"] = o["steps_per_s"] / b["steps_per_s"]
@@ -426,11 +567,22 @@ def main(argv: list[str] | None = None) -> None:
             variant.update({"ours compile s": v["compile_s"], "ours ret": v["final_return"]})
             rows.append(variant)
     save()
-    cols = ["env", "brax sps", "ours sps", "speedup", "ours compile s", "same wall s"]
+    cols = ["env", "brax sps", "ours sps", "brax sps mean±std (runs)", "ours sps mean±std (runs)"]
+    cols += ["speedup", "ours compile s", "same wall s"]
     cols += ["brax ret@wall", "ours ret@wall", "brax ret", "ours ret", "pop/seed ratio"]
     cols += ["update share", "ours ms/update", "brax ms/update", "pop ms/update", "pop env ms"]
     print(f"device: {results['device'].get('device')}  steps: {steps}")
     print_table(rows, [c for c in cols if any(c in x for x in rows)])
+    krows = [
+        x
+        for env_name, r in results["runs"].items()
+        for x in kernel_rows(env_name, r.get("kernels", {}))
+    ]
+    if krows:
+        kcols = ["env", "algo", "update", "seeds", "kernels", "launches", "ms/update"]
+        kcols += ["speedup vs plain", "compile s"]
+        print("kernels and time per gradient update (one compiled update call, see update_kernels)")
+        print_table(krows, [c for c in kcols if any(c in x for x in krows)])
 
 
 if __name__ == "__main__":

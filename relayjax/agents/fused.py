@@ -12,6 +12,10 @@ Levers (each an `OffPolicyConfig` field, see `relayjax.agents.offpolicy`):
   and one polyak step over one flat vector of all target parameters, instead of one elementwise
   kernel per parameter array. Adam's per-parameter math is optax.adam's, operation for operation
   (moments, per-network step count and bias correction, learning rate per network).
+- `fused_actor_pass` (SAC): one actor forward over [next_obs; obs] for both the critic target's
+  a' ~ pi(s') and the policy loss (the same actor params); the policy gradient flows back
+  through the obs half (a zero cotangent on the other).
+- `update_unroll` (existing): unrolls the scan over the updates; the fused carry unrolls too.
 - `matmul_precision`: the precision of every matmul of the update ('default' = jax's own,
   which is what the plain update uses; on recent NVIDIA GPUs that default may already be TF32).
 

@@ -15,6 +15,10 @@ gather. So the update-to-data ratio is updates_per_step / num_envs gradient step
 - Observation normalisation (optional): a running mean/var updated with every collected
   observation; both networks see normalised observations; the buffer keeps raw ones.
 
+- The update (SAC / TD3) is fused by default (`ensemble_critic`, `fused_optimizer`,
+  `fused_actor_pass`, `matmul_precision`; `relayjax.agents.fused`): the same math in fewer,
+  larger kernels, the learner state in its usual layout between updates_per_step-update calls.
+
 Everything here is a pure function of (cfg, env, source, state) for ONE seed; train.py vmaps it.
 """
 
