@@ -250,6 +250,28 @@ def polyak_targets(flat: bool, t: Any, groups: Sequence[Group], polyak: float) -
     )
 
 
+class Layout(NamedTuple):
+    """Static templates (shapes) of a fused carry's networks, to read its flat vectors."""
+
+    critic: tuple[Any, ...]
+    actor: tuple[Any, ...]
+
+
+def critic_in(ensemble: bool, critic: Any, target: Any, opt: Any) -> tuple[Any, Any, Any]:
+    """(critic, target critic, critic optax state) in the fused layout: heads stacked if
+    `ensemble`, else as they are."""
+    if not ensemble:
+        return critic, target, opt
+    return stack_heads(critic), stack_heads(target), stack_adam(opt)
+
+
+def critic_out(ensemble: bool, critic: Any, target: Any, opt: Any) -> tuple[Any, Any, Any]:
+    """The inverse of `critic_in`."""
+    if not ensemble:
+        return critic, target, opt
+    return unstack_heads(critic), unstack_heads(target), unstack_adam(opt)
+
+
 def stack_adam(state: Any) -> Any:
     """An optax.adam state of TwinQ params -> the same state of the stacked params."""
     return (state[0]._replace(mu=stack_heads(state[0].mu), nu=stack_heads(state[0].nu)), *state[1:])

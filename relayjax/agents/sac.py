@@ -193,18 +193,11 @@ class FusedSAC(NamedTuple):
     log_alpha: jax.Array  # used when the temperature is fixed (else the actor group's)
 
 
-class Layout(NamedTuple):
-    """Static templates (shapes) of the groups' networks, to read the flat vectors."""
-
-    critic: tuple[Any, ...]
-    actor: tuple[Any, ...]
-
-
-def to_fused(cfg: SACConfig, lr: SACLearner) -> tuple[FusedSAC, Layout]:
-    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
-    critic = fused.stack_heads(lr.critic) if ens else lr.critic
-    target = fused.stack_heads(lr.target_critic) if ens else lr.target_critic
-    critic_opt = fused.stack_adam(lr.critic_opt) if ens else lr.critic_opt
+def to_fused(cfg: SACConfig, lr: SACLearner) -> tuple[FusedSAC, fused.Layout]:
+    flat = cfg.fused_optimizer
+    critic, target, critic_opt = fused.critic_in(
+        cfg.ensemble_critic, lr.critic, lr.target_critic, lr.critic_opt
+    )
     actor = (lr.actor, lr.log_alpha) if cfg.learn_alpha else (lr.actor,)
     actor_opt = (lr.actor_opt, lr.alpha_opt) if cfg.learn_alpha else (lr.actor_opt,)
     carry = FusedSAC(
@@ -213,10 +206,10 @@ def to_fused(cfg: SACConfig, lr: SACLearner) -> tuple[FusedSAC, Layout]:
         target_critic=fused.targets_init(flat, [target]),
         log_alpha=lr.log_alpha,
     )
-    return carry, Layout((fused.shapes(critic),), tuple(fused.shapes(x) for x in actor))
+    return carry, fused.Layout((fused.shapes(critic),), tuple(fused.shapes(x) for x in actor))
 
 
-def from_fused(cfg: SACConfig, c: FusedSAC, layout: Layout, like: SACLearner) -> SACLearner:
+def from_fused(cfg: SACConfig, c: FusedSAC, layout: fused.Layout, like: SACLearner) -> SACLearner:
     """The inverse of `to_fused`; `like` is the learner it was made from (its structure)."""
     ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
     opt_like = fused.stack_adam(like.critic_opt) if ens else like.critic_opt
@@ -224,12 +217,13 @@ def from_fused(cfg: SACConfig, c: FusedSAC, layout: Layout, like: SACLearner) ->
     actor_like = (like.actor_opt, like.alpha_opt) if cfg.learn_alpha else (like.actor_opt,)
     actor, actor_opt = fused.group_export(flat, c.actor, layout.actor, actor_like)
     (target,) = fused.targets_trees(flat, c.target_critic, layout.critic)
+    critic, target, critic_opt = fused.critic_out(ens, critic, target, critic_opt)
     return SACLearner(
         actor=actor[0],
-        critic=fused.unstack_heads(critic) if ens else critic,
-        target_critic=fused.unstack_heads(target) if ens else target,
+        critic=critic,
+        target_critic=target,
         actor_opt=actor_opt[0],
-        critic_opt=fused.unstack_adam(critic_opt) if ens else critic_opt,
+        critic_opt=critic_opt,
         log_alpha=actor[1] if cfg.learn_alpha else c.log_alpha,
         alpha_opt=actor_opt[1] if cfg.learn_alpha else like.alpha_opt,
     )
@@ -237,7 +231,7 @@ def from_fused(cfg: SACConfig, c: FusedSAC, layout: Layout, like: SACLearner) ->
 
 def fused_update_step(
     cfg: SACConfig,
-    layout: Layout,
+    layout: fused.Layout,
     c: FusedSAC,
     batch: Batch,
     eps_next: jax.Array,

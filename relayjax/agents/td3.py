@@ -211,40 +211,34 @@ class FusedTD3(NamedTuple):
     targets: Any  # (target_actor, target_critic), flat or trees (fused.targets_init)
 
 
-class Layout(NamedTuple):
-    """Static templates (shapes) of the networks, to read the flat vectors."""
-
-    critic: tuple[Any, ...]
-    actor: tuple[Any, ...]
-
-
-def to_fused(cfg: TD3Config, lr: TD3Learner) -> tuple[FusedTD3, Layout]:
-    ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
-    critic = fused.stack_heads(lr.critic) if ens else lr.critic
-    target = fused.stack_heads(lr.target_critic) if ens else lr.target_critic
-    critic_opt = fused.stack_adam(lr.critic_opt) if ens else lr.critic_opt
+def to_fused(cfg: TD3Config, lr: TD3Learner) -> tuple[FusedTD3, fused.Layout]:
+    flat = cfg.fused_optimizer
+    critic, target, critic_opt = fused.critic_in(
+        cfg.ensemble_critic, lr.critic, lr.target_critic, lr.critic_opt
+    )
     carry = FusedTD3(
         critic=fused.group_init(flat, [critic], [critic_opt]),
         actor=fused.group_init(flat, [lr.actor], [lr.actor_opt]),
         targets=fused.targets_init(flat, [lr.target_actor, target]),
     )
-    return carry, Layout((fused.shapes(critic),), (fused.shapes(lr.actor),))
+    return carry, fused.Layout((fused.shapes(critic),), (fused.shapes(lr.actor),))
 
 
-def from_fused(cfg: TD3Config, c: FusedTD3, layout: Layout, like: TD3Learner) -> TD3Learner:
+def from_fused(cfg: TD3Config, c: FusedTD3, layout: fused.Layout, like: TD3Learner) -> TD3Learner:
     """The inverse of `to_fused`; `like` is the learner it was made from (its structure)."""
     ens, flat = cfg.ensemble_critic, cfg.fused_optimizer
     opt_like = fused.stack_adam(like.critic_opt) if ens else like.critic_opt
     (critic,), (critic_opt,) = fused.group_export(flat, c.critic, layout.critic, [opt_like])
     (actor,), (actor_opt,) = fused.group_export(flat, c.actor, layout.actor, [like.actor_opt])
     target_actor, target = fused.targets_trees(flat, c.targets, layout.actor + layout.critic)
+    critic, target, critic_opt = fused.critic_out(ens, critic, target, critic_opt)
     return TD3Learner(
         actor=actor,
-        critic=fused.unstack_heads(critic) if ens else critic,
+        critic=critic,
         target_actor=target_actor,
-        target_critic=fused.unstack_heads(target) if ens else target,
+        target_critic=target,
         actor_opt=actor_opt,
-        critic_opt=fused.unstack_adam(critic_opt) if ens else critic_opt,
+        critic_opt=critic_opt,
     )
 
 
@@ -255,7 +249,7 @@ def _q_fn(cfg: TD3Config) -> Callable[[Any, jax.Array, jax.Array], jax.Array]:
 
 
 def fused_critic_step(
-    cfg: TD3Config, layout: Layout, c: FusedTD3, batch: Batch, noise: jax.Array
+    cfg: TD3Config, layout: fused.Layout, c: FusedTD3, batch: Batch, noise: jax.Array
 ) -> tuple[FusedTD3, dict[str, jax.Array]]:
     """`critic_step`'s math on the fused layout."""
     actor = offpolicy.actor_network(POLICY_KIND, cfg, noise.shape[-1])
@@ -280,7 +274,7 @@ def fused_critic_step(
 
 
 def fused_actor_step(
-    cfg: TD3Config, layout: Layout, action_size: int, c: FusedTD3, batch: Batch
+    cfg: TD3Config, layout: fused.Layout, action_size: int, c: FusedTD3, batch: Batch
 ) -> tuple[FusedTD3, jax.Array]:
     """`actor_step`'s math on the fused layout: the policy step, then one polyak step of both
     targets."""
