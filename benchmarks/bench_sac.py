@@ -27,7 +27,7 @@ Parts (per env):
            HLO kernels launched per gradient update of one compiled update call
            (benchmarks/update_kernels.py states the counting rule) and ms per update over
            --kernel-calls chained calls, for the --kernel-variants of SAC (and TD3's plain and
-           fused with --kernel-algos sac,td3). Needs no physics: seconds per variant.
+           fused ones with --kernel-algos sac,td3). Needs no physics: seconds per variant.
   brax_profile  the same split for brax: a short `sac.train` run with 1 update per vectorised
            step (--profile-steps env steps); with the brax part's steps/s it gives brax's cost
            of one update, to set against ours.
@@ -390,7 +390,7 @@ def main(argv: list[str] | None = None) -> None:
         default="plain,fused,ensemble,optimizer,actor_pass,fused_tf32",
         help=f"update variants of the kernels part, from {', '.join(VARIANTS)}",
     )
-    p.add_argument("--kernel-algos", default="sac,td3", help="sac, td3")
+    p.add_argument("--kernel-algos", default="sac", help="sac and/or td3, comma-separated")
     p.add_argument(
         "--kernel-calls", type=int, default=20, help="chained update calls per timed loop"
     )
