@@ -66,7 +66,8 @@ def _callee(rest: str, attr: str) -> list[str]:
 
 def count_kernels(text: str) -> dict[str, Any]:
     """Kernels launched by one call of the compiled program (the rule in the module docstring):
-    {"kernels": n, "launches": n, "by_op": {opcode: n}, "loops": [{"trip", "body_kernels"}]}."""
+    {"kernels": n, "launches": n, "by_op": {opcode: n},
+     "loops": [{"trip", "body_kernels", "cond_kernels"}]}."""
     entry, comps = parse_hlo(text)
     loops: list[dict[str, int]] = []
 
@@ -80,7 +81,13 @@ def count_kernels(text: str) -> dict[str, Any]:
                 trip = int(m.group(1)) if (m := _TRIP.search(rest)) else 1
                 body_ops, body_l = walk(_callee(rest, "body")[0], in_buffer)
                 cond_ops, cond_l = walk(_callee(rest, "condition")[0], in_buffer)
-                loops.append({"trip": trip, "body_kernels": sum(body_ops.values())})
+                loops.append(
+                    {
+                        "trip": trip,
+                        "body_kernels": sum(body_ops.values()),
+                        "cond_kernels": sum(cond_ops.values()),
+                    }
+                )
                 for k, v in (body_ops + cond_ops).items():
                     ops[k] += trip * v
                 launches += trip * (body_l + cond_l)

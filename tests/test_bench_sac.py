@@ -69,3 +69,23 @@ def test_merge_refuses_results_of_different_cards(tmp_path):
         bench_sac.main(["--envs", "hopper", "--parts", "", "--merge", a, b])
     with pytest.raises(SystemExit, match="not found"):
         bench_sac.main(["--parts", "", "--merge", str(tmp_path / "missing.json")])
+
+
+def test_kernel_count_counts_loop_bodies_once_per_iteration():
+    import jax
+    import jax.numpy as jnp
+    import update_kernels
+
+    def program(trips):
+        def f(x, w):
+            return jax.lax.fori_loop(0, trips, lambda i, y: jnp.tanh(y @ w) + 1.0, x)
+
+        x, w = jnp.ones((4, 8)), jnp.ones((8, 8))
+        return update_kernels.count_kernels(jax.jit(f).lower(x, w).compile().as_text())
+
+    five, ten = program(5), program(10)
+    (loop,) = [lp for lp in ten["loops"] if lp["trip"] == 10]
+    assert loop["body_kernels"] >= 1
+    per_iteration = loop["body_kernels"] + loop["cond_kernels"]
+    assert ten["kernels"] - five["kernels"] == 5 * per_iteration
+    assert sum(ten["by_op"].values()) == ten["kernels"]
