@@ -91,17 +91,18 @@ QUICK = {
 
 # the update variants of the 'kernels' part: config fields over our_overrides' settings
 PLAIN = {"ensemble_critic": False, "fused_optimizer": False, "fused_actor_pass": False}
+FUSED = {"ensemble_critic": True, "fused_optimizer": True, "fused_actor_pass": True}
 VARIANTS: dict[str, dict[str, Any]] = {
     "plain": PLAIN,
-    "fused": {},
+    "fused": FUSED,
     "ensemble": {**PLAIN, "ensemble_critic": True},
     "optimizer": {**PLAIN, "fused_optimizer": True},
     "actor_pass": {**PLAIN, "fused_actor_pass": True},
-    "fused_unroll4": {"update_unroll": 4},
+    "fused_unroll4": {**FUSED, "update_unroll": 4},
     "plain_highest": {**PLAIN, "matmul_precision": "highest"},
-    "fused_highest": {"matmul_precision": "highest"},
-    "fused_tf32": {"matmul_precision": "tensorfloat32"},
-    "fused_bf16": {"matmul_precision": "bfloat16"},
+    "fused_highest": {**FUSED, "matmul_precision": "highest"},
+    "fused_tf32": {**FUSED, "matmul_precision": "tensorfloat32"},
+    "fused_bf16": {**FUSED, "matmul_precision": "bfloat16"},
 }
 TD3_VARIANTS = ("plain", "fused", "ensemble", "optimizer", "fused_unroll4")
 
@@ -206,6 +207,7 @@ def our_overrides(s: dict[str, Any], chunk_iters: int) -> dict[str, Any]:
         "target_entropy_per_dim": -0.5,
         "chunk_iters": chunk_iters,
         "update_unroll": int(s.get("unroll", 1)),
+        **(FUSED if s.get("fused", True) else PLAIN),
     }
 
 
@@ -384,6 +386,12 @@ def main(argv: list[str] | None = None) -> None:
         "--merge", nargs="*", default=[], help="JSON files of earlier calls whose runs to add"
     )
     p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU smoke test")
+    p.add_argument(
+        "--ours-update",
+        choices=("fused", "plain"),
+        default="fused",
+        help="our update in ours / pop",
+    )
     p.add_argument("--run-seeds", type=int, default=1, help="brax / ours runs per env (seeds)")
     p.add_argument(
         "--kernel-variants",
@@ -410,6 +418,7 @@ def main(argv: list[str] | None = None) -> None:
 
     unrolls = [int(u) for u in args.unroll.split(",") if u.strip()]
     s = {**(QUICK if args.quick else MATCHED), "unroll": unrolls[0]}
+    s["fused"] = args.ours_update == "fused"
     steps = int(2_000 if args.quick else args.steps)
     evals = 2 if args.quick else args.evals
     chunk_iters = 5 if args.quick else args.chunk_iters

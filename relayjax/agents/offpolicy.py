@@ -15,7 +15,7 @@ gather. So the update-to-data ratio is updates_per_step / num_envs gradient step
 - Observation normalisation (optional): a running mean/var updated with every collected
   observation; both networks see normalised observations; the buffer keeps raw ones.
 
-- The update (SAC / TD3) is fused by default (`ensemble_critic`, `fused_optimizer`,
+- The update (SAC / TD3) can be fused (`ensemble_critic`, `fused_optimizer`,
   `fused_actor_pass`, `matmul_precision`; `relayjax.agents.fused`): the same math in fewer,
   larger kernels, the learner state in its usual layout between updates_per_step-update calls.
 
@@ -72,11 +72,13 @@ class OffPolicyConfig:
     # iteration costs a host round trip for its condition, so unrolling trades compile time for
     # fewer of them (see benchmarks/bench_sac.py --unroll)
     update_unroll: int = 1
-    # the fused update (relayjax.agents.fused): the same math in fewer, larger kernels; all three
-    # False is the plain update, line for line
-    ensemble_critic: bool = True  # both Q heads as one ensemble: one matmul per layer for both
-    fused_optimizer: bool = True  # Adam and polyak over flat parameter vectors
-    fused_actor_pass: bool = True  # SAC: one actor forward over [next_obs; obs] (TD3: no-op)
+    # the fused update (relayjax.agents.fused): the same math in fewer, larger kernels (equal to
+    # float32 rounding, tests/test_fused.py); all three False, the default for now, is the plain
+    # update line for line (a different rounding changes a chaotic run's later trajectory, and
+    # the tiny-preset learning test sits at its threshold either way)
+    ensemble_critic: bool = False  # both Q heads as one ensemble: one matmul per layer for both
+    fused_optimizer: bool = False  # Adam and polyak over flat parameter vectors
+    fused_actor_pass: bool = False  # SAC: one actor forward over [next_obs; obs] (TD3: no-op)
     matmul_precision: str = "default"  # of the update's matmuls: fused.PRECISIONS
     # networks
     hidden: tuple[int, ...] = (256, 256)

@@ -10,14 +10,14 @@
 - Temperature: fixed `alpha` (the paper: 0.2), or learned against the target entropy
   `target_entropy_per_dim * action_size` (SAC's usual -A; brax uses -A/2).
 
-The fused update (the default; `relayjax.agents.fused` says what each lever does) is the same
-math in fewer kernels: `fused_update_step` on the `FusedSAC` layout, with `ensemble_critic`
-(both Q heads as one ensemble), `fused_optimizer` (Adam and polyak over flat vectors: one step
-for the critic, one for actor + log-temperature) and `fused_actor_pass` (one actor forward over
-[next_obs; obs]: the critic target's a' ~ pi(s') and the policy loss use the same actor params,
-the policy gradient flows back through the obs half only). With all three off, `update_step`
-runs as written. The two agree to rtol 1e-5 / atol 1e-6 after several updates
-(tests/test_fused.py).
+The fused update (config fields, off by default; `relayjax.agents.fused` says what each lever
+does) is the same math in fewer kernels: `fused_update_step` on the `FusedSAC` layout, with
+`ensemble_critic` (both Q heads as one ensemble), `fused_optimizer` (Adam and polyak over flat
+vectors: one step for the critic, one for actor + log-temperature) and `fused_actor_pass` (one
+actor forward over [next_obs; obs]: the critic target's a' ~ pi(s') and the policy loss use the
+same actor params; the policy gradient flows back through the obs half only). With all three
+off, `update_step` runs as written. The two agree to rtol 1e-5 / atol 1e-6 after several
+updates (tests/test_fused.py).
 
 The loop around it (collection, replay, normalisation, schedule) is `relayjax.agents.offpolicy`.
 """

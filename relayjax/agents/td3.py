@@ -13,8 +13,8 @@ of `policy_delay` critic steps + one policy step, so no step computes a policy g
 throws away (a `lax.cond` would, once vmapped over seeds). Otherwise a cond on the global update
 counter keeps the same schedule across vectorised steps.
 
-The fused update (the default; `relayjax.agents.fused`) runs the same schedule with
-`fused_critic_step` / `fused_actor_step` on the `FusedTD3` layout: the twin critic as one
+The fused update (config fields, off by default; `relayjax.agents.fused`) runs the same schedule
+with `fused_critic_step` / `fused_actor_step` on the `FusedTD3` layout: the twin critic as one
 ensemble (`ensemble_critic`), Adam over flat vectors and one polyak step over both targets as one
 vector (`fused_optimizer`); `fused_actor_pass` has nothing to share in TD3 (a' comes from the
 target actor). With the levers off, `critic_step` / `actor_step` run as written; the two agree to
