@@ -132,6 +132,22 @@ def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cl
 
 
 @pytest.mark.slow
+def test_budget_s_stops_with_exit_3_and_the_resume_goes_on_from_it(cli_run, tmp_path, capsys):
+    out = tmp_path / "budget"
+    # 16 s of budget, 15 of them kept for the end: spent before the first chunk is played
+    with pytest.raises(SystemExit) as stop:
+        train.main([*ARGS, "--seeds", "2", "--out", str(out), "--budget-s", "16"])
+    assert stop.value.code == 3
+    assert f"stopped at chunk 1; continue it with --resume {out}" in capsys.readouterr().err
+    assert checkpoint.TrainCheckpointer(out / "checkpoints").latest_step() == 1
+    assert not (out / "policies").exists()
+    train.main(["--resume", str(out), "--quiet", "--budget-s", "3600"])
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _rows(out) == _rows(cli_run)
+
+
+@pytest.mark.slow
 def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_path):
     out, moved = tmp_path / "local", tmp_path / "moved"
 

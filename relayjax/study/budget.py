@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from relayjax.train import StopTraining
+from relayjax.train.stopping import stop_before
 
 EXIT_BUDGET = 3
 BUDGET_MESSAGE = "budget reached; rerun the same command to continue"
@@ -82,24 +83,13 @@ class Clock:
         lost (the periodic checkpoints only guard against a kill)."""
         if self.budget_s is None:
             return None
-
-        # the longest chunk seen between two callbacks (an evaluation makes a chunk several
-        # times longer); a quarter of a checkpoint interval until one is measured
-        seen: dict[str, float] = {}
-
-        def cb(info: dict[str, Any]) -> None:
-            now = self.now()
-            if "prev" in seen:
-                seen["longest"] = max(seen.get("longest", 0.0), now - seen["prev"])
-            seen["prev"] = now
-            chunk_s = seen.get("longest", 0.25 * self.checkpoint_s)
-            # going on pays if the next chunk and the checkpoint after it (seconds) still end
-            # before the budget does; the margin is two of the longest chunks seen, as the next
-            # may hold an evaluation longer than any chunk seen so far
-            if self.left() < 2.0 * chunk_s + 10.0:
-                raise BudgetReached(f"training {run_dir.name} stopped at chunk {info['chunk']}")
-
-        return cb
+        return stop_before(
+            self.left,
+            f"training {run_dir.name}",
+            now=self.now,
+            exc=BudgetReached,
+            guess_s=0.25 * self.checkpoint_s,
+        )
 
     def pair_callback(self) -> Callable[[str, str], None] | None:
         if self.budget_s is None:

@@ -8,6 +8,7 @@ import copy
 import dataclasses
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,9 +19,10 @@ from relayjax.agents.base import PRESETS, check_preset, replace_config
 from relayjax.envs import ENV_NAMES, make_env
 from relayjax.relay_probe import RelayProbe
 from relayjax.sources import SourceSpec, add_source_args
+from relayjax.train import stopping
 from relayjax.train.buffers import BUFFERS_DIR, REPLAY_AUTO_LIMIT
 from relayjax.train.export import SUMMARY_FILE
-from relayjax.train.loop import resume, train_spec
+from relayjax.train.loop import StopTraining, resume, train_spec
 from relayjax.train.spec import (
     REPLAY_MODES,
     RUN_FILE,
@@ -136,6 +138,15 @@ def _add_checkpoint_flags(g: Any) -> None:
         "the end",
     )
     g.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="stop cleanly (exit 3) before this many seconds of wall time, the last chunk "
+        "checkpointed (with the buffers where the run keeps them); --resume goes on from it. "
+        "SIGTERM or Ctrl-C stop the same way after the chunk in play",
+    )
+    g.add_argument(
         "--checkpoint-replay",
         default="auto",
         choices=REPLAY_MODES,
@@ -198,6 +209,7 @@ def _fail(msg: str) -> SystemExit:
 RESUME_APPLIES = ("steps", "checkpoint_minutes", "evals", "on_nonfinite", "resume")
 # the relay probe is not part of the run (not in run.json): a resume names it again
 RESUME_RUNTIME = (
+    "budget_s",
     "eval_on_host",
     "no_tensorboard",
     "quiet",
@@ -269,15 +281,24 @@ def _main(
 ) -> Path | None:
     steps = _parse_steps(args.steps)
     on_host = args.eval_on_host == "on"
-    runtime: dict[str, Any] = dict(
-        progress=not args.quiet, tensorboard=not args.no_tensorboard, eval_on_host=on_host
-    )
-    if args.resume is not None:
-        run_dir = _resume(parser, args, argv, steps, runtime)
-    else:
-        run_dir = _train(args, steps, runtime)
-        if run_dir is None:  # --list-config
-            return None
+    budget = stopping.budget_callback(args.budget_s) if args.budget_s is not None else None
+    with stopping.SignalStop() as signals:
+        runtime: dict[str, Any] = dict(
+            progress=not args.quiet,
+            tensorboard=not args.no_tensorboard,
+            eval_on_host=on_host,
+            callback=stopping.chain(budget, signals.callback),
+        )
+        try:
+            if args.resume is not None:
+                run_dir = _resume(parser, args, argv, steps, runtime)
+            else:
+                run_dir = _train(args, steps, runtime)
+        except StopTraining as e:
+            print(e, file=sys.stderr)
+            raise SystemExit(stopping.EXIT_STOPPED) from None
+    if run_dir is None:  # --list-config
+        return None
     if not args.quiet:
         _print_summary(run_dir)
     return run_dir
@@ -295,15 +316,18 @@ def _resume(
     given = given_flags(parser, argv)
     check_resume_flags(given, spec)
     outputs.check_writable(args.resume)
-    return resume(
-        args.resume,
-        steps,
-        checkpoint_minutes=given.get("checkpoint_minutes"),
-        evals=given.get("evals"),
-        on_nonfinite=given.get("on_nonfinite"),
-        relay_probe=_relay_probe(args, spec.env),
-        **runtime,
-    )
+    try:
+        return resume(
+            args.resume,
+            steps,
+            checkpoint_minutes=given.get("checkpoint_minutes"),
+            evals=given.get("evals"),
+            on_nonfinite=given.get("on_nonfinite"),
+            relay_probe=_relay_probe(args, spec.env),
+            **runtime,
+        )
+    except StopTraining as e:
+        raise StopTraining(f"{e}; continue it with --resume {args.resume}") from None
 
 
 def _train(args: argparse.Namespace, steps: int | None, runtime: dict[str, Any]) -> Path | None:
@@ -340,7 +364,10 @@ def _train(args: argparse.Namespace, steps: int | None, runtime: dict[str, Any])
         raise ValueError(
             f"{out} already holds a run; continue it with --resume {out} or choose another --out"
         )
-    return train_spec(spec, out, relay_probe=probe, **runtime)
+    try:
+        return train_spec(spec, out, relay_probe=probe, **runtime)
+    except StopTraining as e:
+        raise StopTraining(f"{e}; continue it with --resume {out}") from None
 
 
 def _relay_probe(args: argparse.Namespace, env_name: str) -> RelayProbe | None:
