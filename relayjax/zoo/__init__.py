@@ -223,6 +223,60 @@ def add_states(
     return result
 
 
+def _run_policies(run: Path, seeds: Sequence[int] | None) -> list[tuple[Path, dict]]:
+    """(file, meta) of a run's policies, only `seeds`' where given (each must be there)."""
+    from relayjax import checkpoint  # lazy, as in verify
+
+    policies = [
+        (src, checkpoint.load_policy(src).meta)
+        for src in checkpoint.find_policies([run / "policies"])
+    ]
+    if seeds is None:
+        return policies
+    have = sorted(meta["seed"] for _, meta in policies)
+    if missing := sorted(set(seeds) - set(have)):
+        raise ValueError(
+            f"{run} has no policy of seed {', '.join(map(str, missing))}; "
+            f"its seeds: {', '.join(map(str, have))}"
+        )
+    return [(src, meta) for src, meta in policies if meta["seed"] in seeds]
+
+
+def _run_entries(
+    env: str, run: Path, seeds: Sequence[int] | None, taken: set[str]
+) -> list[tuple[Path, dict]]:
+    """(file to copy, manifest entry) of each policy of a run, named `<method>_s<seed>`; `taken`
+    holds the names already used (extended here)."""
+    from relayjax import checkpoint, relay  # lazy, as in verify
+
+    spec = json.loads((run / "run.json").read_text())
+    if spec["env"] != env:
+        raise ValueError(f"{run}: a run of env {spec['env']!r}, not {env!r}")
+    summary = {Path(r["policy"]).name: r for r in json.loads((run / "summary.json").read_text())}
+    out = []
+    for src, meta in _run_policies(run, seeds):
+        name = f"{meta.get('method') or meta['algo']}_s{meta['seed']}{checkpoint.POLICY_SUFFIX}"
+        if name in taken:
+            raise ValueError(f"two agents would both be {name} (from {run})")
+        taken.add(name)
+        final = summary.get(src.name, {})
+        entry = {
+            "file": name,
+            "sha256": relay.file_sha256(src),
+            "env": env,
+            "algo": meta["algo"],
+            "method": meta.get("method"),
+            "seed": meta["seed"],
+            "preset": spec["preset"],
+            "env_steps": final.get("env_steps", spec["steps"]),
+            "eval_return": final.get("eval_return"),
+            "eval_failure_rate": final.get("eval_failure_rate"),
+            "eval_length": final.get("eval_length"),
+        }
+        out.append((src, entry))
+    return out
+
+
 def add_runs(
     env: str,
     run_dirs: Sequence[str | os.PathLike],
@@ -240,78 +294,34 @@ def add_runs(
     its entry takes the run's steps, preset and final evaluation (summary.json). Added agents
     carry their own trained_on / command / date / notes; the kept agents keep their state files
     (`add_states` then makes only the new agents'). Returns the manifest's path."""
-    from relayjax import checkpoint, relay  # lazy, as in verify
-
     folder = Path(zoo_dir) / env
     old = manifest(env, zoo_dir) if keep else None
-    entries, copies = [], []
     taken = {a["file"] for a in old["agents"]} if old else set()
-    for run in map(Path, run_dirs):
-        spec = json.loads((run / "run.json").read_text())
-        if spec["env"] != env:
-            raise ValueError(f"{run}: a run of env {spec['env']!r}, not {env!r}")
-        summary = {
-            Path(r["policy"]).name: r for r in json.loads((run / "summary.json").read_text())
-        }
-        policies = [
-            (src, checkpoint.load_policy(src).meta)
-            for src in checkpoint.find_policies([run / "policies"])
-        ]
-        if seeds is not None:
-            have = sorted(meta["seed"] for _, meta in policies)
-            if missing := sorted(set(seeds) - set(have)):
-                raise ValueError(
-                    f"{run} has no policy of seed {', '.join(map(str, missing))}; "
-                    f"its seeds: {', '.join(map(str, have))}"
-                )
-            policies = [(src, meta) for src, meta in policies if meta["seed"] in seeds]
-        for src, meta in policies:
-            name = f"{meta.get('method') or meta['algo']}_s{meta['seed']}{checkpoint.POLICY_SUFFIX}"
-            if name in {e["file"] for e in entries} | taken:
-                raise ValueError(f"two agents would both be {name} (from {run})")
-            final = summary.get(src.name, {})
-            entries.append(
-                {
-                    "file": name,
-                    "sha256": relay.file_sha256(src),
-                    "env": env,
-                    "algo": meta["algo"],
-                    "method": meta.get("method"),
-                    "seed": meta["seed"],
-                    "preset": spec["preset"],
-                    "env_steps": final.get("env_steps", spec["steps"]),
-                    "eval_return": final.get("eval_return"),
-                    "eval_failure_rate": final.get("eval_failure_rate"),
-                    "eval_length": final.get("eval_length"),
-                }
-            )
-            copies.append((src, name))
-    if not entries:
+    pairs = [pair for run in map(Path, run_dirs) for pair in _run_entries(env, run, seeds, taken)]
+    if not pairs:
         raise ValueError(f"no policies under {[str(r) for r in run_dirs]}")
+    entries = [entry for _, entry in pairs]
     today = datetime.date.today().isoformat()
     if old is not None:
         for e in entries:
             e.update(trained_on=trained_on, command=command, date=today, notes=notes)
-        for src, name in copies:
-            shutil.copyfile(src, folder / name)
-        old["agents"] += entries
-        path = folder / MANIFEST
-        path.write_text(json.dumps(old, indent=1) + "\n")
-        return path
-    if folder.exists():
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True)
-    for src, name in copies:
-        shutil.copyfile(src, folder / name)
-    doc = {
-        "format": FORMAT,
-        "env": env,
-        "trained_on": trained_on,
-        "command": command,
-        "date": today,
-        "notes": notes,
-        "agents": entries,
-    }
+        doc = old
+        doc["agents"] += entries
+    else:
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        doc = {
+            "format": FORMAT,
+            "env": env,
+            "trained_on": trained_on,
+            "command": command,
+            "date": today,
+            "notes": notes,
+            "agents": entries,
+        }
+    for src, entry in pairs:
+        shutil.copyfile(src, folder / entry["file"])
     path = folder / MANIFEST
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return path
