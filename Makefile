@@ -35,7 +35,7 @@ format:
 # runs it in one process.
 TEST_WORKERS ?= auto
 test: install lint
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 # The loop to run while coding: every test not marked slow (no lint, same workers). `make test`
 # stays the whole suite and is what CI runs.
