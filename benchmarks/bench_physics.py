@@ -17,17 +17,23 @@ than that drops contacts, so the agreement columns (the largest |qpos| differenc
 two implementations after 1 and after `--agree-steps` env steps of the same controls from the
 same start) are the check that the bounds hold: chaotic models drift apart over long rollouts
 in any case, but a one-step gap far above float32 rounding means the two do not integrate the
-same model.
+same model, or that the solver stops short of convergence (brax's 1-iteration Humanoid does:
+docs/results.md).
 
-Columns: compile_s (lower + compile), physics_steps_per_s and env_steps_per_s (median of 3),
-temp_mib (the compiled program's scratch memory, XLA's memory analysis), and the agreement
-gaps. Without warp-lang (`pip install 'relayjax[warp]'`) only the JAX rows are measured and
-the JSON says why.
+Columns: compile_s (lower + compile; an env's JAX programs compile in parallel threads, so
+each is its own time, not a share of a wall time), physics_steps_per_s and env_steps_per_s
+(median of 3), temp_mib and argument_mib (XLA's memory analysis of the compiled program: its
+scratch, and its inputs, the worlds), and the agreement gaps. The JSON is written after every
+row: the same command with the same --out goes on where a call was cut short (on the same kind
+of device). Without warp-lang (`pip install 'relayjax[warp]'`) only the JAX rows are measured
+and the JSON says why. Our auto-reset step and relay chunk on Warp need the env layer on it,
+which is built only if this raw comparison pays for it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -43,7 +49,7 @@ import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_info, print_table, time_fn, write_json  # noqa: E402
+from common import compile_all, device_info, print_table, time_fn, write_json  # noqa: E402
 
 from relayjax.envs import PAPER_ENVS, make_env  # noqa: E402
 
@@ -121,27 +127,54 @@ def put_model(m: mujoco.MjModel, impl: str) -> Any:
     return mx
 
 
-def measure(name: str, impl: str, n: int, steps: int, bounds, m, frames) -> dict[str, Any]:
+def program(name: str, impl: str, n: int, steps: int, bounds, m) -> tuple[Any, Any, Any]:
+    """(jitted rollout, its abstract data, the model on device) of one row; no world is made."""
     mx = put_model(m, impl)
+    abstract = jax.eval_shape(lambda k: start_data(m, mx, n, bounds, k), jax.random.PRNGKey(1))
+    return rollout(mx, m, steps), abstract, mx
+
+
+def measure(row: dict[str, Any], compiled: Any, compile_s: float, mx: Any, m, bounds, frames):
+    """Time one compiled row on freshly made worlds."""
+    n, steps = row["envs"], row["steps"]
     d = start_data(m, mx, n, bounds, jax.random.PRNGKey(1))
-    fn = rollout(mx, m, steps)
     key = jax.random.PRNGKey(2)
-    t = time.perf_counter()
-    compiled = fn.lower(d, key).compile()
-    compile_s = time.perf_counter() - t
     timing = time_fn(lambda: compiled(d, key).qpos)
     mem = compiled.memory_analysis()
     phys = n * steps / timing["median_s"]
     return {
-        "env": name,
-        "impl": impl,
-        "envs": n,
+        **row,
         "compile_s": compile_s,
         "physics_steps_per_s": phys,
         "env_steps_per_s": phys / frames,
         "temp_mib": getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem else None,
-        **{k: v for k, v in timing.items()},
+        "argument_mib": getattr(mem, "argument_size_in_bytes", 0) / 2**20 if mem else None,
+        **timing,
     }
+
+
+def measure_env(name: str, impls, batches, steps: int, done: set, record) -> None:
+    """Every (impl, batch) row of one env not in `done`: the JAX programs compiled in parallel
+    threads first (XLA compiles one program per thread; Warp builds its kernels itself, once),
+    then each row timed alone; `record(row)` gets each as it is measured."""
+    m, frames = physics_model(name)
+    bounds = contact_bounds(m)
+    print(f"{name}: frame skip {frames}, warp bounds {bounds} per world", file=sys.stderr)
+    todo = [(i, n) for n in batches for i in impls if (name, i, n, steps) not in done]
+    progs = {(i, n): program(name, i, n, steps, bounds, m) for i, n in todo}
+    key = jax.random.PRNGKey(2)
+    jobs = {f"{i}/{n}": (progs[i, n][0], (progs[i, n][1], key)) for i, n in todo if i == "jax"}
+    compiled = {tuple(k.split("/")): v for k, v in compile_all(jobs).items()} if jobs else {}
+    for i, n in todo:
+        fn, abstract, mx = progs[i, n]
+        if (i, str(n)) in compiled:
+            exe, compile_s = compiled[i, str(n)]
+        else:
+            t = time.perf_counter()
+            exe = fn.lower(abstract, key).compile()
+            compile_s = time.perf_counter() - t
+        row = {"env": name, "impl": i, "envs": n, "steps": steps}
+        record(measure(row, exe, compile_s, mx, m, bounds, frames))
 
 
 def agreement(m, frames: int, bounds, env_steps: int, n: int = 64) -> dict[str, float]:
@@ -156,6 +189,20 @@ def agreement(m, frames: int, bounds, env_steps: int, n: int = 64) -> dict[str, 
             finals.append(np.asarray(rollout(mx, m, k)(d, jax.random.PRNGKey(3)).qpos))
         out[label] = float(np.nanmax(np.abs(finals[0] - finals[1])))
     return out
+
+
+def previous_rows(out: str | None, info: dict[str, Any]) -> tuple[list[dict], dict]:
+    """The rows and agreement an earlier call wrote to `out` on the same kind of device (so a
+    run cut short goes on where it stopped); none from another device."""
+    if not out or not Path(out).is_file():
+        return [], {}
+    old = json.loads(Path(out).read_text())
+    if old.get("device") != info["device"]:
+        raise ValueError(
+            f"{out} holds rows measured on {old.get('device')}, not {info['device']}: "
+            "give another --out"
+        )
+    return list(old.get("rows", [])), dict(old.get("agreement", {}))
 
 
 def warp_available() -> str | None:
@@ -182,17 +229,22 @@ def main(argv: list[str] | None = None) -> int:
     impls = [i for i in args.impl if i == "jax" or missing is None]
     if missing:
         print(f"note: {missing}; measuring jax only", file=sys.stderr)
-    rows, agree = [], {}
+    info = device_info()
+    rows, agree = previous_rows(args.out, info)
+    done = {(r["env"], r["impl"], r["envs"], r["steps"]) for r in rows}
+
+    def record(row: dict[str, Any]) -> None:
+        rows.append(row)
+        print_table([row], ["env", "impl", "envs", "env_steps_per_s", "compile_s"])
+        write_json(
+            args.out, {**info, "command": " ".join(sys.argv), "rows": rows, "agreement": agree}
+        )
+
     for name in args.envs:
-        m, frames = physics_model(name)
-        bounds = contact_bounds(m)
-        print(f"{name}: frame skip {frames}, warp bounds {bounds} per world", file=sys.stderr)
-        for n in args.batch:
-            for impl in impls:
-                rows.append(measure(name, impl, n, args.steps, bounds, m, frames))
-                print_table(rows[-1:], ["env", "impl", "envs", "env_steps_per_s", "compile_s"])
-        if "warp" in impls and "jax" in impls:
-            agree[name] = agreement(m, frames, bounds, args.agree_steps)
+        measure_env(name, impls, args.batch, args.steps, done, record)
+        if "warp" in impls and "jax" in impls and name not in agree:
+            m, frames = physics_model(name)
+            agree[name] = agreement(m, frames, contact_bounds(m), args.agree_steps)
             print(f"{name} agreement: {agree[name]}", file=sys.stderr)
     jax_rows = {(x["env"], x["envs"]): x for x in rows if x["impl"] == "jax"}
     for r in rows:
@@ -203,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     write_json(
         args.out,
         {
-            **device_info(),
+            **info,
             "command": " ".join(sys.argv),
             "warp_missing": missing,
             "rows": rows,

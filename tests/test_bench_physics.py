@@ -58,3 +58,28 @@ def test_quick_run_writes_rows(tmp_path, monkeypatch):
     assert row["impl"] == "jax" and row["envs"] == 32 and row["vs_jax"] == 1.0
     assert row["env_steps_per_s"] == pytest.approx(row["physics_steps_per_s"] / 4)
     assert res["agreement"] == {}
+
+
+def test_a_second_call_goes_on_where_the_first_stopped(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_physics, "warp_available", lambda: "warp-lang is not installed")
+    out = tmp_path / "physics.json"
+    argv = ["--envs", "hopper", "--batch", "8", "16", "--steps", "5", "--impl", "jax"]
+    assert bench_physics.main([*argv[:3], "8", *argv[5:], "--out", str(out)]) == 0
+    first = json.loads(out.read_text())["rows"]
+    assert [r["envs"] for r in first] == [8]
+    measured = []
+    real = bench_physics.measure
+    monkeypatch.setattr(
+        bench_physics, "measure", lambda row, *a: measured.append(row["envs"]) or real(row, *a)
+    )
+    assert bench_physics.main([*argv, "--out", str(out)]) == 0
+    assert measured == [16]  # the row of 8 worlds is not measured again
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["envs"] for r in rows] == [8, 16] and rows[0] == {**first[0], "vs_jax": 1.0}
+
+
+def test_rows_of_another_device_are_refused(tmp_path):
+    out = tmp_path / "physics.json"
+    out.write_text(json.dumps({"device": "NVIDIA H200", "rows": []}))
+    with pytest.raises(ValueError, match="measured on NVIDIA H200"):
+        bench_physics.main(["--quick", "--impl", "jax", "--out", str(out)])
