@@ -127,7 +127,7 @@ def put_model(m: mujoco.MjModel, impl: str) -> Any:
     return mx
 
 
-def program(name: str, impl: str, n: int, steps: int, bounds, m) -> tuple[Any, Any, Any]:
+def program(impl: str, n: int, steps: int, bounds, m) -> tuple[Any, Any, Any]:
     """(jitted rollout, its abstract data, the model on device) of one row; no world is made."""
     mx = put_model(m, impl)
     abstract = jax.eval_shape(lambda k: start_data(m, mx, n, bounds, k), jax.random.PRNGKey(1))
@@ -153,28 +153,30 @@ def measure(row: dict[str, Any], compiled: Any, compile_s: float, mx: Any, m, bo
     }
 
 
-def measure_env(name: str, impls, batches, steps: int, done: set, record) -> None:
+def measure_env(name: str, impls, batches, steps: int, done: set, record) -> tuple:
     """Every (impl, batch) row of one env not in `done`: the JAX programs compiled in parallel
     threads first (XLA compiles one program per thread; Warp builds its kernels itself, once),
-    then each row timed alone; `record(row)` gets each as it is measured."""
+    then each row timed alone; `record(row)` gets each as it is measured. Returns the env's
+    model, frame skip and Warp buffer bounds, for the agreement check."""
     m, frames = physics_model(name)
     bounds = contact_bounds(m)
     print(f"{name}: frame skip {frames}, warp bounds {bounds} per world", file=sys.stderr)
     todo = [(i, n) for n in batches for i in impls if (name, i, n, steps) not in done]
-    progs = {(i, n): program(name, i, n, steps, bounds, m) for i, n in todo}
+    progs = {(i, n): program(i, n, steps, bounds, m) for i, n in todo}
     key = jax.random.PRNGKey(2)
-    jobs = {f"{i}/{n}": (progs[i, n][0], (progs[i, n][1], key)) for i, n in todo if i == "jax"}
-    compiled = {tuple(k.split("/")): v for k, v in compile_all(jobs).items()} if jobs else {}
+    jobs = {(i, n): (progs[i, n][0], (progs[i, n][1], key)) for i, n in todo if i == "jax"}
+    compiled = compile_all(jobs) if jobs else {}
     for i, n in todo:
         fn, abstract, mx = progs[i, n]
-        if (i, str(n)) in compiled:
-            exe, compile_s = compiled[i, str(n)]
+        if (i, n) in compiled:
+            exe, compile_s = compiled[i, n]
         else:
             t = time.perf_counter()
             exe = fn.lower(abstract, key).compile()
             compile_s = time.perf_counter() - t
         row = {"env": name, "impl": i, "envs": n, "steps": steps}
         record(measure(row, exe, compile_s, mx, m, bounds, frames))
+    return m, frames, bounds
 
 
 def agreement(m, frames: int, bounds, env_steps: int, n: int = 64) -> dict[str, float]:
@@ -241,10 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     for name in args.envs:
-        measure_env(name, impls, args.batch, args.steps, done, record)
+        m, frames, bounds = measure_env(name, impls, args.batch, args.steps, done, record)
         if "warp" in impls and "jax" in impls and name not in agree:
-            m, frames = physics_model(name)
-            agree[name] = agreement(m, frames, contact_bounds(m), args.agree_steps)
+            agree[name] = agreement(m, frames, bounds, args.agree_steps)
             print(f"{name} agreement: {agree[name]}", file=sys.stderr)
     jax_rows = {(x["env"], x["envs"]): x for x in rows if x["impl"] == "jax"}
     for r in rows:
