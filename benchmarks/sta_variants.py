@@ -12,8 +12,9 @@ the flagged ones) into one batch, plays every run's policies from them for L ste
 protocol's length) in one program per architecture (`relay.relay_evaluate`), and also plays
 `--episodes` ordinary episodes per policy from d0 (`evaluate.evaluate_policies`). The JSON has,
 per policy: its run, method, seed, failures and states per stranger, ordinary returns and falls.
-A policy's failure rate on a stranger group is the mean over that group's strangers, as in the
-paper's Table 1 cells; the run's figure is the mean and std over its seeds.
+A policy's failure rate on a stranger group is the mean over that group's strangers (its own
+states left out where it is one of them), as in the paper's Table 1 cells; the run's figure is
+the mean and std over its seeds.
 """
 
 from __future__ import annotations
@@ -115,6 +116,12 @@ def relay_runs(args: argparse.Namespace) -> dict:
     }
 
 
+def _agent_name(p: dict) -> str:
+    """The stranger name a tested policy has when it is one of the strangers itself (its file
+    name: runs/sac/policies/sac_s0.policy is stranger sac_s0)."""
+    return Path(p["policy"]).stem
+
+
 def _mean_std(xs: Sequence[float]) -> str:
     xs = [x for x in xs if not math.isnan(x)]
     if not xs:
@@ -124,8 +131,8 @@ def _mean_std(xs: Sequence[float]) -> str:
 
 def table(results: Sequence[dict], labels: dict[str, str] | None = None) -> str:
     """Markdown: one row per run (label), relay failure % per stranger group (mean ± std over
-    the run's seeds of each agent's mean over the group's strangers), all groups, ordinary
-    return and falls."""
+    the run's seeds of each agent's mean over the group's strangers, its own states left out
+    as in the relay matrix), all groups, ordinary return and falls."""
     labels = labels or {}
     rows: dict[str, list[dict]] = {}
     for r in results:
@@ -142,7 +149,7 @@ def table(results: Sequence[dict], labels: dict[str, str] | None = None) -> str:
             cells = [
                 f / n
                 for s, (f, n) in p["relay"].items()
-                if n and (group is None or _stranger_group(s) == group)
+                if n and s != _agent_name(p) and (group is None or _stranger_group(s) == group)
             ]
             return float(np.mean(cells)) if cells else math.nan
 
