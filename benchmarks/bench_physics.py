@@ -33,7 +33,6 @@ which is built only if this raw comparison pays for it.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -49,7 +48,14 @@ import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import compile_all, device_info, print_table, time_fn, write_json  # noqa: E402
+from common import (  # noqa: E402
+    compile_all,
+    device_info,
+    previous_payload,
+    print_table,
+    time_fn,
+    write_json,
+)
 
 from relayjax.envs import PAPER_ENVS, make_env  # noqa: E402
 
@@ -193,20 +199,6 @@ def agreement(m, frames: int, bounds, env_steps: int, n: int = 64) -> dict[str, 
     return out
 
 
-def previous_rows(out: str | None, info: dict[str, Any]) -> tuple[list[dict], dict]:
-    """The rows and agreement an earlier call wrote to `out` on the same kind of device (so a
-    run cut short goes on where it stopped); none from another device."""
-    if not out or not Path(out).is_file():
-        return [], {}
-    old = json.loads(Path(out).read_text())
-    if old.get("device") != info["device"]:
-        raise ValueError(
-            f"{out} holds rows measured on {old.get('device')}, not {info['device']}: "
-            "give another --out"
-        )
-    return list(old.get("rows", [])), dict(old.get("agreement", {}))
-
-
 def warp_available() -> str | None:
     try:
         import warp  # noqa: F401
@@ -232,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"note: {missing}; measuring jax only", file=sys.stderr)
     info = device_info()
-    rows, agree = previous_rows(args.out, info)
+    old = previous_payload(args.out, info)
+    rows, agree = list(old.get("rows", [])), dict(old.get("agreement", {}))
     done = {(r["env"], r["impl"], r["envs"], r["steps"]) for r in rows}
 
     def record(row: dict[str, Any]) -> None:

@@ -107,6 +107,20 @@ def time_population(pop: Any, repeats: int) -> dict[str, float]:
     }
 
 
+def previous_payload(out: str | None, info: dict[str, Any]) -> dict[str, Any]:
+    """What an earlier call wrote to `out` on the same kind of device (so that a run cut short
+    goes on where it stopped), {} where there is none; another device's is refused."""
+    if not out or not Path(out).is_file():
+        return {}
+    old = json.loads(Path(out).read_text())
+    if old.get("device") != info["device"]:
+        raise ValueError(
+            f"{out} holds rows measured on {old.get('device')}, not {info['device']}: "
+            "give another --out"
+        )
+    return old
+
+
 def write_json(path: str | None, payload: dict[str, Any]) -> None:
     if not path:
         return

@@ -466,7 +466,7 @@ def to_state_set(
     return states
 
 
-def _seed_states(specs: Sequence[str], max_seeds: int | None) -> Snapshot:
+def seed_states(specs: Sequence[str], max_seeds: int | None) -> Snapshot:
     """The states of state files or zoo specs, each file's passed ones where its stranger's
     reference replay was played, the first `max_seeds` of them."""
     sets = [relay.load_states(f) for f in zoo_specs.expand_state_files(specs)]
@@ -549,7 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"--test is a {test.meta['env']} agent, --reference a {ref.meta['env']} one"
             )
         env = make_env(str(ref.meta["env"]))
-        seeds = _seed_states(args.seeds, args.max_seeds)
+        seeds = seed_states(args.seeds, args.max_seeds)
         log = lambda m: print(f"[search] {m}", file=sys.stderr)  # noqa: E731
         res = search(env, test, ref, seeds, config, max_batch=args.max_batch, log=log)
         states = to_state_set(env, res, ref, test, config)
