@@ -27,6 +27,7 @@ as state files (`relay.load_states`, `train --init-states`) to --states-out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -94,17 +95,9 @@ def row_of(
 
 
 def _config(args: argparse.Namespace, method: str) -> search.SearchConfig:
-    return search.SearchConfig(
-        method=method,
-        length=args.length,
-        perturb_steps=args.perturb_steps,
-        epsilon=args.epsilon,
-        candidates=args.candidates,
-        iterations=args.iterations,
-        grad_steps=args.grad_steps,
-        horizon=args.horizon,
-        seed=args.seed,
-    )
+    """The method, and every SearchConfig field this CLI takes (the others: their defaults)."""
+    given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(search.SearchConfig)}
+    return search.SearchConfig(**{k: v for k, v in given.items() if v is not None}, method=method)
 
 
 def measure(args: argparse.Namespace, rows: list[dict], record) -> None:
