@@ -53,10 +53,10 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from brax_sac import run_brax  # noqa: E402
 from common import device_info, print_table, time_population  # noqa: E402
 from update_kernels import profile_update  # noqa: E402
 
@@ -105,81 +105,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "fused_bf16": {**FUSED, "matmul_precision": "bfloat16"},
 }
 TD3_VARIANTS = ("plain", "fused", "ensemble", "optimizer", "fused_unroll4")
-
-
-def _shim_device_put_replicated() -> None:
-    # brax's trainers call jax.device_put_replicated, removed in jax 0.10
-    if not hasattr(jax, "device_put_replicated"):
-        jax.device_put_replicated = lambda x, devices: jax.device_put(  # type: ignore[attr-defined]
-            jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x)
-        )
-
-
-# --------------------------------------------------------------------------------------------
-# brax
-
-
-def run_brax(
-    env_name: str, s: dict[str, Any], steps: int, evals: int, eval_envs: int, seed: int = 0
-) -> dict:
-    import functools
-
-    from brax import envs as brax_envs
-    from brax.training.agents.sac import networks as sac_networks
-    from brax.training.agents.sac import train as sac
-
-    _shim_device_put_replicated()
-    env = brax_envs.get_environment(env_name, backend="mjx")
-    curve: list[dict[str, float]] = []
-    t0 = time.perf_counter()
-
-    def progress(step: int, metrics: dict[str, Any]) -> None:
-        row = {"step": int(step), "host_s": time.perf_counter() - t0}
-        for k in ("training/walltime", "training/sps", "eval/episode_reward"):
-            if k in metrics:
-                row[k.split("/")[-1]] = float(metrics[k])
-        curve.append(row)
-        print(f"  brax {env_name}: {row}", flush=True)
-
-    network_factory = functools.partial(
-        sac_networks.make_sac_networks, hidden_layer_sizes=tuple(s["hidden"])
-    )
-    sac.train(
-        environment=env,
-        num_timesteps=steps,
-        episode_length=1000,
-        num_envs=s["num_envs"],
-        num_eval_envs=eval_envs,
-        learning_rate=s["learning_rate"],
-        discounting=s["discounting"],
-        batch_size=s["batch_size"],
-        num_evals=evals + 1,
-        normalize_observations=True,
-        reward_scaling=s["reward_scaling"],
-        tau=s["tau"],
-        min_replay_size=s["min_replay_size"],
-        max_replay_size=s["max_replay_size"],
-        grad_updates_per_step=s["updates_per_step"],
-        deterministic_eval=True,
-        network_factory=network_factory,
-        max_devices_per_host=1,
-        progress_fn=progress,
-        seed=seed,
-    )
-    trained = [r for r in curve if "walltime" in r]
-    # the first epoch's time includes compiling it; later epochs are steady state
-    steady = [r["sps"] for r in trained[1:]] or [r["sps"] for r in trained]
-    return {
-        "impl": "brax",
-        "steps_per_s": float(np.median(steady)),
-        "final_return": curve[-1].get("episode_reward"),
-        "train_wall_s": trained[-1]["walltime"] if trained else None,
-        "curve": [
-            {"step": r["step"], "wall_s": r.get("walltime", 0.0), "return": r["episode_reward"]}
-            for r in curve
-            if "episode_reward" in r
-        ],
-    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,14 +283,13 @@ def return_at_wall(curve: list[dict[str, float]], wall: float) -> float | None:
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv: list[str] | None = None) -> None:
+PARTS = ("brax", "ours", "pop", "profile", "brax_profile", "kernels")
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--envs", default="hopper,humanoid", help="comma-separated env names")
-    p.add_argument(
-        "--parts",
-        default="brax,ours,pop,profile",
-        help="brax, ours, pop, profile, brax_profile, kernels",
-    )
+    p.add_argument("--parts", default="brax,ours,pop,profile", help=", ".join(PARTS))
     p.add_argument("--steps", type=float, default=1e6, help="env steps per training run")
     p.add_argument("--evals", type=int, default=10, help="evaluations per training run")
     p.add_argument("--eval-episodes", type=int, default=16)
@@ -402,47 +326,84 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--kernel-calls", type=int, default=20, help="chained update calls per timed loop"
     )
-    args = p.parse_args(argv)
-    variants = [v.strip() for v in args.kernel_variants.split(",") if v.strip()]
+    return p
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one call runs, from its arguments (--quick shrinks every size)."""
+
+    settings: dict[str, Any]  # MATCHED or QUICK, with the unroll and update choice
+    envs: list[str]
+    parts: list[str]
+    unrolls: list[int]
+    variants: list[str]
+    kernel_algos: list[str]
+    steps: int
+    evals: int
+    chunk_iters: int
+    eval_episodes: int
+    pop_seeds: int
+    repeats: int
+
+
+def plan_of(args: argparse.Namespace) -> Plan:
+    """The call's plan; SystemExit naming the bad value for a bad argument."""
+    variants = _names(args.kernel_variants)
     bad_v = sorted(set(variants) - set(VARIANTS))
     if bad_v:
         raise SystemExit(
             f"error: unknown --kernel-variants {bad_v}; choose from {', '.join(VARIANTS)}"
         )
-    kernel_algos = [a.strip() for a in args.kernel_algos.split(",") if a.strip()]
+    kernel_algos = _names(args.kernel_algos)
     if set(kernel_algos) - {"sac", "td3"} or args.run_seeds < 1:
         raise SystemExit(
             f"error: --kernel-algos {args.kernel_algos!r} must name sac and/or td3, and "
             f"--run-seeds ({args.run_seeds}) must be >= 1"
         )
-
-    unrolls = [int(u) for u in args.unroll.split(",") if u.strip()]
-    s = {**(QUICK if args.quick else MATCHED), "unroll": unrolls[0]}
-    s["fused"] = args.ours_update == "fused"
-    steps = int(2_000 if args.quick else args.steps)
-    evals = 2 if args.quick else args.evals
-    chunk_iters = 5 if args.quick else args.chunk_iters
-    eval_eps = 2 if args.quick else args.eval_episodes
-    pop_seeds = 2 if args.quick else args.pop_seeds
-    repeats = 2 if args.quick else args.repeats
-    envs = ["hopper"] if args.quick else [e.strip() for e in args.envs.split(",") if e.strip()]
-    parts = [x.strip() for x in args.parts.split(",") if x.strip()]
-    allowed = ("brax", "ours", "pop", "profile", "brax_profile", "kernels")
-    bad = sorted(set(parts) - set(allowed))
+    parts = _names(args.parts)
+    bad = sorted(set(parts) - set(PARTS))
     if bad:
-        raise SystemExit(f"error: unknown parts {bad}; choose from {', '.join(allowed)}")
+        raise SystemExit(f"error: unknown parts {bad}; choose from {', '.join(PARTS)}")
     missing = [m for m in args.merge if not Path(m).is_file()]
     if missing:
         raise SystemExit(f"error: --merge files not found: {', '.join(missing)}")
-    for e in envs if parts else []:
+    unrolls = [int(u) for u in _names(args.unroll)]
+    s = {**(QUICK if args.quick else MATCHED), "unroll": unrolls[0]}
+    s["fused"] = args.ours_update == "fused"
+    q = args.quick
+    plan = Plan(
+        settings=s,
+        envs=["hopper"] if q else _names(args.envs),
+        parts=parts,
+        unrolls=unrolls,
+        variants=variants,
+        kernel_algos=kernel_algos,
+        steps=int(2_000 if q else args.steps),
+        evals=2 if q else args.evals,
+        chunk_iters=5 if q else args.chunk_iters,
+        eval_episodes=2 if q else args.eval_episodes,
+        pop_seeds=2 if q else args.pop_seeds,
+        repeats=2 if q else args.repeats,
+    )
+    for e in plan.envs if parts else []:
         make_env(e)  # a bad name fails here, before any work
+    return plan
 
+
+def load_results(args: argparse.Namespace, plan: Plan) -> dict[str, Any]:
+    """--out's earlier results with the --merge files' runs added, and this device and these
+    settings where parts run here; SystemExit where they come from different cards."""
     results: dict[str, Any] = {}
     if args.out and Path(args.out).exists():
         results = json.loads(Path(args.out).read_text())
     results.setdefault("runs", {})
     others = [json.loads(Path(m).read_text()) for m in args.merge]
-    here = device_info() if parts else None
+    here = device_info() if plan.parts else None
     cards = {r["device"].get("device") for r in [results, *others] if r.get("device")}
     cards |= {here.get("device")} if here else set()
     if len(cards) > 1:
@@ -456,126 +417,123 @@ def main(argv: list[str] | None = None) -> None:
         for key in ("device", "settings"):
             results.setdefault(key, other.get(key))
     if here:  # the parts run here, with these settings
+        s = plan.settings
         results["device"] = here
         results["settings"] = {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()}
+    return results
 
-    def save() -> None:
-        if args.out:
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps(results, indent=1, default=float))
 
-    timed: dict[tuple[str, int, int], dict[str, float]] = {}
-
-    def timed_sps(env_name: str, updates: int, seeds: int) -> dict[str, float]:
-        # pop and profile share their 1-seed program: time it once per call
-        key = (env_name, updates, seeds)
-        if key not in timed:
-            settings = {**s, "updates_per_step": updates}
-            timed[key] = steady_sps(env_name, settings, seeds, chunk_iters, repeats)
-        return timed[key]
-
+def run_parts(env_name: str, plan: Plan, args: argparse.Namespace, r: dict, save, timed_sps):
+    """Every part of the plan for one env, into its results `r`, saved after each part."""
+    s, steps, parts = plan.settings, plan.steps, plan.parts
     ups = s["updates_per_step"]
-    for env_name in envs if parts else []:
-        r = results["runs"].setdefault(env_name, {})
-        if "brax" in parts:
+    if "brax" in parts:
+        runs = []
+        for seed in range(args.run_seeds):
+            print(f"[{env_name}] brax SAC, {steps} steps, seed {seed}", flush=True)
+            eval_envs = 128 if not args.quick else 4
+            runs.append(run_brax(env_name, s, steps, plan.evals, eval_envs, seed))
+        r["brax"] = with_seeds(runs)
+        save()
+    if "ours" in parts:
+        for i, u in enumerate(plan.unrolls):
             runs = []
             for seed in range(args.run_seeds):
-                print(f"[{env_name}] brax SAC, {steps} steps, seed {seed}", flush=True)
-                eval_envs = 128 if not args.quick else 4
-                runs.append(run_brax(env_name, s, steps, evals, eval_envs, seed))
-            r["brax"] = with_seeds(runs)
+                print(f"[{env_name}] relayjax SAC, {steps} steps, unroll {u}, seed {seed}")
+                su = {**s, "unroll": u}
+                runs.append(
+                    run_ours(
+                        env_name, su, steps, plan.evals, plan.chunk_iters, plan.eval_episodes, seed
+                    )
+                )
+            key = "ours" if i == 0 else f"ours_unroll{u}"
+            r[key] = {**with_seeds(runs), "unroll": u}
             save()
-        if "ours" in parts:
-            for i, u in enumerate(unrolls):
-                runs = []
-                for seed in range(args.run_seeds):
-                    print(f"[{env_name}] relayjax SAC, {steps} steps, unroll {u}, seed {seed}")
-                    su = {**s, "unroll": u}
-                    runs.append(run_ours(env_name, su, steps, evals, chunk_iters, eval_eps, seed))
-                key = "ours" if i == 0 else f"ours_unroll{u}"
-                r[key] = {**with_seeds(runs), "unroll": u}
-                save()
-        if "pop" in parts:
-            print(f"[{env_name}] population: {pop_seeds} seeds vs 1", flush=True)
-            one = timed_sps(env_name, ups, 1)
-            many = timed_sps(env_name, ups, pop_seeds)
-            many_lean = timed_sps(env_name, 1, pop_seeds)
-            r["pop"] = {
-                "one": one,
-                "many": many,
-                "many_lean": many_lean,
-                "per_seed_ratio": many["sps_per_seed"] / one["sps_per_seed"],
-                "many_split": split_update_cost(
-                    many["chunk_s"], many_lean["chunk_s"], chunk_iters, ups
-                ),
-            }
-            save()
-        if "profile" in parts:
-            print(f"[{env_name}] profile: {ups} updates per vectorised step vs 1", flush=True)
-            full, lean = timed_sps(env_name, ups, 1), timed_sps(env_name, 1, 1)
-            r["profile"] = split_update_cost(full["chunk_s"], lean["chunk_s"], chunk_iters, ups)
-            save()
-        if "kernels" in parts:
-            print(f"[{env_name}] kernels of one update: {', '.join(variants)}", flush=True)
-            seeds = sorted({1, pop_seeds})
-            calls = 2 if args.quick else args.kernel_calls
-            r["kernels"] = run_kernels(
-                env_name, s, kernel_algos, variants, seeds, calls, 3 if not args.quick else 2
-            )
-            save()
-        if "brax_profile" in parts:
-            print(f"[{env_name}] brax SAC with 1 update per vectorised step", flush=True)
-            psteps = int(2_000 if args.quick else args.profile_steps)
-            lean_run = run_brax(env_name, {**s, "updates_per_step": 1}, psteps, 2, 4)
-            r["brax_lean"] = {"steps": psteps, "steps_per_s": lean_run["steps_per_s"]}
-            save()
+    if "pop" in parts:
+        print(f"[{env_name}] population: {plan.pop_seeds} seeds vs 1", flush=True)
+        one = timed_sps(env_name, ups, 1)
+        many = timed_sps(env_name, ups, plan.pop_seeds)
+        many_lean = timed_sps(env_name, 1, plan.pop_seeds)
+        r["pop"] = {
+            "one": one,
+            "many": many,
+            "many_lean": many_lean,
+            "per_seed_ratio": many["sps_per_seed"] / one["sps_per_seed"],
+            "many_split": split_update_cost(
+                many["chunk_s"], many_lean["chunk_s"], plan.chunk_iters, ups
+            ),
+        }
+        save()
+    if "profile" in parts:
+        print(f"[{env_name}] profile: {ups} updates per vectorised step vs 1", flush=True)
+        full, lean = timed_sps(env_name, ups, 1), timed_sps(env_name, 1, 1)
+        r["profile"] = split_update_cost(full["chunk_s"], lean["chunk_s"], plan.chunk_iters, ups)
+        save()
+    if "kernels" in parts:
+        print(f"[{env_name}] kernels of one update: {', '.join(plan.variants)}", flush=True)
+        seeds = sorted({1, plan.pop_seeds})
+        calls = 2 if args.quick else args.kernel_calls
+        reps = 3 if not args.quick else 2
+        r["kernels"] = run_kernels(
+            env_name, s, plan.kernel_algos, plan.variants, seeds, calls, reps
+        )
+        save()
+    if "brax_profile" in parts:
+        print(f"[{env_name}] brax SAC with 1 update per vectorised step", flush=True)
+        psteps = int(2_000 if args.quick else args.profile_steps)
+        lean_run = run_brax(env_name, {**s, "updates_per_step": 1}, psteps, 2, 4)
+        r["brax_lean"] = {"steps": psteps, "steps_per_s": lean_run["steps_per_s"]}
+        save()
 
-    rows = []
-    for env_name, r in results["runs"].items():
-        b, o = r.get("brax"), r.get("ours")
-        row: dict[str, Any] = {"env": env_name}
-        if b:
-            row["brax sps"] = b["steps_per_s"]
-            row["brax sps mean±std (runs)"] = mean_std(
-                b.get("steps_per_s_runs", [b["steps_per_s"]])
-            )
-        if o:
-            row["ours sps"] = o["steps_per_s"]
-            row["ours sps mean±std (runs)"] = mean_std(
-                o.get("steps_per_s_runs", [o["steps_per_s"]])
-            )
-            row["ours compile s"] = o["compile_s"]
-        if b and o:
-            row["speedup"] = o["steps_per_s"] / b["steps_per_s"]
-            both = min(b["train_wall_s"] or 0.0, o["train_wall_s"])
-            row["same wall s"] = both
-            row["brax ret@wall"] = return_at_wall(b["curve"], both)
-            row["ours ret@wall"] = return_at_wall(o["curve"], both)
-            row["brax ret"] = b["final_return"]
-            row["ours ret"] = o["final_return"]
-            r["comparison"] = {k: v for k, v in row.items() if k != "env"}
-        if "pop" in r:
-            row["pop/seed ratio"] = r["pop"]["per_seed_ratio"]
-        if "profile" in r:
-            row["update share"] = r["profile"]["update_share"]
-            row["ours ms/update"] = 1e3 * r["profile"]["per_update_s"]
-        if "pop" in r and "many_split" in r["pop"]:
-            row["pop ms/update"] = 1e3 * r["pop"]["many_split"]["per_update_s"]
-            row["pop env ms"] = 1e3 * r["pop"]["many_split"]["env_and_one_update_s"]
-        if b and "brax_lean" in r:
-            # the settings the runs were made with (a merge-only call has not run any itself)
-            ran = {**s, **(results.get("settings") or {})}
-            n, u = ran["num_envs"], ran["updates_per_step"]
-            it_full, it_lean = n / b["steps_per_s"], n / r["brax_lean"]["steps_per_s"]
-            r["brax_split"] = split_update_cost(it_full, it_lean, 1, u)
-            row["brax ms/update"] = 1e3 * r["brax_split"]["per_update_s"]
-        rows.append(row)
-        for key in sorted(k for k in r if k.startswith("ours_unroll")):
-            v = r[key]
-            variant = {"env": f"{env_name} ({key})", "ours sps": v["steps_per_s"]}
-            variant.update({"ours compile s": v["compile_s"], "ours ret": v["final_return"]})
-            rows.append(variant)
-    save()
+
+def _mean_std_of(run: dict[str, Any]) -> str:
+    return mean_std(run.get("steps_per_s_runs", [run["steps_per_s"]]))
+
+
+def summary_rows(env_name: str, r: dict, settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """The printed table's rows of one env (and its brax-vs-ours comparison, into `r`).
+    `settings`: those the runs were made with."""
+    b, o = r.get("brax"), r.get("ours")
+    row: dict[str, Any] = {"env": env_name}
+    if b:
+        row["brax sps"] = b["steps_per_s"]
+        row["brax sps mean±std (runs)"] = _mean_std_of(b)
+    if o:
+        row["ours sps"] = o["steps_per_s"]
+        row["ours sps mean±std (runs)"] = _mean_std_of(o)
+        row["ours compile s"] = o["compile_s"]
+    if b and o:
+        row["speedup"] = o["steps_per_s"] / b["steps_per_s"]
+        both = min(b["train_wall_s"] or 0.0, o["train_wall_s"])
+        row["same wall s"] = both
+        row["brax ret@wall"] = return_at_wall(b["curve"], both)
+        row["ours ret@wall"] = return_at_wall(o["curve"], both)
+        row["brax ret"] = b["final_return"]
+        row["ours ret"] = o["final_return"]
+        r["comparison"] = {k: v for k, v in row.items() if k != "env"}
+    if "pop" in r:
+        row["pop/seed ratio"] = r["pop"]["per_seed_ratio"]
+    if "profile" in r:
+        row["update share"] = r["profile"]["update_share"]
+        row["ours ms/update"] = 1e3 * r["profile"]["per_update_s"]
+    if "pop" in r and "many_split" in r["pop"]:
+        row["pop ms/update"] = 1e3 * r["pop"]["many_split"]["per_update_s"]
+        row["pop env ms"] = 1e3 * r["pop"]["many_split"]["env_and_one_update_s"]
+    if b and "brax_lean" in r:
+        n, u = settings["num_envs"], settings["updates_per_step"]
+        it_full, it_lean = n / b["steps_per_s"], n / r["brax_lean"]["steps_per_s"]
+        r["brax_split"] = split_update_cost(it_full, it_lean, 1, u)
+        row["brax ms/update"] = 1e3 * r["brax_split"]["per_update_s"]
+    rows = [row]
+    for key in sorted(k for k in r if k.startswith("ours_unroll")):
+        v = r[key]
+        variant = {"env": f"{env_name} ({key})", "ours sps": v["steps_per_s"]}
+        variant.update({"ours compile s": v["compile_s"], "ours ret": v["final_return"]})
+        rows.append(variant)
+    return rows
+
+
+def print_summary(results: dict[str, Any], rows: list[dict[str, Any]], steps: int) -> None:
     cols = ["env", "brax sps", "ours sps", "brax sps mean±std (runs)", "ours sps mean±std (runs)"]
     cols += ["speedup", "ours compile s", "same wall s"]
     cols += ["brax ret@wall", "ours ret@wall", "brax ret", "ours ret", "pop/seed ratio"]
@@ -592,6 +550,36 @@ def main(argv: list[str] | None = None) -> None:
         kcols += ["speedup vs plain", "compile s"]
         print("kernels and time per gradient update (one compiled update call, see update_kernels)")
         print_table(krows, [c for c in kcols if any(c in x for x in krows)])
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    plan = plan_of(args)
+    results = load_results(args, plan)
+
+    def save() -> None:
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(results, indent=1, default=float))
+
+    timed: dict[tuple[str, int, int], dict[str, float]] = {}
+
+    def timed_sps(env_name: str, updates: int, seeds: int) -> dict[str, float]:
+        # pop and profile share their 1-seed program: time it once per call
+        key = (env_name, updates, seeds)
+        if key not in timed:
+            settings = {**plan.settings, "updates_per_step": updates}
+            timed[key] = steady_sps(env_name, settings, seeds, plan.chunk_iters, plan.repeats)
+        return timed[key]
+
+    for env_name in plan.envs if plan.parts else []:
+        r = results["runs"].setdefault(env_name, {})
+        run_parts(env_name, plan, args, r, save, timed_sps)
+    # the settings the runs were made with (a merge-only call has not run any itself)
+    ran = {**plan.settings, **(results.get("settings") or {})}
+    rows = [x for env_name, r in results["runs"].items() for x in summary_rows(env_name, r, ran)]
+    save()
+    print_summary(results, rows, plan.steps)
 
 
 if __name__ == "__main__":
