@@ -118,7 +118,7 @@ def test_family_overrides_reach_every_run_of_the_family_and_typos_fail_first(
             raise study.BudgetReached("stop")
         return out
 
-    monkeypatch.setattr(train, "train_spec", fake_train)
+    monkeypatch.setattr(train.loop, "train_spec", fake_train)
     sets = ["--set-off-policy", "hidden=32,32", "--set-on-policy", "num_updates_per_batch=3"]
     sets += ["--set-on-policy", "sa_kappa=1"]  # SA-PPO's own field: typed as its float
     args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(tmp_path / "s"), *sets]
@@ -159,7 +159,7 @@ def test_a_family_preset_gives_its_runs_their_preset_and_budget(tmp_path, monkey
             raise study.BudgetReached("stop")
         return out
 
-    monkeypatch.setattr(train, "train_spec", fake_train)
+    monkeypatch.setattr(train.loop, "train_spec", fake_train)
     out = tmp_path / "s"
     sets = ["--preset-on-policy", "paper", "--set-on-policy", "num_updates_per_batch=3"]
     args = [*ARGS[:-2], "sac,ppo,sappo", "--quiet", "--out", str(out), *sets]
@@ -185,7 +185,7 @@ def test_train_only_trains_one_family_and_leaves_the_rest(tmp_path, monkeypatch)
         (out / "summary.json").write_text("{}")
         return out
 
-    monkeypatch.setattr(train, "train_spec", fake_train)
+    monkeypatch.setattr(train.loop, "train_spec", fake_train)
     monkeypatch.setattr(study.pipeline, "is_finished", lambda d: (d / "summary.json").is_file())
     out = tmp_path / "s"
     args = [*ARGS[:-2], "sac,ppo", "--quiet", "--out", str(out)]
@@ -212,15 +212,15 @@ def test_eval_on_host_reaches_new_and_resumed_training_runs(tmp_path, monkeypatc
         seen.append(("resume", kw["eval_on_host"]))
         return run_dir
 
-    monkeypatch.setattr(train, "train_spec", fake_train)
-    monkeypatch.setattr(train, "resume", fake_resume)
+    monkeypatch.setattr(train.loop, "train_spec", fake_train)
+    monkeypatch.setattr(train.loop, "resume", fake_resume)
     out = tmp_path / "s"
     assert study.main([*ARGS, "--out", str(out), "--eval-on-host", "on"]) == 3
     assert seen == [("train", True)]
-    # the next call resumes it (the study hands its run's spec to ablations' train_once,
-    # which takes train.resume for a started run)
+    # the next call resumes it (the study hands its run's spec to train.train_once, which
+    # takes train.resume for a started run)
     spec = train.make_spec("hopper", "sac", preset="tiny")
-    ablations.train_once(out / "runs" / "sac", spec, eval_on_host=True)
+    train.train_once(out / "runs" / "sac", spec, eval_on_host=True)
     assert seen[-1] == ("resume", True)
     assert study.build_parser().parse_args([*ARGS, "--out", "x"]).eval_on_host == "off"
 

@@ -33,20 +33,21 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import math
 import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from relayjax import compile_cache
+from relayjax.analysis.pair_tables import (
+    AblationTable,
+    failure_definition_tables,
+    number_label,
+    table_from_pairs,
+)
 from relayjax.relay import Protocol
 from relayjax.sources import SMALL_STA_ARGS
-from relayjax.tables import Table, csv_bool, csv_float, read_csv, write_csv
 
 if TYPE_CHECKING:
     from relayjax.train import RunSpec
@@ -87,10 +88,6 @@ def _naive(**kw: Any) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted(kw.items()))
 
 
-def _num(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else str(x)
-
-
 @dataclasses.dataclass(frozen=True)
 class Ablation:
     name: str
@@ -118,7 +115,7 @@ ABLATIONS: dict[str, Ablation] = {
         "gamma",
         "STA with different candidate criteria gamma",
         (1.0, 1.1, 1.3, 1.6),
-        lambda v, s: Variant(f"STA_gamma={_num(v)}", "sac", (), _sta(sta_gamma=float(v))),
+        lambda v, s: Variant(f"STA_gamma={number_label(v)}", "sac", (), _sta(sta_gamma=float(v))),
     ),
     "l_r": Ablation(
         "l_r",
@@ -149,7 +146,6 @@ ABLATIONS: dict[str, Ablation] = {
         lambda v, s: Variant(f"Naive_N_a={v}", "sac", (), (), True, num_pretrained=int(v)),
     ),
 }
-FAILURE_ABLATIONS = ("L", "thr")
 
 
 def variants_of(name: str, values: Sequence[Any] | None, steps: int) -> list[Variant]:
@@ -169,127 +165,6 @@ def variants_of(name: str, values: Sequence[Any] | None, steps: int) -> list[Var
 # Tables
 
 
-@dataclasses.dataclass
-class AblationTable(Table):
-    """Failure rate (%) per stranger group (rows) and column (SAC baseline and variants); `name`
-    names its files (table_NAME.md / .tex / .csv, bars_NAME.png)."""
-
-    name: str = ""
-    scale: float = 100.0
-
-    def write(self, out: str | os.PathLike, bars: bool = True) -> dict[str, Path]:
-        from relayjax.analysis import plots
-
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        paths = {
-            "md": out / f"table_{self.name}.md",
-            "tex": out / f"table_{self.name}.tex",
-            "csv": out / f"table_{self.name}.csv",
-        }
-        paths["md"].write_text(self.markdown())
-        paths["tex"].write_text(self.latex())
-        write_csv(paths["csv"], self.csv_rows())
-        if bars and self.rows:
-            paths["bars"] = plots.grouped_bars(
-                self.rows,
-                self.cols,
-                100 * self.mean,
-                100 * self.std,
-                out / f"bars_{self.name}.png",
-                ylabel="relay failure rate (%)",
-                title=self.title,
-            )
-        return paths
-
-
-def table_from_pairs(
-    name: str,
-    title: str,
-    pairs: Sequence[Mapping[str, Any]],
-    columns: Sequence[tuple[str, Callable[[Mapping[str, Any]], bool], str]],
-    row_order: Sequence[str] | None = None,
-) -> AblationTable:
-    """Aggregate pairs.csv-style rows (relay_matrix) into a table.
-
-    columns: (label, which pairs belong to it, which metric of the pair to use); self pairs
-    (the reference) are never counted. Rows: the pairs' stranger groups (row_order first).
-    """
-    pairs = [p for p in pairs if not csv_bool(p.get("self", False))]
-    groups = list(row_order or [])
-    for p in pairs:
-        if p["stranger_group"] not in groups:
-            groups.append(str(p["stranger_group"]))
-    shape = (len(groups), len(columns))
-    mean, std, n = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, int)
-    for j, (_, belongs, metric) in enumerate(columns):
-        for i, g in enumerate(groups):
-            vals = [csv_float(p[metric]) for p in pairs if p["stranger_group"] == g and belongs(p)]
-            vals = [v for v in vals if math.isfinite(v)]
-            if vals:
-                mean[i, j], std[i, j], n[i, j] = np.mean(vals), np.std(vals), len(vals)
-    keep = [i for i in range(len(groups)) if n[i].sum() > 0]
-    return AblationTable(
-        title=title,
-        metric="relay failure rate",
-        rows=[groups[i] for i in keep],
-        cols=[c[0] for c in columns],
-        mean=mean[keep],
-        std=std[keep],
-        n=n[keep],
-        name=name,
-    )
-
-
-def failure_definition_tables(
-    matrix_dir: str | os.PathLike,
-    test_groups: Sequence[str] = ("sac",),
-    out: str | os.PathLike | None = None,
-) -> dict[str, AblationTable]:
-    """The 'L' and 'thr' tables from one relay_matrix run (no relay run repeated): rows stranger
-    groups; columns, for each test group, failure within each L' (largest first, as the paper)
-    and failure = L-step return < each threshold after the simulator's own definition. Written
-    to `out` (default matrix_dir/ablations) as table_L.* and table_thr.*."""
-
-    d = Path(matrix_dir)
-    if not (d / "pairs.csv").is_file() or not (d / "summary.json").is_file():
-        raise FileNotFoundError(f"{d} is not a relay_matrix output directory (no pairs.csv)")
-    summary = json.loads((d / "summary.json").read_text())
-    proto = Protocol(**summary["protocol"])
-    pairs = read_csv(d / "pairs.csv")
-    found = sorted({p["test_group"] for p in pairs})
-    missing = [g for g in test_groups if g not in found]
-    if missing:
-        raise ValueError(f"test group(s) {missing} not in {d}; it has {found}")
-    lab = lambda g: g.upper() if g.isalnum() else g  # noqa: E731
-    is_group = lambda g: lambda p: p["test_group"] == g  # noqa: E731
-    l_cols, t_cols = [], []
-    for g in test_groups:
-        for ell in sorted(set(proto.lengths) | {proto.length}, reverse=True):
-            metric = "failure_rate" if ell == proto.length else f"failure_L{ell}"
-            l_cols.append((f"{lab(g)}_L={ell}", is_group(g), metric))
-        t_cols.append((f"{lab(g)}_Mujoco", is_group(g), "failure_rate"))
-        for thr in proto.thresholds:
-            t_cols.append((f"{lab(g)}_<{_num(thr)}", is_group(g), f"failure_ret_lt{_num(thr)}"))
-    env = summary.get("env", "?")
-    tables = {
-        "L": table_from_pairs(
-            "L", f"{env}: relay failure rate (%) within L' steps of the take-over", pairs, l_cols
-        ),
-        "thr": table_from_pairs(
-            "thr",
-            f"{env}: failure defined by the simulator (Mujoco) or by the {proto.length}-step "
-            "return below a threshold (%)",
-            pairs,
-            t_cols,
-        ),
-    }
-    dest = Path(out) if out is not None else d / "ablations"
-    for t in tables.values():
-        t.write(dest)
-    return tables
-
-
 # --------------------------------------------------------------------------------------------
 # Training runner
 
@@ -301,23 +176,6 @@ class AblationResult:
     variant_dirs: dict[str, Path]
     stranger_dirs: list[Path]
     paths: dict[str, Path]
-
-
-def train_once(
-    run_dir: Path, spec: RunSpec, train_fn: Callable[..., Any] | None = None, **runtime: Any
-) -> Path:
-    """Train the run `spec` into run_dir unless it already holds a finished run; resume a
-    started one (with its own settings, `spec`'s checkpoint interval from now on). train_fn:
-    `relayjax.train.train_spec` (default) or a stand-in with its signature (tests), which
-    never resumes. `runtime`: `relayjax.train.Runtime`'s fields."""
-    from relayjax import train
-
-    if train.is_finished(run_dir):
-        return run_dir
-    if train_fn is None and (run_dir / train.RUN_FILE).is_file():
-        minutes = spec.checkpoint_minutes
-        return Path(train.resume(run_dir, checkpoint_minutes=minutes, **runtime))
-    return Path((train_fn or train.train_spec)(spec, run_dir, **runtime))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -350,7 +208,9 @@ class _Runs:
 
     def train(self, run_dir: Path, spec: RunSpec) -> Path:
         rt = dict(progress=self.progress, tensorboard=False)
-        return train_once(run_dir, spec, self.train_fn, **rt)
+        from relayjax import train
+
+        return train.train_once(run_dir, spec, self.train_fn, **rt)
 
 
 def _train_strangers(
@@ -460,17 +320,8 @@ def run_ablation(
         n_a = max(v.num_pretrained if v.num_pretrained > 0 else num_pretrained for v in need)
         state_files = _pretrained_states(runs, name, out, n_a, protocol)
 
-    # the columns
-    cols: list[tuple[str, Path]] = []
-    if baseline:
-        d = out / "variants" / "SAC"
-        log(f"[{name}] baseline SAC: {d}")
-        cols.append(("SAC", runs.train(d, runs.spec("sac", seeds))))
-    for v in variants:
-        d = out / "variants" / v.slug
-        src = _variant_source(v, sta_extra, state_files, num_pretrained)
-        log(f"[{name}] {v.label}: {d}")
-        cols.append((v.label, runs.train(d, runs.spec(v.algo, seeds, dict(v.overrides), src))))
+    sources = [_variant_source(v, sta_extra, state_files, num_pretrained) for v in variants]
+    cols = _train_columns(runs, name, out, variants, sources, seeds, baseline)
 
     # relay evaluation: the strangers' states, every column's agents as test-only agents
     mdir = out / "matrix"
@@ -487,6 +338,29 @@ def run_ablation(
     table = _column_table(name, env, protocol, result, cols)
     paths = table.write(out)
     return AblationResult(table, mdir, dict(cols), stranger_dirs, paths)
+
+
+def _train_columns(
+    runs: _Runs,
+    name: str,
+    out: Path,
+    variants: Sequence[Variant],
+    sources: Sequence[Mapping[str, Any]],
+    seeds: int,
+    baseline: bool,
+) -> list[tuple[str, Path]]:
+    """(label, run directory) of each column, trained where not done yet: SAC first (with
+    `baseline`), then each variant with its reset source."""
+    cols: list[tuple[str, Path]] = []
+    if baseline:
+        d = out / "variants" / "SAC"
+        runs.log(f"[{name}] baseline SAC: {d}")
+        cols.append(("SAC", runs.train(d, runs.spec("sac", seeds))))
+    for v, src in zip(variants, sources, strict=True):
+        d = out / "variants" / v.slug
+        runs.log(f"[{name}] {v.label}: {d}")
+        cols.append((v.label, runs.train(d, runs.spec(v.algo, seeds, dict(v.overrides), src))))
+    return cols
 
 
 def _column_table(

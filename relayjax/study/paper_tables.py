@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from relayjax.analysis import ablations
+from relayjax.analysis import pair_tables
 from relayjax.study.config import LABELS
 from relayjax.study.stats import mean_std, pm
 
@@ -50,7 +50,7 @@ class Table4:
 
     cols: list[str]  # methods present, of sac / naive / sta
     ordinary: dict[str, dict[str, tuple[float, float, int]]]
-    relay: ablations.AblationTable
+    relay: pair_tables.AblationTable
     ordinary_note: str = "the training runs' last evaluation"
 
     def relay_cell(self, row: str, col: str) -> tuple[float, float, int]:
@@ -108,7 +108,7 @@ def table4(
     summary.json) where given, else from the exported policies' own last evaluation."""
     cols = [c for c in ("sac", "naive", "sta") if c in runs]
     is_group = lambda g: lambda p: p["test_group"] == g  # noqa: E731
-    relay = ablations.table_from_pairs(
+    relay = pair_tables.table_from_pairs(
         "table4",
         "relay failure rate (%)",
         pairs,

@@ -15,11 +15,10 @@ from typing import Any
 import numpy as np
 
 from relayjax import compile_cache
-from relayjax.analysis.ablations import train_once
 from relayjax.sources import SMALL_STA_ARGS, SourceSpec
 from relayjax.study.budget import STAGE_ESTIMATE_S, BudgetReached, Clock
 from relayjax.study.config import SEED_BASE, Method, StudyConfig, algo_overrides, family_of
-from relayjax.train import RUN_FILE, RunSpec, is_finished
+from relayjax.train import RUN_FILE, RunSpec, is_finished, train_once
 
 # Methods whose critics the study never reads (Q detection takes SAC's, as the paper's Table 2):
 # their exported policies lose the critic once trained, before a relay cache names their files,

@@ -64,7 +64,7 @@ from relayjax.train.logs import (
     plot_learning_curve,
     read_metrics,
 )
-from relayjax.train.loop import Runtime, StopTraining, resume, train, train_spec
+from relayjax.train.loop import Runtime, StopTraining, resume, train, train_once, train_spec
 from relayjax.train.population import (
     Population,
     build_population,
@@ -139,6 +139,7 @@ __all__ = [
     "resumed_spec",
     "save_spec",
     "train",
+    "train_once",
     "train_spec",
     "unstack",
     "with_buffers",

@@ -28,7 +28,7 @@ from relayjax.train.buffers import (
     replay_bytes,
     replay_in_checkpoints,
 )
-from relayjax.train.export import export_run
+from relayjax.train.export import export_run, is_finished
 from relayjax.train.guard import nonfinite_seeds, stop_message
 from relayjax.train.logs import MetricsLogger, chunk_rows, plot_learning_curve
 from relayjax.train.population import Population, build_population, host_eval_program
@@ -134,6 +134,21 @@ def resume(
     spec = resumed_spec(load_spec(run_dir), steps, checkpoint_minutes, evals, on_nonfinite)
     pop = build_population(spec)
     return _run(run_dir, spec, pop, True, Runtime(**runtime))
+
+
+def train_once(
+    run_dir: Path, spec: RunSpec, train_fn: Callable[..., Any] | None = None, **runtime: Any
+) -> Path:
+    """Train the run `spec` into run_dir unless it already holds a finished run; resume a
+    started one (with its own settings, `spec`'s checkpoint interval from now on). train_fn:
+    `train_spec` (default) or a stand-in with its signature (tests), which never resumes.
+    `runtime`: `Runtime`'s fields."""
+    if is_finished(run_dir):
+        return run_dir
+    if train_fn is None and (run_dir / RUN_FILE).is_file():
+        minutes = spec.checkpoint_minutes
+        return Path(resume(run_dir, checkpoint_minutes=minutes, **runtime))
+    return Path((train_fn or train_spec)(spec, run_dir, **runtime))
 
 
 # --------------------------------------------------------------------------------------------
