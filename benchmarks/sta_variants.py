@@ -122,6 +122,15 @@ def _agent_name(p: dict) -> str:
     return Path(p["policy"]).stem
 
 
+STEADY = 0.10  # an agent is steady when it falls in at most this share of ordinary episodes
+
+
+def _steady(pols: Sequence[dict], rate) -> str:
+    """'k: m ± s': how many of a run's agents are steady, and their relay failure (all groups)."""
+    rates = [rate(p, None) for p in pols if p["ordinary_falls"] <= STEADY]
+    return f"{len(rates)}: {_mean_std(rates)}" if rates else "0"
+
+
 def _mean_std(xs: Sequence[float]) -> str:
     xs = [x for x in xs if not math.isnan(x)]
     if not xs:
@@ -132,7 +141,8 @@ def _mean_std(xs: Sequence[float]) -> str:
 def table(results: Sequence[dict], labels: dict[str, str] | None = None) -> str:
     """Markdown: one row per run (label), relay failure % per stranger group (mean ± std over
     the run's seeds of each agent's mean over the group's strangers, its own states left out
-    as in the relay matrix), all groups, ordinary return and falls."""
+    as in the relay matrix), all groups, ordinary return and falls, and how many of the run's
+    agents are steady (ordinary falls <= STEADY) with their relay failure over all groups."""
     labels = labels or {}
     rows: dict[str, list[dict]] = {}
     for r in results:
@@ -141,7 +151,7 @@ def table(results: Sequence[dict], labels: dict[str, str] | None = None) -> str:
     present = {_stranger_group(s) for r in results for s in r["strangers"]}
     groups = [g for g in GROUP_ORDER if g in present]
     head = ["variant", "seeds", *[f"{g} strangers" for g in groups], "all"]
-    head += ["ordinary return", "ordinary falls %"]
+    head += ["ordinary return", "ordinary falls %", f"steady agents: all (falls <= {STEADY:.0%})"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for run, pols in rows.items():
 
@@ -167,6 +177,7 @@ def table(results: Sequence[dict], labels: dict[str, str] | None = None) -> str:
                     _mean_std([rate(p, None) for p in pols]),
                     f"{np.mean(ret):.0f} ± {np.std(ret):.0f}",
                     _mean_std([p["ordinary_falls"] for p in pols]),
+                    _steady(pols, rate),
                 ]
             )
             + " |"

@@ -58,4 +58,11 @@ def test_a_runs_figure_is_mean_and_std_over_its_seeds_and_marks_lost_buffers():
     }
     res["policies"][1]["buffers_lost"] = 1
     row = _row(sta_variants.table([res]), "sta (1 resumed without buffers)")
-    assert row[1] == "2" and row[2] == "20.0 ± 10.0" and row[-1] == "20.0 ± 10.0"
+    assert row[1] == "2" and row[2] == "20.0 ± 10.0" and row[-2] == "20.0 ± 10.0"
+    # steady: falls in at most 10% of ordinary episodes, so only the first agent
+    assert row[-1] == "1: 10.0 ± 0.0"
+
+
+def test_a_run_without_steady_agents_says_so():
+    res = {"strangers": ["td3_s0"], "policies": [_policy("sac", "sac_s0", {"td3_s0": [1, 2]}, 0.5)]}
+    assert _row(sta_variants.table([res]), "sac")[-1] == "0"
