@@ -225,7 +225,7 @@ def bench_matrix(
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="humanoid")
     ap.add_argument(
@@ -252,8 +252,11 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny sizes, Hopper")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
-    args = ap.parse_args(argv)
+    return ap
 
+
+def sizes_of(args: argparse.Namespace) -> tuple[tuple[int, ...], relay.Protocol]:
+    """The policies' hidden sizes and the matrix protocol; --quick shrinks `args` in place."""
     if args.quick:
         args.env = "hopper" if args.env == "humanoid" else args.env
         args.agents, args.steps, args.max_batch = 4, 20, 64
@@ -269,8 +272,54 @@ def main(argv=None) -> int:
         protocol = relay.Protocol()
     # random agents cannot generate controllable states; the throughput does not care
     protocol = relay.Protocol(**{**protocol.to_dict(), "require_survival": False})
-    protocol = relay.Protocol(**{**protocol.to_dict(), "keep_all_states": True})
+    return hidden, relay.Protocol(**{**protocol.to_dict(), "keep_all_states": True})
 
+
+def throughput(env, pols, batches, steps: int, key) -> list[dict]:
+    """Raw stepping against relay evaluation at each batch, printed as they come."""
+    rows = []
+    for b in batches:
+        raw = bench_raw(env, b, steps, key)
+        rel = bench_relay(env, pols, b, steps, key)
+        rows.append({"raw": raw, "relay": rel, "ratio": rel["steps_per_s"] / raw["steps_per_s"]})
+        print(
+            f"B={b:6d}  raw {raw['steps_per_s'] / 1e6:7.3f} M steps/s   relay "
+            f"({rel['agents']} agents x {rel['states']} states) "
+            f"{rel['steps_per_s'] / 1e6:7.3f} M steps/s   ratio {rows[-1]['ratio']:.2f}   "
+            f"(compile+run: raw {raw['first_call_s']:.1f} s, relay {rel['first_call_s']:.1f} s)",
+            flush=True,
+        )
+    return rows
+
+
+def print_matrix(n: int, m: dict) -> None:
+    warm = (
+        f"; warm rerun {m['warm_wall_s']:.1f} s ({m['warm_eval_steps_per_s'] / 1e6:.3f} M/s)"
+        if "warm_wall_s" in m
+        else ""
+    )
+    print(
+        f"matrix {n}x{n}, {m['states_per_stranger']} states/stranger, "
+        f"{m['eval_env_steps'] / 1e6:.1f}M eval env steps: cold wall {m['cold_wall_s']:.1f} s "
+        f"(states {m['cold_states_s']:.1f} s: generate {m['cold_generate_s']:.1f} s, "
+        f"compile wait {m['cold_compile_wait_s']:.1f} s, "
+        f"replay {m['cold_replay_s']:.1f} s; eval {m['cold_eval_s']:.1f} s, "
+        f"{m['cold_eval_steps_per_s'] / 1e6:.3f} M steps/s){warm}",
+        flush=True,
+    )
+    if "cold_generate_compiled_s" in m:
+        print(
+            f"  generation timeline: lowered {m['cold_generate_lowered_s']:.1f} s, "
+            f"compiled {m['cold_generate_compiled_s']:.1f} s, "
+            f"started {m['cold_generate_started_s']:.1f} s; relay program compiled "
+            f"{m.get('cold_relay_compiled_s', float('nan')):.1f} s",
+            flush=True,
+        )
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    hidden, protocol = sizes_of(args)
     env = make_env(args.env)
     dev = jax.devices()[0]
     info = {
@@ -288,22 +337,9 @@ def main(argv=None) -> int:
         print(f"# generation compiled with {info['generate_compiler_options']}", flush=True)
     key = jax.random.PRNGKey(0)
     pols = random_policies(env, args.agents, hidden, key)
-    rows = []
-    for b in args.batches:
-        raw = bench_raw(env, b, args.steps, key)
-        rel = bench_relay(env, pols, b, args.steps, key)
-        rows.append({"raw": raw, "relay": rel, "ratio": rel["steps_per_s"] / raw["steps_per_s"]})
-        print(
-            f"B={b:6d}  raw {raw['steps_per_s'] / 1e6:7.3f} M steps/s   relay "
-            f"({rel['agents']} agents x {rel['states']} states) "
-            f"{rel['steps_per_s'] / 1e6:7.3f} M steps/s   ratio {rows[-1]['ratio']:.2f}   "
-            f"(compile+run: raw {raw['first_call_s']:.1f} s, relay {rel['first_call_s']:.1f} s)",
-            flush=True,
-        )
-    info["throughput"] = rows
+    info["throughput"] = throughput(env, pols, args.batches, args.steps, key)
     matrices = []
-    sizes = ([args.matrix] if args.matrix else []) + ([40] if args.paper else [])
-    for n in sizes:
+    for n in ([args.matrix] if args.matrix else []) + ([40] if args.paper else []):
         m = bench_matrix(
             env,
             n,
@@ -315,28 +351,7 @@ def main(argv=None) -> int:
             overlap=not args.no_overlap,
         )
         matrices.append(m)
-        warm = (
-            f"; warm rerun {m['warm_wall_s']:.1f} s ({m['warm_eval_steps_per_s'] / 1e6:.3f} M/s)"
-            if "warm_wall_s" in m
-            else ""
-        )
-        print(
-            f"matrix {n}x{n}, {m['states_per_stranger']} states/stranger, "
-            f"{m['eval_env_steps'] / 1e6:.1f}M eval env steps: cold wall {m['cold_wall_s']:.1f} s "
-            f"(states {m['cold_states_s']:.1f} s: generate {m['cold_generate_s']:.1f} s, "
-            f"compile wait {m['cold_compile_wait_s']:.1f} s, "
-            f"replay {m['cold_replay_s']:.1f} s; eval {m['cold_eval_s']:.1f} s, "
-            f"{m['cold_eval_steps_per_s'] / 1e6:.3f} M steps/s){warm}",
-            flush=True,
-        )
-        if "cold_generate_compiled_s" in m:
-            print(
-                f"  generation timeline: lowered {m['cold_generate_lowered_s']:.1f} s, "
-                f"compiled {m['cold_generate_compiled_s']:.1f} s, "
-                f"started {m['cold_generate_started_s']:.1f} s; relay program compiled "
-                f"{m.get('cold_relay_compiled_s', float('nan')):.1f} s",
-                flush=True,
-            )
+        print_matrix(n, m)
     info["matrices"] = matrices
     if args.out:
         Path(args.out).write_text(json.dumps(info, indent=1))
