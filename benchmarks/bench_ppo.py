@@ -258,7 +258,7 @@ def env_episode_length() -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv: list[str] | None = None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--envs", nargs="+", default=None, help="default: humanoid ant")
     p.add_argument(
@@ -284,7 +284,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed calls per --profile program")
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--out", default=None, help="write the results as JSON here")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
 
     targets = dict(TARGETS)
     for t in args.target:

@@ -130,7 +130,7 @@ def _evaluator(cfg: ppo.PPOConfig, acfg, env, eps: float, episodes: int, eval_st
     return jax.jit(jax.vmap(one))
 
 
-def main(argv: list[str] | None = None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--env", default="hopper")
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
@@ -147,7 +147,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--quick", action="store_true", help="tiny CPU smoke test")
     p.add_argument("--out", default=None, help="write the results as JSON here")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
 
     env = make_env(args.env)
     preset = "tiny" if args.quick else "default"

@@ -106,6 +106,51 @@ def warm_up(name, chunk, state, source, max_chunks, iters):
     return state, False
 
 
+def collect_rows(agent, cfg, env, variants, states, warm, args) -> list[dict]:
+    """Collection alone per variant (the agent's deterministic policy and its value function,
+    no updates): median seconds of `args.collect_steps` vectorised steps, as rows."""
+    n = args.seeds
+    rows = []
+
+    def collect_fn(name):
+        src = variants[name]
+
+        def one(state, key):
+            value = agent.value_fn(cfg, state)
+            parts = agent.export(cfg, env, state)
+            act = checkpoint.act_fn(parts.meta)
+
+            def policy(obs, k):
+                return act(parts.params, parts.normalizer, obs)
+
+            rs, trans = rollout.collect(
+                env, src, policy, value, state.rollout, key, args.collect_steps
+            )
+            return rs, jnp.sum(trans.done)
+
+        return jax.jit(jax.vmap(one))
+
+    for name in variants:
+        fn = collect_fn(name)
+        ck = jax.random.split(jax.random.PRNGKey(1), n)
+        t = time.perf_counter()
+        fn = fn.lower(states[name], ck).compile()
+        c_s = time.perf_counter() - t
+        tm = time_fn(lambda fn=fn, st=states[name], ck=ck: fn(st, ck), repeats=args.repeats)
+        rows.append(
+            {
+                "what": "collect",
+                "variant": name,
+                "chunk_s": tm["median_s"],
+                "steps_per_s": n * cfg.num_envs * args.collect_steps / tm["median_s"],
+                "compile_s": c_s,
+                "warm": warm[name],
+            }
+        )
+
+    return rows
+
+
 def main() -> None:
     args, extra = parse()
     env, agent, cfg, variants = make_variants(args, extra)
@@ -155,42 +200,7 @@ def main() -> None:
             }
         )
 
-    # collect alone: the agent's deterministic policy and its value function, no updates
-    def collect_fn(name):
-        src = variants[name]
-
-        def one(state, key):
-            value = agent.value_fn(cfg, state)
-            parts = agent.export(cfg, env, state)
-            act = checkpoint.act_fn(parts.meta)
-
-            def policy(obs, k):
-                return act(parts.params, parts.normalizer, obs)
-
-            rs, trans = rollout.collect(
-                env, src, policy, value, state.rollout, key, args.collect_steps
-            )
-            return rs, jnp.sum(trans.done)
-
-        return jax.jit(jax.vmap(one))
-
-    for name in variants:
-        fn = collect_fn(name)
-        ck = jax.random.split(jax.random.PRNGKey(1), n)
-        t = time.perf_counter()
-        fn = fn.lower(states[name], ck).compile()
-        c_s = time.perf_counter() - t
-        tm = time_fn(lambda fn=fn, st=states[name], ck=ck: fn(st, ck), repeats=args.repeats)
-        rows.append(
-            {
-                "what": "collect",
-                "variant": name,
-                "chunk_s": tm["median_s"],
-                "steps_per_s": n * cfg.num_envs * args.collect_steps / tm["median_s"],
-                "compile_s": c_s,
-                "warm": warm[name],
-            }
-        )
+    rows += collect_rows(agent, cfg, env, variants, states, warm, args)
 
     for what in ("train", "collect"):
         base = next(r for r in rows if r["what"] == what and r["variant"] == "d0")
