@@ -2,6 +2,7 @@
 module-scoped environments so compiled functions are reused across tests."""
 
 import contextlib
+import gc
 import os
 from pathlib import Path
 
@@ -62,6 +63,16 @@ def _cheap_compile_module(request):
 @pytest.fixture(autouse=True)
 def _cheap_compile_test(request):
     yield from _cheap_if_marked(request.node)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_compiled_programs():
+    # A worker lives through dozens of files; without this it keeps every program it ever
+    # compiled (several GB by the end of the suite, where XLA's CPU compiler has crashed). A
+    # later file that needs one again reads it from the persistent cache above.
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture(scope="session")
