@@ -40,19 +40,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_info, previous_payload, print_table, write_json  # noqa: E402
 
-from relayjax import checkpoint, relay, search  # noqa: E402
+from relayjax import checkpoint, evaluate, relay, search  # noqa: E402
 from relayjax.envs import make_env  # noqa: E402
 
 
-def wilson(failures: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The 95% Wilson interval of a failure rate of `failures` in `n` (nan, nan for n = 0)."""
-    if n == 0:
-        return math.nan, math.nan
-    p = failures / n
-    d = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / d
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, mid - half), min(1.0, mid + half)
+def ci95(failures: int, n: int) -> tuple[float, float]:
+    """The 95% Wilson interval of `failures` in `n` (`evaluate.wilson_interval`); nan, nan
+    for an empty suite."""
+    return evaluate.wilson_interval(failures, n) if n else (math.nan, math.nan)
 
 
 def random_sample_failure(seed_failed: np.ndarray, n: int, seed: int = 0) -> tuple[int, int]:
@@ -69,11 +64,12 @@ def row_of(
     result: search.SearchResult,
     reference_failed: np.ndarray,
     replay_failed: np.ndarray,
-    seed_failed: np.ndarray,
 ) -> dict[str, Any]:
-    """A row from one search: its suite, the reference's [n] and the test agent's [n]
-    separate replays of the suite, and the test agent's outcomes on the seeds [N]."""
+    """A row from one search: its suite, and the reference's [n] and the test agent's [n]
+    separate replays of the suite; the test agent's outcomes on the seeds [N] are the
+    search's own (`result.seeds_test_failed`)."""
     n = result.found
+    seed_failed = result.seeds_test_failed
     ref_fail, rep_fail = int(np.sum(reference_failed)), int(np.sum(replay_failed))
     rand_fail, rand_n = random_sample_failure(seed_failed, n)
     return {
@@ -83,9 +79,9 @@ def row_of(
         "suite": n,
         "reference_survival": 1 - ref_fail / n if n else math.nan,
         "replay_failure": rep_fail / n if n else math.nan,
-        "replay_failure_ci95": wilson(rep_fail, n),
+        "replay_failure_ci95": ci95(rep_fail, n),
         "random_failure": rand_fail / rand_n if rand_n else math.nan,
-        "random_failure_ci95": wilson(rand_fail, rand_n),
+        "random_failure_ci95": ci95(rand_fail, rand_n),
         "seeds_failure": float(np.mean(seed_failed)) if len(seed_failed) else math.nan,
         "evaluated": result.evaluated,
         "env_steps": result.env_steps,
@@ -112,13 +108,7 @@ def measure(args: argparse.Namespace, rows: list[dict], record) -> None:
             raise ValueError(
                 f"{spec} is a {test.meta['env']} agent, the reference a {ref.meta['env']} one"
             )
-        todo = [m for m in args.methods if (test.name, m) not in done]
-        if not todo:
-            continue
-        seed_failed = np.asarray(
-            relay.relay_evaluate([test], seeds, args.length, env=env)[0].terminated
-        )
-        for method in todo:
+        for method in [m for m in args.methods if (test.name, m) not in done]:
             cfg = _config(args, method)
             tag = f"[{test.name} {method}]"
             log = lambda m, tag=tag: print(f"{tag} {m}", file=sys.stderr)  # noqa: E731
@@ -130,7 +120,7 @@ def measure(args: argparse.Namespace, rows: list[dict], record) -> None:
                 again = relay.relay_evaluate([test], res.states, args.length, env=env)[0]
                 again = np.asarray(again.terminated)
             replay_s = time.perf_counter() - t0
-            row = row_of(test.name, method, res, states.reference.terminated, again, seed_failed)
+            row = row_of(test.name, method, res, states.reference.terminated, again)
             row.update(first_of_method=method not in compiled, replay_s=replay_s)
             compiled.add(method)
             if args.states_out:

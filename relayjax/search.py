@@ -158,7 +158,7 @@ class SearchResult:
     states: Snapshot  # numpy leaves, [n]
     seed_index: np.ndarray  # [n] int: row of the seed the state was found from
     test_failure_step: np.ndarray  # [n] int: the test agent's step of failure from it
-    seeds_test_failure_rate: float  # the test agent's failure rate from the seeds themselves
+    seeds_test_failed: np.ndarray  # [N] bool: the test agent fell from the seed itself
     seeds_reference_failure_rate: float
     evaluated: int  # candidate states played
     env_steps: int  # all physics steps of the search
@@ -167,6 +167,11 @@ class SearchResult:
     @property
     def found(self) -> int:
         return int(self.seed_index.shape[0])
+
+    @property
+    def seeds_test_failure_rate(self) -> float:
+        """The test agent's failure rate from the seeds themselves."""
+        return float(np.mean(self.seeds_test_failed))
 
 
 def _perturbed_program(env: Env, ref: Policy, k: int):
@@ -408,7 +413,7 @@ def search(
         states=Snapshot(**stacked),
         seed_index=np.asarray(found, np.int64),
         test_failure_step=best.step[found],
-        seeds_test_failure_rate=float(base[0].terminated.mean()),
+        seeds_test_failed=np.asarray(base[0].terminated, bool),
         seeds_reference_failure_rate=float(base[1].terminated.mean()),
         evaluated=evaluated,
         env_steps=int(2 * n * L + evaluated * (cfg.perturb_steps + 2 * L) + method.surrogate_steps),

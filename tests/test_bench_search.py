@@ -23,10 +23,10 @@ from relayjax import relay, search  # noqa: E402
 
 
 def test_wilson_interval_brackets_the_rate_and_is_nan_without_states():
-    lo, hi = bench_search.wilson(5, 10)
+    lo, hi = bench_search.ci95(5, 10)
     assert lo < 0.5 < hi and lo == pytest.approx(0.2366, abs=1e-3)
-    assert bench_search.wilson(0, 20)[0] == 0.0 and bench_search.wilson(20, 20)[1] == 1.0
-    assert all(math.isnan(x) for x in bench_search.wilson(0, 0))
+    assert bench_search.ci95(0, 20)[0] == 0.0 and bench_search.ci95(20, 20)[1] == 1.0
+    assert all(math.isnan(x) for x in bench_search.ci95(0, 0))
 
 
 def test_a_row_compares_the_suite_with_as_many_random_seeds():
@@ -35,14 +35,14 @@ def test_a_row_compares_the_suite_with_as_many_random_seeds():
         states=None,
         seed_index=np.array([2, 5, 7, 9]),
         test_failure_step=np.array([10, 20, 30, 40]),
-        seeds_test_failure_rate=0.1,
+        seeds_test_failed=seed_failed,
         seeds_reference_failure_rate=0.0,
         evaluated=80,
         env_steps=1000,
         seconds=2.0,
     )
     row = bench_search.row_of(
-        "t", "cem", found, np.array([False, False, False, True]), np.ones(4, bool), seed_failed
+        "t", "cem", found, np.array([False, False, False, True]), np.ones(4, bool)
     )
     assert row["suite"] == 4 and row["seeds"] == 10
     assert row["reference_survival"] == 0.75 and row["replay_failure"] == 1.0
