@@ -89,25 +89,32 @@ def pendulum():
     return make_env("inverted_pendulum")
 
 
-# The slowest files first (cold-cache seconds per file on the 2-core CPU, a full run of
-# 2026-12-17 afternoon with the cheap-compile marks), so that pytest-xdist's --dist loadfile
-# does not leave one worker alone with a long file at the end. Files not listed follow in their
-# usual order.
+# The slowest files first (their seconds in full cold-cache runs on the 2-core CPU, slow tests
+# included, longest first), so that pytest-xdist's --dist loadfile does not leave one worker
+# alone with a long file at the end. Files not listed follow in their usual order.
 _SLOW_FIRST = (
-    "test_study.py",  # ~360 s
-    "test_notebooks.py",  # ~270 s
-    "test_envs.py",  # ~250 s
-    "test_train_cli.py",  # ~210 s
-    "test_sta.py",  # ~205 s
-    "test_atla.py",  # ~205 s
-    "test_ppo.py",  # ~150 s
-    "test_sappo.py",  # ~150 s
-    "test_sharding.py",  # ~135 s
-    "test_sac.py",  # ~90 s
-    "test_resets.py",  # ~80 s
-    "test_td3.py",  # ~75 s
-    "test_analysis.py",  # ~75 s
-    "test_relay.py",  # ~60 s
+    "test_external.py",
+    "test_study.py",
+    "test_search.py",
+    "test_notebooks.py",
+    "test_envs.py",
+    "test_sta.py",
+    "test_train_cli.py",
+    "test_atla.py",
+    "test_evaluate.py",
+    "test_bench_search.py",
+    "test_sappo.py",
+    "test_sharding.py",
+    "test_ppo.py",
+    "test_fused.py",
+    "test_sac.py",
+    "test_td3.py",
+    "test_resets.py",
+    "test_zoo.py",
+    "test_analysis.py",
+    "test_xla_cpu.py",
+    "test_bench_physics.py",
+    "test_relay.py",
 )
 
 
