@@ -67,6 +67,7 @@ def _same_policies(a, b):
 # non-finite training
 
 
+@pytest.mark.slow
 def test_non_finite_training_stops_naming_seed_step_and_quantity(tmp_path):
     out = tmp_path / "nan"
     lrs = ["--set", "actor_lr=1e9", "--set", "critic_lr=1e9", "--set", "alpha_lr=1e9"]

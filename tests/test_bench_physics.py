@@ -47,6 +47,7 @@ def test_contact_bounds_cover_a_random_rollout():
         assert d.ncon <= ncon and d.nefc <= nefc
 
 
+@pytest.mark.slow
 def test_quick_run_writes_rows(tmp_path, monkeypatch):
     # as on a machine without warp-lang, whether or not this one has it
     monkeypatch.setattr(bench_physics, "warp_available", lambda: "warp-lang is not installed")
@@ -60,6 +61,7 @@ def test_quick_run_writes_rows(tmp_path, monkeypatch):
     assert res["agreement"] == {}
 
 
+@pytest.mark.slow
 def test_a_second_call_goes_on_where_the_first_stopped(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_physics, "warp_available", lambda: "warp-lang is not installed")
     out = tmp_path / "physics.json"

@@ -42,6 +42,7 @@ def hopper_policies():
     return make_env("hopper"), [checkpoint.load_policy(f) for f in files]
 
 
+@pytest.mark.slow
 def test_batched_evaluation_agrees_with_each_policy_alone_and_with_any_chunking(hopper_policies):
     env, pols = hopper_policies
     whole = evaluate.evaluate_policies(env, pols, EPISODES, STEPS, seed=3)

@@ -38,7 +38,9 @@ def test_unknown_env_and_soft_min():
     assert 0.1 - 0.01 * np.log(3) <= s <= 0.1
 
 
-@pytest.mark.parametrize("name", ["hopper", "inverted_pendulum"])
+@pytest.mark.parametrize(
+    "name", [pytest.param("hopper", marks=pytest.mark.slow), "inverted_pendulum"]
+)
 def test_margin_sign_is_the_termination(name):
     env = make_env(name)
     n, steps = 32, 60

@@ -23,6 +23,7 @@ def _states(pendulum, path):
     return statefile.save(path, "inverted_pendulum", **s.to_numpy())
 
 
+@pytest.mark.slow
 def test_relay_states_logged_at_each_evaluation(pendulum, tmp_path):
     f = _states(pendulum, tmp_path / "s.npz")
     out = tmp_path / "run"

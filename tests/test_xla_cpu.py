@@ -132,6 +132,7 @@ def test_importing_relayjax_avoids_the_hang():
     assert _finishes(None, timeout=120), "concurrent Choleskys hung although relayjax set the flag"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 def test_the_program_does_hang_without_the_workaround():
     # the control: with the scheduler back on, the same program hangs, so the test above would
@@ -191,6 +192,7 @@ def test_two_cpu_devices_do_not_hang():
     assert "PJRT_NPROC 3" in out and "done" in out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 @pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
 def test_two_cpu_devices_hang_on_a_two_thread_pool():
