@@ -213,13 +213,14 @@ def test_bad_config_values_are_named():
 def sac_run(tmp_path_factory):
     from relayjax.train import train
 
-    # the tiny preset with the evaluation of tests/test_train_cli.py: shared compiled programs
+    # The tiny preset, but 20k steps, not its 12k: at 12k one of six seeds (0-5) was still
+    # below 5x its untrained return, and seed 0 was too under jax 0.11; at 20k all six learned.
     out = tmp_path_factory.mktemp("sac") / "run"
     return train(
         "inverted_pendulum",
         "sac",
         seeds=2,
-        steps=None,  # the tiny preset's 12000 steps
+        steps=20_000,
         out=out,
         preset="tiny",
         evals=2,

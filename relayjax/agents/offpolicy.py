@@ -447,7 +447,8 @@ def common_presets(env_name: str, preset: str) -> dict[str, Any]:
         }
     if preset == "tiny":
         # for tests and notebooks: compiles and runs in seconds; still learns inverted_pendulum
-        # (SAC keeps the pole up through 200-step evaluation episodes within ~10k steps)
+        # (SAC, seeds 0-5: five of six above 5x their untrained return by 12k steps, all six
+        # by 20k)
         return {
             "num_envs": 8,
             "updates_per_step": 4,
