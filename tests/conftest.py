@@ -89,32 +89,30 @@ def pendulum():
     return make_env("inverted_pendulum")
 
 
-# The slowest files first (their seconds in full cold-cache runs on the 2-core CPU, slow tests
-# included, longest first), so that pytest-xdist's --dist loadfile does not leave one worker
-# alone with a long file at the end. Files not listed follow in their usual order.
+# The slowest files first (seconds per file in a full cold-cache run on the 2-core CPU,
+# 2026-12-24, slow tests included), so that pytest-xdist's --dist loadfile does not leave one
+# worker alone with a long file at the end. Files not listed follow in their usual order.
 _SLOW_FIRST = (
-    "test_external.py",
-    "test_study.py",
-    "test_search.py",
-    "test_notebooks.py",
-    "test_envs.py",
-    "test_sta.py",
-    "test_train_cli.py",
-    "test_atla.py",
-    "test_evaluate.py",
-    "test_bench_search.py",
-    "test_sappo.py",
-    "test_sharding.py",
-    "test_ppo.py",
-    "test_fused.py",
-    "test_sac.py",
-    "test_td3.py",
-    "test_resets.py",
-    "test_zoo.py",
-    "test_analysis.py",
-    "test_xla_cpu.py",
-    "test_bench_physics.py",
-    "test_relay.py",
+    "test_external.py",  # ~500 s
+    "test_search.py",  # ~385 s
+    "test_study.py",  # ~340 s
+    "test_train_cli.py",  # ~250 s
+    "test_sta.py",  # ~230 s
+    "test_sharding.py",  # ~220 s
+    "test_notebooks.py",  # ~210 s
+    "test_sappo.py",  # ~205 s
+    "test_envs.py",  # ~200 s
+    "test_fused.py",  # ~190 s
+    "test_atla.py",  # ~180 s
+    "test_sac.py",  # ~175 s
+    "test_ppo.py",  # ~175 s
+    "test_evaluate.py",  # ~165 s
+    "test_resets.py",  # ~155 s
+    "test_td3.py",  # ~150 s
+    "test_zoo.py",  # ~135 s
+    "test_relay.py",  # ~120 s
+    "test_bad_inputs.py",  # ~110 s
+    "test_health.py",  # ~100 s
 )
 
 
