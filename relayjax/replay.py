@@ -76,6 +76,73 @@ def sample(state: ReplayState, key: jax.Array, shape: int | tuple[int, ...]) -> 
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
 
+class Staged(NamedTuple):
+    """Rows added during one jitted chunk, held apart from the buffer until `commit`.
+
+    Why: a chunk that writes the buffer and samples it in the same scan iteration makes XLA
+    copy the whole buffer every iteration when one row is added at a time (the paper preset:
+    one env, one update per step). XLA turns that one-row scatter into a dynamic-update-slice,
+    fuses it into the sampling gather, and can then no longer write in place; a 1M-row buffer
+    made an iteration about 3x slower than a 10k-row one. With the new rows staged, the buffer
+    is only read inside the scan and written once, in place, after it. The samples are the
+    rows that `add` then `sample` would give, bit for bit.
+    """
+
+    rows: Any  # leaves [R, ...]: the chunk's rows, in the order added
+    count: jax.Array  # int32 []: rows staged so far (<= R)
+
+
+def stage(state: ReplayState, rows_per_chunk: int) -> Staged:
+    """An empty staging area for up to `rows_per_chunk` rows (<= the buffer's capacity)."""
+    if not 1 <= rows_per_chunk <= state.capacity:
+        raise ValueError(
+            f"rows_per_chunk must be in [1, capacity {state.capacity}], got {rows_per_chunk}"
+        )
+    rows = jax.tree.map(lambda b: jnp.zeros((rows_per_chunk,) + b.shape[1:], b.dtype), state.data)
+    return Staged(rows, jnp.zeros((), jnp.int32))
+
+
+def stage_add(staged: Staged, rows: Any) -> Staged:
+    """Stage `rows` (leaves [n, ...]) after the ones already staged."""
+    rows = jax.tree.map(lambda s, x: x.astype(s.dtype), staged.rows, rows)
+    n = int(jax.tree.leaves(rows)[0].shape[0])
+    data = jax.tree.map(
+        lambda s, x: jax.lax.dynamic_update_slice_in_dim(s, x, staged.count, 0), staged.rows, rows
+    )
+    return Staged(data, staged.count + n)
+
+
+def staged_size(state: ReplayState, staged: Staged) -> jax.Array:
+    """The size `state` would have with the staged rows added."""
+    return jnp.minimum(state.size + staged.count, state.capacity)
+
+
+def staged_sample(
+    state: ReplayState, staged: Staged, key: jax.Array, shape: int | tuple[int, ...]
+) -> Any:
+    """`sample(add(state, staged rows), key, shape)` without writing `state`: a sampled row is a
+    staged one when its ring offset from `state.pos` is below the staged count."""
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    cap = state.capacity
+    r = int(jax.tree.leaves(staged.rows)[0].shape[0])
+    idx = jax.random.randint(key, shape, 0, jnp.maximum(staged_size(state, staged), 1))
+    offset = (idx - state.pos) % cap
+    fresh = offset < staged.count
+    fresh_idx = jnp.minimum(offset, r - 1)
+
+    def pick(buf: jax.Array, new: jax.Array) -> jax.Array:
+        mask = fresh.reshape(fresh.shape + (1,) * (buf.ndim - 1))
+        return jnp.where(mask, new[fresh_idx], buf[idx])
+
+    return jax.tree.map(pick, state.data, staged.rows)
+
+
+def commit(state: ReplayState, staged: Staged) -> ReplayState:
+    """`state` with all R staged rows added (the staging area must be full: a chunk stages
+    the same number of rows every iteration, so that its size is static)."""
+    return add(state, staged.rows)
+
+
 def nbytes(state: Any) -> int:
     """Bytes taken by the buffer's rows, or by any pytree's leaves (works on arrays and on
     ShapeDtypeStructs)."""

@@ -77,3 +77,36 @@ def test_nbytes_and_is_replay():
     assert replay.nbytes(jax.eval_shape(lambda: buf)) == replay.nbytes(buf)
     found = jax.tree.leaves({"a": 1, "b": buf}, is_leaf=replay.is_replay)
     assert sum(replay.is_replay(x) for x in found) == 1
+
+
+@pytest.mark.parametrize("n, chunks, cap", [(1, 9, 7), (3, 5, 7), (2, 4, 4)])
+def test_staged_rows_sample_as_if_added(n, chunks, cap):
+    """A chunk that stages its rows samples exactly what add-then-sample gives, through the
+    ring's wrap-around, and its commit leaves the buffer that the adds would have."""
+    per_chunk = 2  # iterations per chunk, n rows each
+    direct = replay.init(_example(), capacity=cap)
+    staged_buf = replay.init(_example(), capacity=cap)
+    key = jax.random.PRNGKey(3)
+    start = 0
+    for _ in range(chunks):
+        stg = replay.stage(staged_buf, per_chunk * n)
+        for _ in range(per_chunk):
+            key, k = jax.random.split(key)
+            rows = _rows(start, n)
+            start += n
+            direct = replay.add(direct, rows)
+            stg = replay.stage_add(stg, rows)
+            want = replay.sample(direct, k, (3, 11))
+            got = replay.staged_sample(staged_buf, stg, k, (3, 11))
+            assert int(replay.staged_size(staged_buf, stg)) == int(direct.size)
+            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+                np.testing.assert_array_equal(x, y)
+        staged_buf = replay.commit(staged_buf, stg)
+        for x, y in zip(jax.tree.leaves(staged_buf), jax.tree.leaves(direct), strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert start > cap  # the ring wrapped
+
+
+def test_stage_rejects_a_chunk_larger_than_the_buffer():
+    with pytest.raises(ValueError, match="capacity 4"):
+        replay.stage(replay.init(_example(), capacity=4), 5)

@@ -3,6 +3,7 @@
 import dataclasses
 import functools
 import math
+import re
 from functools import partial
 
 import jax
@@ -269,3 +270,26 @@ def test_paper_preset_is_spinning_up_point_by_point():
         "total_steps": 3_000_000,
     }
     assert {k: getattr(cfg, k) for k in spinning_up} == spinning_up
+
+
+@pytest.mark.slow
+def test_a_one_env_chunk_writes_the_replay_in_place():
+    """With one env per seed (the paper preset) the chunk's program must not copy the replay
+    buffer: XLA used to copy it every iteration (replay.Staged says why), which made a 1M-row
+    buffer about 3x slower per iteration than a 10k-row one. An odd capacity makes the buffer's
+    arrays the only ones of that length."""
+    from relayjax.train.population import build_population
+    from relayjax.train.spec import make_spec
+
+    cap = 54_321
+    spec = make_spec(
+        "inverted_pendulum",
+        "sac",
+        preset="paper",
+        overrides={"buffer_size": cap, "chunk_iters": 10, "hidden": (8, 8)},
+    )
+    pop = build_population(spec)
+    text = pop.chunk.lower(pop.init(pop.keys)).compile().as_text()
+    buffer_copies = re.findall(rf"\[1,{cap}[,\]][^=]*\}} copy\(", text)
+    assert len(re.findall(rf"\[1,{cap}[,\]]", text)) > 0  # the pattern sees the buffer at all
+    assert buffer_copies == []

@@ -291,11 +291,20 @@ class OffPolicyAgent:
         env_state = resets.refresh_d0(env, state.rollout.env, k_d0)
         state = state.replace(key=key, rollout=state.rollout._replace(env=env_state))
 
-        def body(st: OffPolicyState, k: jax.Array):
-            return self._iteration(cfg, env, source, st, k)
+        # The chunk's new rows are staged and written once after the scan (replay.Staged says
+        # why); a chunk of more rows than the buffer holds writes them as it goes.
+        rows = cfg.chunk_iters * cfg.num_envs
+        staged = replay.stage(state.replay, rows) if rows <= cfg.buffer_size else None
+
+        def body(carry: tuple[OffPolicyState, Any], k: jax.Array):
+            st, stg = carry
+            st, stg, out = self._iteration(cfg, env, source, st, stg, k)
+            return (st, stg), out
 
         keys = jax.random.split(k_iters, cfg.chunk_iters)
-        state, (stats, upd, ready) = jax.lax.scan(body, state, keys)
+        (state, staged), (stats, upd, ready) = jax.lax.scan(body, (state, staged), keys)
+        if staged is not None:
+            state = state.replace(replay=replay.commit(state.replay, staged))
         metrics = {k: jnp.sum(v) for k, v in stats.items()}
         metrics.update({k: masked_mean(v, ready) for k, v in upd.items()})
         metrics["update_iters"] = jnp.sum(ready.astype(jnp.float32))
@@ -306,7 +315,13 @@ class OffPolicyAgent:
         return state, metrics
 
     def _iteration(
-        self, cfg: Any, env: Env, source: ResetSource, st: OffPolicyState, key: jax.Array
+        self,
+        cfg: Any,
+        env: Env,
+        source: ResetSource,
+        st: OffPolicyState,
+        staged: replay.Staged | None,
+        key: jax.Array,
     ):
         k_col, k_sample, k_upd = jax.random.split(key, 3)
         learner_fns = self.learner
@@ -324,23 +339,29 @@ class OffPolicyAgent:
         normalizer = st.normalizer
         if cfg.normalize_obs:
             normalizer = networks.normalizer_update(normalizer, trans.obs)
-        buf = replay.add(st.replay, transition_rows(trans))
-        ready = buf.size >= max(int(cfg.learning_starts), 1)
-        upd_norm = normalizer if cfg.normalize_obs else None
+        shape = (cfg.updates_per_step, cfg.batch_size)
+        buf = st.replay
+        if staged is None:
+            buf = replay.add(buf, transition_rows(trans))
+            size, batches = buf.size, replay.sample(buf, k_sample, shape)
+        else:
+            staged = replay.stage_add(staged, transition_rows(trans))
+            size = replay.staged_size(buf, staged)
+            batches = replay.staged_sample(buf, staged, k_sample, shape)
+        ready = size >= max(int(cfg.learning_starts), 1)
+        batches = normalize_batch(normalizer if cfg.normalize_obs else None, batches)
 
-        def do_update(learner: Any):
-            batches = replay.sample(buf, k_sample, (cfg.updates_per_step, cfg.batch_size))
-            batches = normalize_batch(upd_norm, batches)
+        def do_update(learner: Any, batches: Batch):
             return learner_fns.update(cfg, learner, batches, k_upd, st.grad_steps)
 
-        out_shape = jax.eval_shape(do_update, st.learner)
+        out_shape = jax.eval_shape(do_update, st.learner, batches)
 
-        def skip(learner: Any):
+        def skip(learner: Any, batches: Batch):
             return learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape[1])
 
         # Under vmap over seeds this cond becomes a select (both branches run); that only
         # wastes the compute of the first learning_starts rows.
-        learner, upd = jax.lax.cond(ready, do_update, skip, st.learner)
+        learner, upd = jax.lax.cond(ready, do_update, skip, st.learner, batches)
         new = OffPolicyState(
             learner=learner,
             normalizer=normalizer,
@@ -351,7 +372,7 @@ class OffPolicyAgent:
             grad_steps=st.grad_steps + jnp.where(ready, cfg.updates_per_step, 0),
             action_size=st.action_size,
         )
-        return new, (episode_stats(trans), upd, ready)
+        return new, staged, (episode_stats(trans), upd, ready)
 
     # -- export
     def export(self, cfg: Any, env: Env, state: OffPolicyState) -> ExportParts:
