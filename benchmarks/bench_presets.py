@@ -1,0 +1,171 @@
+"""Training presets at equal wall time: the return and the falls each reaches in the same seconds.
+
+    python benchmarks/bench_presets.py --env walker2d --presets default paper \\
+        --eval-every 50000 5000 --budget-s 400 --out $OUT/presets.json
+
+Which preset gives steadier agents for the GPU time we have? For each preset this starts one
+`python -m relayjax.train` process (a population of --seeds seeds), all at once on the same
+device, each stopped by `--budget-s` (compilation included, as a user pays it). Each run
+evaluates its seeds every --eval-every env steps (--eval-episodes deterministic episodes from
+d0 per seed), and this reads every run's metrics.jsonl: per evaluation, the wall time, the env
+steps per seed, the mean and std over seeds of the return and the failure (fall) rate pooled
+over all episodes. The runs share the device, so each one's speed is what it gets beside the
+others; the comparison is fair between them, not against a run alone.
+
+Environment for the children: XLA_PYTHON_CLIENT_PREALLOCATE=false (so that the runs can share
+a GPU's memory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import device_info, print_table, write_json  # noqa: E402
+
+from relayjax.agents import get_agent  # noqa: E402
+from relayjax.train import read_metrics  # noqa: E402
+
+EXIT_STOPPED = 3  # relayjax.train's exit code for a --budget-s stop
+
+
+def split_run(run: str) -> tuple[str, list[str]]:
+    """'paper' -> ('paper', []); 'paper:num_envs=128,updates_per_step=128' -> the preset and
+    its config overrides."""
+    preset, _, rest = run.partition(":")
+    return preset, [kv for kv in rest.split(",") if kv]
+
+
+def train_cmd(a: argparse.Namespace, run: str, every: int, out: Path) -> list[str]:
+    preset, sets = split_run(run)
+    steps = int(get_agent(a.algo).default_config(a.env, preset).total_steps)
+    cmd = [sys.executable, "-m", "relayjax.train", "--env", a.env, "--algo", a.algo]
+    cmd += ["--preset", preset, "--seeds", str(a.seeds), "--steps", str(steps)]
+    cmd += ["--evals", str(max(1, steps // every)), "--eval-episodes", str(a.eval_episodes)]
+    cmd += ["--budget-s", str(a.budget_s), "--checkpoint-minutes", "1000"]
+    cmd += ["--no-tensorboard", "--quiet", "--out", str(out)]
+    for kv in [*sets, *(a.set or ())]:
+        cmd += ["--set", kv]
+    return cmd
+
+
+def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
+    """One row per evaluation that every seed reached: its wall time (s), env steps per seed,
+    return (mean and std over seeds) and failure rate (mean over seeds)."""
+    by_step: dict[int, list[dict[str, Any]]] = {}
+    for r in read_metrics(run_dir):
+        if r.get("eval_return") is not None:
+            by_step.setdefault(int(r["step"]), []).append(r)
+    rows = []
+    for step in sorted(by_step):
+        rs = by_step[step]
+        if len(rs) < seeds:
+            continue
+        ret = [float(r["eval_return"]) for r in rs]
+        rows.append(
+            {
+                "env_steps": step,
+                # the evaluation before training has no wall time: 0
+                "wall_s": max(float(r.get("wall_s", 0.0)) for r in rs),
+                "return": statistics.mean(ret),
+                "return_std": statistics.pstdev(ret),
+                "failure_rate": statistics.mean(float(r["eval_failure_rate"]) for r in rs),
+            }
+        )
+    return rows
+
+
+def steps_per_s(run_dir: Path) -> float:
+    """Env steps per second per seed between the run's first and last training chunk."""
+    chunks = {
+        int(r["chunk"]): (int(r["step"]), float(r["wall_s"]))
+        for r in read_metrics(run_dir)
+        if r.get("chunk") is not None and r.get("wall_s") is not None
+    }
+    if len(chunks) < 2:
+        return float("nan")
+    (s0, w0), (s1, w1) = chunks[min(chunks)], chunks[max(chunks)]
+    return (s1 - s0) / (w1 - w0)
+
+
+def run_presets(a: argparse.Namespace, root: Path) -> list[dict[str, Any]]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    dirs = {p: root / f"run{i}" for i, p in enumerate(a.presets)}
+    logs = {p: open(dirs[p].with_suffix(".log"), "w") for p in a.presets}  # noqa: SIM115
+    try:
+        every = dict(zip(a.presets, a.eval_every, strict=True))
+        procs = {
+            p: subprocess.Popen(
+                train_cmd(a, p, every[p], dirs[p]), env=env, stdout=logs[p], stderr=logs[p]
+            )
+            for p in a.presets
+        }
+        codes = {p: proc.wait() for p, proc in procs.items()}
+    finally:
+        for f in logs.values():
+            f.close()
+    bad = {p: c for p, c in codes.items() if c not in (0, EXIT_STOPPED)}
+    if bad:
+        tails = "\n".join(dirs[p].with_suffix(".log").read_text()[-2000:] for p in bad)
+        raise RuntimeError(f"training failed with exit codes {bad}\n{tails}")
+    return [
+        {
+            "preset": p,
+            "finished": codes[p] == 0,
+            "steps_per_s_per_seed": steps_per_s(dirs[p]),
+            "evaluations": evaluations(dirs[p], a.seeds),
+        }
+        for p in a.presets
+    ]
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="walker2d")
+    p.add_argument("--algo", default="sac")
+    p.add_argument(
+        "--presets",
+        nargs="+",
+        default=["default", "paper"],
+        help="runs: PRESET or PRESET:KEY=VALUE,... (that run's config overrides)",
+    )
+    p.add_argument(
+        "--eval-every", nargs="+", type=int, default=[50_000, 5_000], help="env steps, per preset"
+    )
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per seed")
+    p.add_argument("--budget-s", type=float, default=400.0, help="wall time of every run")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, all runs")
+    p.add_argument("--runs", default=None, help="folder for the runs (default: a temp dir)")
+    p.add_argument("--out", default=None, help="JSON file for the results")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    if len(a.eval_every) != len(a.presets):
+        raise SystemExit(f"--eval-every needs one value per preset ({len(a.presets)})")
+    info = device_info()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(a.runs or tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        rows = run_presets(a, root)
+    for r in rows:
+        print(f"\n{r['preset']}: {r['steps_per_s_per_seed']:.0f} env steps/s per seed")
+        cols = ["wall_s", "env_steps", "return", "return_std", "failure_rate"]
+        print_table(r["evaluations"], cols)
+    payload = {**info, "command": " ".join(sys.argv), "env": a.env, "algo": a.algo}
+    payload.update(seeds=a.seeds, eval_episodes=a.eval_episodes, budget_s=a.budget_s, runs=rows)
+    write_json(a.out, payload)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
