@@ -50,9 +50,13 @@ def host_device() -> jax.Device | None:
 
 class HostEval:
     """Evaluations of exported policies on `device` (the host CPU), one at a time, in a
-    background thread. The thread is a daemon: an evaluation abandoned by `close(wait=False)`
-    (a run stopped by its budget, say) does not hold the process's exit, as an executor's
-    worker would until the episodes end."""
+    background thread.
+
+    The thread is not a daemon: the process's exit waits for an evaluation abandoned by
+    `close(wait=False)` (a run stopped by an error, say) to end, at most one evaluation's
+    time. A daemon thread would be killed where the interpreter exit finds it, and when that
+    is inside JAX's C++ code the process aborts (SIGABRT, "FATAL: exception not rethrown")
+    instead of exiting with its own code."""
 
     def __init__(self, device: jax.Device):
         self.device = device
@@ -88,7 +92,7 @@ class HostEval:
             except BaseException as e:  # raised in the caller by `collect`
                 future.set_exception(e)
 
-        threading.Thread(target=work, name="relayjax-eval", daemon=True).start()
+        threading.Thread(target=work, name="relayjax-eval", daemon=False).start()
         self._pending = (future, tag)
 
     def collect(self, wait: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
@@ -104,8 +108,8 @@ class HostEval:
 
     def close(self, wait: bool = True) -> None:
         """Forget the evaluation in flight; with `wait`, first wait for it to end (its result or
-        error is dropped). Without `wait` it is abandoned: its daemon thread plays on until the
-        episodes end or the process exits, whichever comes first."""
+        error is dropped). Without `wait` it is abandoned: its thread plays on until the
+        episodes end, and the process's exit waits for that (see the class)."""
         pending, self._pending = self._pending, None
         if wait and pending is not None:
             concurrent.futures.wait([pending[0]])

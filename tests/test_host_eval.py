@@ -4,7 +4,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import jax
 import jax.numpy as jnp
@@ -50,20 +49,34 @@ def test_an_evaluation_runs_on_the_host_and_comes_back_with_its_tag():
     ev.close()
 
 
-def test_an_abandoned_evaluation_does_not_hold_the_process_exit():
-    # a child submits an evaluation that would play for a minute, abandons it, and exits: with
-    # an executor's worker thread the exit waited for the minute
+def test_an_abandoned_evaluation_ends_before_the_process_exits_cleanly(tmp_path):
+    # a child submits an evaluation (JAX work after a pause, then a mark in a file), abandons
+    # it, and exits. A daemon thread was killed where the interpreter's exit found it, and
+    # inside JAX that aborted the process (SIGABRT) about one exit in six; the exit now waits
+    # for the evaluation to end
+    mark = tmp_path / "played"
     child = textwrap.dedent(
-        """
-        import time
+        f"""
+        import pathlib, time
+        import jax.numpy as jnp
         from relayjax import host_eval
+
+        def program(*args):
+            time.sleep(2)
+            out = jnp.ones(3).sum()
+            pathlib.Path({str(mark)!r}).write_text("done")
+            return out
+
         ev = host_eval.HostEval(host_eval.host_device())
-        ev.submit(lambda *a: time.sleep(60), {}, 0.0, [0], {})
+        ev.submit(program, {{}}, 0.0, [0], {{}})
         ev.close(wait=False)
         print("closed", flush=True)
         """
     )
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and "closed" in out.stdout, out.stderr
-    assert time.perf_counter() - t0 < 40  # import jax and go: seconds, not the minute
+    for _ in range(3):
+        mark.unlink(missing_ok=True)
+        out = subprocess.run(
+            [sys.executable, "-c", child], capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0 and "closed" in out.stdout, out.stderr
+        assert mark.read_text() == "done"

@@ -197,13 +197,15 @@ def relay_placements(mesh: jax.sharding.Mesh) -> tuple[Any, Any]:
 def compile_in_background(
     name: str, jitted: Any, *args: Any, lower_here: bool = False, **statics: Any
 ) -> Future:
-    """XLA-compile `jitted` at these (abstract or concrete) arguments on a daemon thread; the
-    program lands in jax's in-memory cache, so a later call with the same signature runs at once.
+    """XLA-compile `jitted` at these (abstract or concrete) arguments on a thread; the program
+    lands in jax's in-memory cache, so a later call with the same signature runs at once.
     The XLA compile releases the GIL, so it overlaps the caller's own compiles and device work;
     the trace and lowering before it are Python and hold the GIL, so programs traced on several
     threads at once take turns. `lower_here` traces and lowers on the calling thread before the
     thread starts: a program on the critical path then reaches its XLA compile first. The
-    Future's result is the `time.perf_counter()` at which the compile finished."""
+    Future's result is the `time.perf_counter()` at which the compile finished. The thread is
+    not a daemon: a process that exits (an error, a budget stop) first lets the compile end,
+    since a daemon thread killed inside XLA at the interpreter's exit aborts the process."""
     fut: Future = Future()
     lowered = None
     if lower_here:
@@ -220,5 +222,5 @@ def compile_in_background(
         except BaseException as e:  # handed to the waiting caller
             fut.set_exception(e)
 
-    threading.Thread(target=work, name=name, daemon=True).start()
+    threading.Thread(target=work, name=name, daemon=False).start()
     return fut
