@@ -28,12 +28,12 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_jobs import steady_rate  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
 
 from relayjax.agents import get_agent  # noqa: E402
 from relayjax.train import read_metrics  # noqa: E402
-
-EXIT_STOPPED = 3  # relayjax.train's exit code for a --budget-s stop
+from relayjax.train.stopping import EXIT_STOPPED  # noqa: E402
 
 
 def split_run(run: str) -> tuple[str, list[str]]:
@@ -83,16 +83,12 @@ def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
 
 
 def steps_per_s(run_dir: Path) -> float:
-    """Env steps per second per seed between the run's first and last training chunk."""
-    chunks = {
-        int(r["chunk"]): (int(r["step"]), float(r["wall_s"]))
-        for r in read_metrics(run_dir)
-        if r.get("chunk") is not None and r.get("wall_s") is not None
-    }
-    if len(chunks) < 2:
+    """Env steps per second per seed between the run's first and last training chunk
+    (`bench_jobs.steady_rate`); nan for a run stopped before its second chunk."""
+    try:
+        return steady_rate(run_dir, seeds=1)["steps_per_s"]
+    except ValueError:
         return float("nan")
-    (s0, w0), (s1, w1) = chunks[min(chunks)], chunks[max(chunks)]
-    return (s1 - s0) / (w1 - w0)
 
 
 def run_presets(a: argparse.Namespace, root: Path) -> list[dict[str, Any]]:

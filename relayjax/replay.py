@@ -71,9 +71,14 @@ def sample(state: ReplayState, key: jax.Array, shape: int | tuple[int, ...]) -> 
     On an empty buffer this returns copies of row 0 (zeros): callers gate their updates on
     `state.size`, as the off-policy trainers do.
     """
-    shape = (shape,) if isinstance(shape, int) else tuple(shape)
-    idx = jax.random.randint(key, shape, 0, jnp.maximum(state.size, 1))
+    idx = _sample_rows(key, shape, state.size)
     return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def _sample_rows(key: jax.Array, shape: int | tuple[int, ...], size: jax.Array) -> jax.Array:
+    """Row indices uniform in [0, size) (row 0 on an empty buffer), int32 [*shape]."""
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    return jax.random.randint(key, shape, 0, jnp.maximum(size, 1))
 
 
 class Staged(NamedTuple):
@@ -122,10 +127,9 @@ def staged_sample(
 ) -> Any:
     """`sample(add(state, staged rows), key, shape)` without writing `state`: a sampled row is a
     staged one when its ring offset from `state.pos` is below the staged count."""
-    shape = (shape,) if isinstance(shape, int) else tuple(shape)
     cap = state.capacity
     r = int(jax.tree.leaves(staged.rows)[0].shape[0])
-    idx = jax.random.randint(key, shape, 0, jnp.maximum(staged_size(state, staged), 1))
+    idx = _sample_rows(key, shape, staged_size(state, staged))
     offset = (idx - state.pos) % cap
     fresh = offset < staged.count
     fresh_idx = jnp.minimum(offset, r - 1)
@@ -137,10 +141,33 @@ def staged_sample(
     return jax.tree.map(pick, state.data, staged.rows)
 
 
-def commit(state: ReplayState, staged: Staged) -> ReplayState:
+def stage_or_none(state: ReplayState, rows_per_chunk: int) -> Staged | None:
+    """`stage`, or None where the chunk adds more rows than the buffer holds (its rows would
+    overwrite each other): `add_and_sample` and `commit` then write the buffer as they go."""
+    return stage(state, rows_per_chunk) if rows_per_chunk <= state.capacity else None
+
+
+def add_and_sample(
+    state: ReplayState,
+    staged: Staged | None,
+    rows: Any,
+    key: jax.Array,
+    shape: int | tuple[int, ...],
+) -> tuple[ReplayState, Staged | None, jax.Array, Any]:
+    """Add `rows` and sample `shape` rows from the result, staged (`staged`, the buffer
+    untouched until `commit`) or written at once (`staged` None). Returns the buffer, the
+    staging area, the size with the rows added, and the sample; the same in either case."""
+    if staged is None:
+        state = add(state, rows)
+        return state, None, state.size, sample(state, key, shape)
+    staged = stage_add(staged, rows)
+    return state, staged, staged_size(state, staged), staged_sample(state, staged, key, shape)
+
+
+def commit(state: ReplayState, staged: Staged | None) -> ReplayState:
     """`state` with all R staged rows added (the staging area must be full: a chunk stages
-    the same number of rows every iteration, so that its size is static)."""
-    return add(state, staged.rows)
+    the same number of rows every iteration, so that its size is static); None: `state`."""
+    return state if staged is None else add(state, staged.rows)
 
 
 def nbytes(state: Any) -> int:

@@ -293,8 +293,7 @@ class OffPolicyAgent:
 
         # The chunk's new rows are staged and written once after the scan (replay.Staged says
         # why); a chunk of more rows than the buffer holds writes them as it goes.
-        rows = cfg.chunk_iters * cfg.num_envs
-        staged = replay.stage(state.replay, rows) if rows <= cfg.buffer_size else None
+        staged = replay.stage_or_none(state.replay, cfg.chunk_iters * cfg.num_envs)
 
         def body(carry: tuple[OffPolicyState, Any], k: jax.Array):
             st, stg = carry
@@ -303,8 +302,7 @@ class OffPolicyAgent:
 
         keys = jax.random.split(k_iters, cfg.chunk_iters)
         (state, staged), (stats, upd, ready) = jax.lax.scan(body, (state, staged), keys)
-        if staged is not None:
-            state = state.replace(replay=replay.commit(state.replay, staged))
+        state = state.replace(replay=replay.commit(state.replay, staged))
         metrics = {k: jnp.sum(v) for k, v in stats.items()}
         metrics.update({k: masked_mean(v, ready) for k, v in upd.items()})
         metrics["update_iters"] = jnp.sum(ready.astype(jnp.float32))
@@ -339,15 +337,13 @@ class OffPolicyAgent:
         normalizer = st.normalizer
         if cfg.normalize_obs:
             normalizer = networks.normalizer_update(normalizer, trans.obs)
-        shape = (cfg.updates_per_step, cfg.batch_size)
-        buf = st.replay
-        if staged is None:
-            buf = replay.add(buf, transition_rows(trans))
-            size, batches = buf.size, replay.sample(buf, k_sample, shape)
-        else:
-            staged = replay.stage_add(staged, transition_rows(trans))
-            size = replay.staged_size(buf, staged)
-            batches = replay.staged_sample(buf, staged, k_sample, shape)
+        buf, staged, size, batches = replay.add_and_sample(
+            st.replay,
+            staged,
+            transition_rows(trans),
+            k_sample,
+            (cfg.updates_per_step, cfg.batch_size),
+        )
         ready = size >= max(int(cfg.learning_starts), 1)
         batches = normalize_batch(normalizer if cfg.normalize_obs else None, batches)
 
