@@ -57,37 +57,17 @@ from common import (  # noqa: E402
     write_json,
 )
 
+from relayjax import physics  # noqa: E402
 from relayjax.envs import PAPER_ENVS, make_env  # noqa: E402
-
-OPT_FIELDS = ("timestep", "iterations", "ls_iterations", "solver", "disableflags", "cone")
 
 
 def physics_model(name: str) -> tuple[mujoco.MjModel, int]:
     """The env's MuJoCo model with brax's solver options, and its frame skip."""
     brax_env = make_env(name).brax_env
-    sys_ = brax_env.sys
-    m = sys_.mj_model.__copy__()
-    for f in OPT_FIELDS:
-        setattr(
-            m.opt, f, int(getattr(sys_.opt, f)) if f != "timestep" else float(sys_.opt.timestep)
-        )
-    return m, int(brax_env._n_frames)
+    return physics.mj_model(brax_env), int(brax_env._n_frames)
 
 
-def contact_bounds(m: mujoco.MjModel, steps: int = 2000, seed: int = 0) -> tuple[int, int]:
-    """(contacts, constraints) per world with room to spare, from a CPU rollout of random
-    controls that restarts when the model blows up."""
-    rng = np.random.default_rng(seed)
-    d = mujoco.MjData(m)
-    lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
-    ncon = nefc = 0
-    for _ in range(steps):
-        d.ctrl[:] = rng.uniform(lo, hi)
-        mujoco.mj_step(m, d)
-        if not np.all(np.isfinite(d.qpos)):
-            mujoco.mj_resetData(m, d)
-        ncon, nefc = max(ncon, d.ncon), max(nefc, d.nefc)
-    return 2 * ncon + 8, 2 * nefc + 32
+contact_bounds = physics.contact_bounds
 
 
 def start_data(m: mujoco.MjModel, mx: Any, n: int, bounds: tuple[int, int], key: jax.Array):
@@ -124,13 +104,8 @@ def rollout(mx: Any, m: mujoco.MjModel, steps: int):
 
 
 def put_model(m: mujoco.MjModel, impl: str) -> Any:
-    """mjx.put_model, with Warp's overflow prints off: brax's 1-iteration Newton solver
-    (Ant, Humanoid) reaches its iteration limit at every step by design, and Warp would print
-    that from every step of every world."""
-    mx = mjx.put_model(m, impl=impl)
-    if impl == "warp":
-        mx = mx.replace(opt=mx.opt.replace(_impl=mx.opt._impl.replace(warn_overflow=0)))
-    return mx
+    """mjx.put_model; Warp's with its overflow prints off (relayjax.physics.put_warp_model)."""
+    return physics.put_warp_model(m) if impl == "warp" else mjx.put_model(m, impl=impl)
 
 
 def program(impl: str, n: int, steps: int, bounds, m) -> tuple[Any, Any, Any]:

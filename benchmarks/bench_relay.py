@@ -329,6 +329,7 @@ def main(argv=None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "quick": args.quick,
         "max_batch": args.max_batch,
+        "physics": env.physics,
     }
     if args.generate_option:
         info["generate_compiler_options"] = use_generate_options(dict(args.generate_option))

@@ -31,6 +31,8 @@ def device_info() -> dict[str, Any]:
         "jax": jax.__version__,
         "host": platform.node(),
         "date": datetime.date.today().isoformat(),
+        # what envs made by name step (relayjax.physics): $RELAYJAX_PHYSICS, else jax
+        "physics": os.environ.get("RELAYJAX_PHYSICS") or "jax",
     }
     try:
         import mujoco

@@ -54,6 +54,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from relayjax import physics as physics_impl
+
 # mujoco.mjx prints a line when its optional warp backend is missing, and brax warns on every
 # model load that its own pipelines are unmaintained (we use MJX, which is): keep both quiet.
 warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
@@ -156,6 +158,10 @@ class Env:
     brax_env: Any = dataclasses.field(compare=False, hash=False, repr=False)
     episode_length: int = EPISODE_LENGTH
     options: tuple[tuple[str, Any], ...] = ()  # constructor kwargs, part of the identity
+    physics: str = "jax"  # relayjax.physics.PHYSICS: MJX's JAX implementation or MuJoCo Warp
+    worlds: int = 0  # on Warp, the most worlds one vectorised call steps (0 on JAX)
+    # on Warp, the non-zero Warp fields of a reset state, that a restore starts from
+    warp_template: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
 
     @functools.cached_property
     def obs_size(self) -> int:
@@ -212,7 +218,10 @@ class Env:
         free-joint envs (measured 1.2e-7 on Humanoid), which Humanoid and Ant amplify into
         visibly different trajectories within 25 steps; it would also compile a whole forward
         pass into every program that restores."""
-        blank = jax.tree.map(lambda v: jnp.zeros(v.shape, v.dtype), self._state_shapes)
+        if self.physics == "warp":
+            blank = physics_impl.blank_state(self._state_shapes, self.warp_template)
+        else:
+            blank = jax.tree.map(lambda v: jnp.zeros(v.shape, v.dtype), self._state_shapes)
         return restore_into(blank, snap)
 
     def snapshot_spec(self) -> Snapshot:
@@ -257,20 +266,42 @@ _ENV_KWARGS: dict[str, dict[str, Any]] = {
 }
 
 
-def make_env(name: str, episode_length: int = EPISODE_LENGTH, **kwargs: Any) -> Env:
-    """The MJX environment `name` (one of ENV_NAMES). Extra kwargs go to the brax constructor."""
+def make_env(
+    name: str,
+    episode_length: int = EPISODE_LENGTH,
+    physics: str | None = None,
+    worlds: int | None = None,
+    **kwargs: Any,
+) -> Env:
+    """The MJX environment `name` (one of ENV_NAMES). Extra kwargs go to the brax constructor.
+
+    physics: "jax" (MJX's JAX implementation, brax's own) or "warp" (MuJoCo Warp); None takes
+    $RELAYJAX_PHYSICS, else "jax" (see `relayjax.physics`). worlds: Warp's capacity, the most
+    worlds one vectorised call may step; None takes $RELAYJAX_WARP_WORLDS, else 16384.
+    """
     if name not in ENV_NAMES:
         raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
     if episode_length < 1:
         raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+    physics = physics_impl.resolve(physics)
     options = {**_ENV_KWARGS[name], **kwargs}
     brax_env = brax_envs.get_environment(name, backend="mjx", **options)
-    return Env(
+    capacity = 0
+    if physics == "warp":
+        capacity = physics_impl.resolve_worlds(worlds)
+        brax_env = physics_impl.warp_env(brax_env, capacity)
+    env = Env(
         name=name,
         brax_env=brax_env,
         episode_length=episode_length,
         options=tuple(sorted(options.items())),
+        physics=physics,
+        worlds=capacity,
     )
+    if physics == "warp":
+        template = physics_impl.warp_template(_reset(env, jax.random.PRNGKey(0)))
+        env = dataclasses.replace(env, warp_template=template)
+    return env
 
 
 def random_policy(action_size: int) -> Callable[[jax.Array, jax.Array], jax.Array]:

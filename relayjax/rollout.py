@@ -263,8 +263,11 @@ def play_policies(
     stepping stops when the last of them has ended: a vmapped `lax.cond` runs both branches.
     """
     s, e = keys.shape[0], int(num_episodes)
-    start = jax.vmap(lambda k: jax.vmap(env.reset)(jax.random.split(k, e)))(keys)  # [S, E]
-    flat = jax.tree.map(lambda x: x.reshape((s * e,) + x.shape[2:]), start)
+    # one vmap over the S x E starts' keys, not a vmap of vmaps whose states are then reshaped:
+    # the same states, and Warp's data (whose contact buffers are shared by all worlds of a call,
+    # not batched) cannot be reshaped leaf by leaf
+    flat_keys = jax.vmap(lambda k: jax.random.split(k, e))(keys).reshape((s * e,) + keys.shape[1:])
+    flat = jax.vmap(env.reset)(flat_keys)
 
     def act_flat(obs: jax.Array) -> jax.Array:
         a = act(obs.reshape((s, e) + obs.shape[1:]))

@@ -375,6 +375,12 @@ def search(
 ) -> SearchResult:
     """Search near `seeds` [N] (numpy or jax Snapshot) for states where `test` fails within L
     steps and `reference` survives them, by `config.method` (see the module docstring)."""
+    if config.method == "grad" and env.physics != "jax":
+        raise ValueError(
+            f"method grad differentiates through MJX's JAX physics, and this env steps "
+            f"{env.physics!r}: use physics jax (--physics jax or RELAYJAX_PHYSICS=jax), or "
+            "method cem"
+        )
     t0 = time.perf_counter()
     cfg, L = config, config.length
     n, a_size = len(seeds), env.action_size

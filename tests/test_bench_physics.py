@@ -85,3 +85,12 @@ def test_rows_of_another_device_are_refused(tmp_path):
     out.write_text(json.dumps({"device": "NVIDIA H200", "rows": []}))
     with pytest.raises(ValueError, match="measured on NVIDIA H200"):
         bench_physics.main(["--quick", "--impl", "jax", "--out", str(out)])
+
+
+def test_the_layer_benchmark_names_a_bad_job(tmp_path):
+    import bench_physics_layers
+
+    with pytest.raises(SystemExit, match="bad job 'relay:hopper'"):
+        bench_physics_layers.main(["--jobs", "relay:hopper", "--out", str(tmp_path / "x.json")])
+    with pytest.raises(ValueError, match="bad job 'train:hopper:ppo'"):
+        bench_physics_layers.measure("train:hopper:ppo", "jax", True, tmp_path, 1.0)

@@ -246,7 +246,10 @@ def sample_states(
         res = jax.tree.map(sharding.to_host, res)
         for j in range(len(idx)):
             one = jax.tree.map(lambda x, j=j: x[j], res)
-            out.append(_select_states(one, protocol, stack.names[idx[j]]))
+            states = _select_states(one, protocol, stack.names[idx[j]])
+            # the physics the states were generated on: a replay on the other one differs
+            states.meta["physics"] = env.physics
+            out.append(states)
     return out
 
 

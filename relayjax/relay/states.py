@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -170,6 +171,14 @@ def load_states(path: str | os.PathLike, env: Env | None = None) -> StateSet:
         if meta.get("env") not in (None, env.name):
             raise ValueError(f"{where}: states of env {meta.get('env')!r}, not {env.name!r}")
         check_states(env, snaps, where)
+        made_on = meta.get("physics", "jax")  # files from before the physics option: jax
+        if made_on != env.physics:
+            warnings.warn(
+                f"{where}: states generated on {made_on} physics, read for an env on "
+                f"{env.physics}: their stored reference replay is {made_on}'s (regenerate them "
+                f"on {env.physics} for a reference of its own)",
+                stacklevel=2,
+            )
     return StateSet(
         snapshots=snaps,
         episode=arrays["episode"],

@@ -17,6 +17,7 @@ from relayjax import compile_cache, nonfinite, outputs
 from relayjax.agents import ALGOS, get_agent
 from relayjax.agents.base import PRESETS, check_preset, replace_config
 from relayjax.envs import ENV_NAMES, make_env
+from relayjax.physics import PHYSICS
 from relayjax.relay_probe import RelayProbe
 from relayjax.sources import SourceSpec, add_source_args
 from relayjax.train import stopping
@@ -164,6 +165,14 @@ def _add_checkpoint_flags(g: Any) -> None:
         "the GPU hosts timed (docs/results.md)",
     )
     g.add_argument(
+        "--physics",
+        default=None,
+        choices=PHYSICS,
+        help="the physics implementation: jax (MJX's, brax's own; the default) or warp (MuJoCo "
+        "Warp, NVIDIA GPUs: 1.5-8x the physics speed, pip install 'relayjax[warp]'); "
+        "default $RELAYJAX_PHYSICS, else jax. A resumed run keeps its own",
+    )
+    g.add_argument(
         "--on-nonfinite",
         default="stop",
         choices=nonfinite.MODES,
@@ -272,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
         return _main(parser, args, argv)
     except OSError as e:  # a full or read-only disk met on the way: the checkpoints stay
         raise _fail(outputs.os_error_line(e)) from None
-    except (ValueError, NotImplementedError) as e:
+    except (ValueError, NotImplementedError, ImportError) as e:
         raise _fail(" ".join(str(e).split())) from None
 
 
@@ -323,7 +332,7 @@ def _resume(
             checkpoint_minutes=given.get("checkpoint_minutes"),
             evals=given.get("evals"),
             on_nonfinite=given.get("on_nonfinite"),
-            relay_probe=_relay_probe(args, spec.env),
+            relay_probe=_relay_probe(args, spec.env, spec.physics),
             **runtime,
         )
     except StopTraining as e:
@@ -357,8 +366,9 @@ def _train(args: argparse.Namespace, steps: int | None, runtime: dict[str, Any])
         checkpoint_minutes=args.checkpoint_minutes,
         checkpoint_replay=args.checkpoint_replay,
         on_nonfinite=args.on_nonfinite,
+        physics=args.physics,
     )
-    probe = _relay_probe(args, spec.env)
+    probe = _relay_probe(args, spec.env, spec.physics)
     out = Path(args.out) if args.out else default_run_dir(spec)
     if (out / RUN_FILE).exists():
         raise ValueError(
@@ -370,14 +380,19 @@ def _train(args: argparse.Namespace, steps: int | None, runtime: dict[str, Any])
         raise StopTraining(f"{e}; continue it with --resume {out}") from None
 
 
-def _relay_probe(args: argparse.Namespace, env_name: str) -> RelayProbe | None:
+def _relay_probe(
+    args: argparse.Namespace, env_name: str, physics: str = "jax"
+) -> RelayProbe | None:
     """The --relay-states probe (relayjax.relay_probe), None without the flag."""
     if not args.relay_states:
         if args.relay_length is not None or args.relay_max_states is not None:
             raise ValueError("--relay-length / --relay-max-states need --relay-states")
         return None
     probe = RelayProbe.from_files(
-        make_env(env_name), args.relay_states, args.relay_length, args.relay_max_states
+        make_env(env_name, physics=physics),
+        args.relay_states,
+        args.relay_length,
+        args.relay_max_states,
     )
     if not args.quiet:
         print(f"relay failure at each evaluation: {len(probe)} states, L = {probe.length}")

@@ -12,7 +12,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from relayjax import checkpoint, nonfinite, rollout, sharding
+from relayjax import checkpoint, nonfinite, physics, rollout, sharding
 from relayjax.agents import get_agent
 from relayjax.agents.base import env_sizes, start_envs
 from relayjax.envs import Env, make_env
@@ -50,7 +50,14 @@ def build_population(spec: RunSpec) -> Population:
     # the seed axis over all devices when they divide --seeds (else one device, with a note)
     shard = sharding.is_sharded(sharding.seed_sharding(spec.seeds))
     progs = _programs(
-        spec.env, spec.algo, spec.config, spec.source, spec.eval_episodes, spec.eval_steps, shard
+        spec.env,
+        spec.algo,
+        spec.config,
+        spec.source,
+        spec.eval_episodes,
+        spec.eval_steps,
+        shard,
+        spec.physics,
     )
     seeds = [spec.seed + i for i in range(spec.seeds)]
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
@@ -69,8 +76,14 @@ def _programs(
     eval_episodes: int,
     eval_steps: int,
     shard: bool,
+    physics: str = "jax",
 ) -> Population:
-    env = make_env(env_name)
+    if shard and physics != "jax":
+        raise NotImplementedError(
+            f"--physics {physics} runs a population on one device (its contact buffers have no "
+            "seed axis to shard); use --physics jax on several devices"
+        )
+    env = make_env(env_name, physics=physics)
     agent = get_agent(algo)
     source = build_source(env, source_spec)
     # An explicit sharding even on one device: the state is then always *committed* to it, from
@@ -152,7 +165,13 @@ def host_eval_program(
     if device == jax.devices()[0]:
         return eval_program(env, arch, episodes, steps)
     with jax.default_device(device):
-        host_env = make_env(env.name, env.episode_length, **dict(env.options))
+        host_env = make_env(
+            env.name,
+            env.episode_length,
+            physics=env.physics,
+            worlds=env.worlds or None,
+            **dict(env.options),
+        )
     return _make_eval_program(host_env, arch, episodes, steps)
 
 
@@ -168,5 +187,5 @@ def _make_eval_program(env: Env, arch: tuple, episodes: int, steps: int) -> Call
 
 
 def unstack(tree: Any, i: int) -> Any:
-    """Seed i of a population pytree."""
-    return jax.tree.map(lambda x: x[i], tree)
+    """Seed i of a population pytree (its envs' states on either physics)."""
+    return physics.take(tree, i)

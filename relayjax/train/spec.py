@@ -20,6 +20,8 @@ from relayjax import nonfinite
 from relayjax.agents import get_agent
 from relayjax.agents.base import check_preset, replace_config
 from relayjax.envs import ENV_NAMES, EPISODE_LENGTH
+from relayjax.physics import PHYSICS
+from relayjax.physics import resolve as resolve_physics
 from relayjax.sources import SourceSpec
 
 RUN_FILE = "run.json"
@@ -49,6 +51,7 @@ class RunSpec:
     checkpoint_minutes: float
     checkpoint_replay: str
     on_nonfinite: str = "stop"  # a seed gone non-finite: stop the run, or drop it (nonfinite)
+    physics: str = "jax"  # relayjax.physics.PHYSICS: MJX's JAX implementation or MuJoCo Warp
 
     def __post_init__(self) -> None:
         for name, low in (("seeds", 1), ("seed", 0), ("steps", 1), ("evals", 0)):
@@ -60,6 +63,8 @@ class RunSpec:
                 raise ValueError(f"{flag} must be >= 1, got {getattr(self, name)}")
         check_checkpoint_minutes(self.checkpoint_minutes)
         check_on_nonfinite(self.on_nonfinite)
+        if self.physics not in PHYSICS:
+            raise ValueError(f"--physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
         if self.checkpoint_replay not in REPLAY_MODES:
             raise ValueError(
                 f"unknown --checkpoint-replay {self.checkpoint_replay!r}; choose one of "
@@ -208,6 +213,7 @@ def make_spec(
     checkpoint_minutes: float = 5.0,
     checkpoint_replay: str = "auto",
     on_nonfinite: str = "stop",
+    physics: str | None = None,
 ) -> RunSpec:
     """The `RunSpec` of a request, its config resolved; raises ValueError naming the bad value.
 
@@ -217,6 +223,7 @@ def make_spec(
     with the cpu / tiny presets; eval_steps: default the episode length.
     on_nonfinite: a seed whose losses or parameters go non-finite stops the run with
     `nonfinite.NonFiniteError` ("stop") or is dropped, the others going on ("drop").
+    physics: "jax" or "warp" (relayjax.physics); None takes $RELAYJAX_PHYSICS, else "jax".
     """
     if env_name not in ENV_NAMES:
         raise ValueError(f"unknown env {env_name!r}; choose one of {', '.join(ENV_NAMES)}")
@@ -251,6 +258,7 @@ def make_spec(
         checkpoint_minutes=float(checkpoint_minutes),
         checkpoint_replay=checkpoint_replay,
         on_nonfinite=on_nonfinite,
+        physics=resolve_physics(physics),
     )
 
 
@@ -312,8 +320,9 @@ _JSON_TYPES: dict[str, Any] = {
     "checkpoint_minutes": (int, float),
     "checkpoint_replay": str,
     "on_nonfinite": str,
+    "physics": str,
 }
-_JSON_OPTIONAL = ("on_nonfinite",)  # absent from older run folders
+_JSON_OPTIONAL = ("on_nonfinite", "physics")  # absent from older run folders
 
 
 def load_spec(run_dir: str | os.PathLike) -> RunSpec:
