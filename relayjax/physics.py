@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 PHYSICS = ("jax", "warp")
-# The process-wide choice for code that builds envs by name (a CLI's `--physics` sets it).
+# The process-wide choice for code that builds envs by name (train takes `--physics` instead).
 ENV_VAR = "RELAYJAX_PHYSICS"
 WORLDS_VAR = "RELAYJAX_WARP_WORLDS"
 DEFAULT_WORLDS = 16384
