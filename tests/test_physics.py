@@ -130,3 +130,12 @@ def test_a_call_beyond_the_warp_capacity_is_flagged():
     for _ in range(30):  # until the hoppers' feet touch the floor
         s, _ = step(s, jnp.zeros((n, env.action_size)))
     assert bool(physics.overflowed(s))
+
+
+def test_relay_pair_results_are_cached_per_physics():
+    from relayjax.relay.protocol import Protocol
+
+    p = Protocol()
+    # results from before the option keep their names; a pair played on Warp gets its own
+    assert p.pairs_digest("hopper", "jax") == p.pairs_digest("hopper")
+    assert p.pairs_digest("hopper", "warp") != p.pairs_digest("hopper")

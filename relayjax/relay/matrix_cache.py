@@ -34,7 +34,8 @@ def states_path(out: Path, agent: Agent, env: Env, protocol: Protocol) -> Path:
 
 
 def pair_path(out: Path, stranger: Agent, test: Agent, env: Env, protocol: Protocol) -> Path:
-    return out / "pairs" / f"{stranger.key}-{test.key}-{protocol.pairs_digest(env.name)}.npz"
+    digest = protocol.pairs_digest(env.name, env.physics)
+    return out / "pairs" / f"{stranger.key}-{test.key}-{digest}.npz"
 
 
 def save_pair(

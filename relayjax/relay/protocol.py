@@ -111,10 +111,15 @@ class Protocol:
         d = {k: getattr(self, k) for k in keys}
         return _digest({"v": CACHE_VERSION, "env": env_name, "cp": self.checkpoints, **d})
 
-    def pairs_digest(self, env_name: str) -> str:
+    def pairs_digest(self, env_name: str, physics: str = "jax") -> str:
         """Hash of everything one (stranger, test agent) result depends on, besides the two
-        policy files. Thresholds are left out: they are applied to the stored returns."""
+        policy files. Thresholds are left out: they are applied to the stored returns. The
+        physics the pair is played on enters where it is not "jax" (so that the digests of
+        results from before the physics option stand); a state file does not depend on it
+        beyond its stored reference replay, which a read on the other physics warns of."""
         d = {"keep_all_states": self.keep_all_states, "max_states": self.max_states}
+        if physics != "jax":
+            d["physics"] = physics
         return _digest({"states": self.states_digest(env_name), **d})
 
     def to_dict(self) -> dict[str, Any]:
