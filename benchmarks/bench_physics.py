@@ -67,9 +67,6 @@ def physics_model(name: str) -> tuple[mujoco.MjModel, int]:
     return physics.mj_model(brax_env), int(brax_env._n_frames)
 
 
-contact_bounds = physics.contact_bounds
-
-
 def start_data(m: mujoco.MjModel, mx: Any, n: int, bounds: tuple[int, int], key: jax.Array):
     """N worlds at qpos0 with velocities ~ N(0, 0.01^2)."""
     impl = str(mx.impl.value if hasattr(mx.impl, "value") else mx.impl)
@@ -140,7 +137,7 @@ def measure_env(name: str, impls, batches, steps: int, done: set, record) -> tup
     then each row timed alone; `record(row)` gets each as it is measured. Returns the env's
     model, frame skip and Warp buffer bounds, for the agreement check."""
     m, frames = physics_model(name)
-    bounds = contact_bounds(m)
+    bounds = physics.contact_bounds(m)
     print(f"{name}: frame skip {frames}, warp bounds {bounds} per world", file=sys.stderr)
     todo = [(i, n) for n in batches for i in impls if (name, i, n, steps) not in done]
     progs = {(i, n): program(i, n, steps, bounds, m) for i, n in todo}

@@ -85,13 +85,19 @@ def train_row(env: str, algo: str, steps: str, physics: str, quick: bool, tmp: P
     }
 
 
-def measure(job: str, physics: str, quick: bool, tmp: Path, timeout: float) -> dict[str, Any]:
+def parse_job(job: str) -> tuple[str, list[str]]:
+    """(kind, fields) of a job; ValueError naming a bad one."""
     kind, *parts = job.split(":")
-    if kind == "relay" and len(parts) == 2:
+    if (kind, len(parts)) not in (("relay", 2), ("train", 3)):
+        raise ValueError(f"bad job {job!r}: relay:ENV:BATCH or train:ENV:ALGO:STEPS")
+    return kind, parts
+
+
+def measure(job: str, physics: str, quick: bool, tmp: Path, timeout: float) -> dict[str, Any]:
+    kind, parts = parse_job(job)
+    if kind == "relay":
         return relay_row(parts[0], int(parts[1]), physics, quick, tmp, timeout)
-    if kind == "train" and len(parts) == 3:
-        return train_row(*parts, physics, quick, tmp, timeout)
-    raise ValueError(f"bad job {job!r}: relay:ENV:BATCH or train:ENV:ALGO:STEPS")
+    return train_row(*parts, physics, quick, tmp, timeout)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,10 +109,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     jobs = args.jobs or list(QUICK_JOBS if args.quick else DEFAULT_JOBS)
-    for job in jobs:
-        kind, *parts = job.split(":")
-        if (kind, len(parts)) not in (("relay", 2), ("train", 3)):
-            raise SystemExit(f"error: bad job {job!r}: relay:ENV:BATCH or train:ENV:ALGO:STEPS")
+    try:
+        for job in jobs:
+            parse_job(job)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     out = Path(args.out)
     info = device_info()
     payload = previous_payload(args.out, info) or {**info, "rows": []}

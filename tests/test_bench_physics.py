@@ -16,6 +16,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_physics  # noqa: E402
 
+from relayjax import physics  # noqa: E402
+
 pytestmark = pytest.mark.cheap_compile
 
 
@@ -38,7 +40,7 @@ def test_contact_bounds_cover_a_random_rollout():
     import mujoco
 
     m, _ = bench_physics.physics_model("hopper")
-    ncon, nefc = bench_physics.contact_bounds(m, steps=300)
+    ncon, nefc = physics.contact_bounds(m, steps=300)
     d = mujoco.MjData(m)
     rng = np.random.default_rng(5)
     for _ in range(300):

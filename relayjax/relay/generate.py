@@ -246,10 +246,7 @@ def sample_states(
         res = jax.tree.map(sharding.to_host, res)
         for j in range(len(idx)):
             one = jax.tree.map(lambda x, j=j: x[j], res)
-            states = _select_states(one, protocol, stack.names[idx[j]])
-            # the physics the states were generated on: a replay on the other one differs
-            states.meta["physics"] = env.physics
-            out.append(states)
+            out.append(_select_states(one, protocol, stack.names[idx[j]], env.physics))
     return out
 
 
@@ -259,7 +256,7 @@ def _part_rows(lo: int, per_call: int, total: int) -> np.ndarray:
     return np.concatenate([idx, np.full(per_call - len(idx), idx[0])])
 
 
-def _select_states(res: dict[str, Any], protocol: Protocol, name: str) -> StateSet:
+def _select_states(res: dict[str, Any], protocol: Protocol, name: str, physics: str) -> StateSet:
     """Top-eta episodes, then the first K valid candidate times of each (host-side numpy)."""
     returns, lengths, term = res["returns"], res["lengths"], res["terminated"]
     times, rewards = res["times"], res["rewards"]  # [M, C], [T, M]
@@ -288,6 +285,8 @@ def _select_states(res: dict[str, Any], protocol: Protocol, name: str) -> StateS
     rewards_after = rewards[rows, ep_a[:, None]].astype(np.float32)
     meta = {
         "agent": name,
+        # the physics the states were generated on: a replay on the other one differs
+        "physics": physics,
         "protocol": protocol.to_dict(),
         "n_states": int(len(t)),
         "n_candidates_dropped": int(dropped),
