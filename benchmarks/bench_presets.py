@@ -12,6 +12,11 @@ steps per seed, the mean and std over seeds of the return and the failure (fall)
 over all episodes. The runs share the device, so each one's speed is what it gets beside the
 others; the comparison is fair between them, not against a run alone.
 
+Runs longer than one sitting go on with --resume: the same command again with --runs naming the
+folder of the earlier one; each run then resumes from the checkpoint its budget stop wrote
+(replay buffers included where they fit `--checkpoint-replay auto`) for --budget-s more
+seconds. Wall times stay cumulative across resumes (each resume's compile counted again).
+
 Environment for the children: XLA_PYTHON_CLIENT_PREALLOCATE=false (so that the runs can share
 a GPU's memory).
 """
@@ -56,16 +61,24 @@ def train_cmd(a: argparse.Namespace, run: str, every: int, out: Path) -> list[st
     return cmd
 
 
+def resume_cmd(a: argparse.Namespace, run_dir: Path) -> list[str]:
+    """The command that goes on with an earlier run for --budget-s more seconds."""
+    cmd = [sys.executable, "-m", "relayjax.train", "--resume", str(run_dir)]
+    cmd += ["--budget-s", str(a.budget_s), "--checkpoint-minutes", "1000"]
+    return cmd + ["--no-tensorboard", "--quiet"]
+
+
 def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
     """One row per evaluation that every seed reached: its wall time (s), env steps per seed,
-    return (mean and std over seeds) and failure rate (mean over seeds)."""
-    by_step: dict[int, list[dict[str, Any]]] = {}
+    return (mean and std over seeds) and failure rate (mean over seeds). A seed's row logged
+    again by a resume (the stop fell after it and before the checkpoint) counts once: the last."""
+    by_step: dict[int, dict[int, dict[str, Any]]] = {}
     for r in read_metrics(run_dir):
         if r.get("eval_return") is not None:
-            by_step.setdefault(int(r["step"]), []).append(r)
+            by_step.setdefault(int(r["step"]), {})[int(r.get("seed", 0))] = r
     rows = []
     for step in sorted(by_step):
-        rs = by_step[step]
+        rs = list(by_step[step].values())
         if len(rs) < seeds:
             continue
         ret = [float(r["eval_return"]) for r in rs]
@@ -91,17 +104,28 @@ def steps_per_s(run_dir: Path) -> float:
         return float("nan")
 
 
+def command(a: argparse.Namespace, run: str, every: int, run_dir: Path) -> list[str]:
+    """A fresh run, or with --resume the earlier run in `run_dir` going on. Raises ValueError
+    where --resume finds no run there, or a fresh run would write over one."""
+    has_run = (run_dir / "run.json").is_file()
+    if a.resume:
+        if not has_run:
+            raise ValueError(f"--resume: no run of {run!r} in {run_dir} (no run.json)")
+        return resume_cmd(a, run_dir)
+    if has_run:
+        raise ValueError(f"{run_dir} holds a run already: give --resume to go on with it")
+    return train_cmd(a, run, every, run_dir)
+
+
 def run_presets(a: argparse.Namespace, root: Path) -> list[dict[str, Any]]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     dirs = {p: root / f"run{i}" for i, p in enumerate(a.presets)}
-    logs = {p: open(dirs[p].with_suffix(".log"), "w") for p in a.presets}  # noqa: SIM115
+    every = dict(zip(a.presets, a.eval_every, strict=True))
+    cmds = {p: command(a, p, every[p], dirs[p]) for p in a.presets}
+    logs = {p: open(dirs[p].with_suffix(".log"), "a") for p in a.presets}  # noqa: SIM115
     try:
-        every = dict(zip(a.presets, a.eval_every, strict=True))
         procs = {
-            p: subprocess.Popen(
-                train_cmd(a, p, every[p], dirs[p]), env=env, stdout=logs[p], stderr=logs[p]
-            )
-            for p in a.presets
+            p: subprocess.Popen(cmds[p], env=env, stdout=logs[p], stderr=logs[p]) for p in a.presets
         }
         codes = {p: proc.wait() for p, proc in procs.items()}
     finally:
@@ -140,6 +164,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--budget-s", type=float, default=400.0, help="wall time of every run")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, all runs")
     p.add_argument("--runs", default=None, help="folder for the runs (default: a temp dir)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with the runs in --runs for --budget-s more seconds (same --presets)",
+    )
     p.add_argument("--out", default=None, help="JSON file for the results")
     return p
 
@@ -148,17 +177,23 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     if len(a.eval_every) != len(a.presets):
         raise SystemExit(f"--eval-every needs one value per preset ({len(a.presets)})")
+    if a.resume and a.runs is None:
+        raise SystemExit("--resume needs --runs: the folder of the runs to go on with")
     info = device_info()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(a.runs or tmp)
         root.mkdir(parents=True, exist_ok=True)
-        rows = run_presets(a, root)
+        try:
+            rows = run_presets(a, root)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
     for r in rows:
         print(f"\n{r['preset']}: {r['steps_per_s_per_seed']:.0f} env steps/s per seed")
         cols = ["wall_s", "env_steps", "return", "return_std", "failure_rate"]
         print_table(r["evaluations"], cols)
     payload = {**info, "command": " ".join(sys.argv), "env": a.env, "algo": a.algo}
-    payload.update(seeds=a.seeds, eval_episodes=a.eval_episodes, budget_s=a.budget_s, runs=rows)
+    payload.update(seeds=a.seeds, eval_episodes=a.eval_episodes, budget_s=a.budget_s)
+    payload.update(resumed=a.resume, runs=rows)
     write_json(a.out, payload)
     return 0
 

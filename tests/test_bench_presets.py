@@ -54,3 +54,38 @@ def test_evaluations_pool_the_seeds_and_skip_an_unfinished_one(tmp_path):
     assert got[1]["failure_rate"] == pytest.approx(0.125)
     # 200 env steps per seed in the 20 s between chunk 1 and chunk 3
     assert bench_presets.steps_per_s(tmp_path) == pytest.approx(200 / 20.0)
+
+
+def test_a_resume_goes_on_with_the_runs_it_finds_and_only_those(tmp_path):
+    a = argparse.Namespace(
+        env="walker2d", algo="sac", seeds=2, eval_episodes=20, budget_s=300.0, set=None
+    )
+    run = tmp_path / "run0"
+    a.resume = True
+    with pytest.raises(ValueError, match="no run of 'default'"):
+        bench_presets.command(a, "default", 10_000, run)
+    run.mkdir()
+    (run / "run.json").write_text("{}")
+    cmd = bench_presets.command(a, "default", 10_000, run)
+    assert cmd[cmd.index("--resume") + 1] == str(run)
+    assert cmd[cmd.index("--budget-s") + 1] == "300.0"
+    assert "--preset" not in cmd and "--seeds" not in cmd  # the run's own settings
+    a.resume = False
+    with pytest.raises(ValueError, match="give --resume"):
+        bench_presets.command(a, "default", 10_000, run)
+
+
+def test_an_evaluation_logged_again_by_a_resume_counts_each_seed_once(tmp_path):
+    rows = [
+        {"seed": 0, "step": 100, "chunk": 1, "wall_s": 50.0, "eval_return": 1.0}
+        | {"eval_failure_rate": 1.0},
+        # stopped before the checkpoint: the resume plays this evaluation again
+        {"seed": 0, "step": 100, "chunk": 1, "wall_s": 80.0, "eval_return": 5.0}
+        | {"eval_failure_rate": 0.0},
+        {"seed": 1, "step": 100, "chunk": 1, "wall_s": 81.0, "eval_return": 3.0}
+        | {"eval_failure_rate": 0.5},
+    ]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    (got,) = bench_presets.evaluations(tmp_path, seeds=2)
+    assert got["return"] == pytest.approx(4.0) and got["failure_rate"] == pytest.approx(0.25)
+    assert got["wall_s"] == 81.0
