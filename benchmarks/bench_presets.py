@@ -78,10 +78,11 @@ def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
             by_step.setdefault(int(r["step"]), {})[int(r.get("seed", 0))] = r
     rows = []
     for step in sorted(by_step):
-        rs = list(by_step[step].values())
+        rs = [by_step[step][s] for s in sorted(by_step[step])]  # seed order
         if len(rs) < seeds:
             continue
         ret = [float(r["eval_return"]) for r in rs]
+        falls = [float(r["eval_failure_rate"]) for r in rs]
         rows.append(
             {
                 "env_steps": step,
@@ -89,7 +90,10 @@ def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
                 "wall_s": max(float(r.get("wall_s", 0.0)) for r in rs),
                 "return": statistics.mean(ret),
                 "return_std": statistics.pstdev(ret),
-                "failure_rate": statistics.mean(float(r["eval_failure_rate"]) for r in rs),
+                "failure_rate": statistics.mean(falls),
+                # per seed: a mean over seeds hides one that collapsed
+                "returns": ret,
+                "failure_rates": falls,
             }
         )
     return rows

@@ -52,6 +52,7 @@ def test_evaluations_pool_the_seeds_and_skip_an_unfinished_one(tmp_path):
     assert got[0]["wall_s"] == 0.0 and got[1]["wall_s"] == 61.0
     assert got[1]["return"] == pytest.approx(15.0) and got[1]["return_std"] == pytest.approx(5.0)
     assert got[1]["failure_rate"] == pytest.approx(0.125)
+    assert got[1]["returns"] == [10.0, 20.0] and got[1]["failure_rates"] == [0.25, 0.0]
     # 200 env steps per seed in the 20 s between chunk 1 and chunk 3
     assert bench_presets.steps_per_s(tmp_path) == pytest.approx(200 / 20.0)
 
