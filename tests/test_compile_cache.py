@@ -107,6 +107,7 @@ def _entries(cache: Path) -> list[str]:
     return _run_child(cache)[1]
 
 
+@pytest.mark.slow  # two child processes, ~15 s
 def test_a_cache_moved_elsewhere_still_hits(tmp_path):
     """Entries are keyed on the program, not on where the cache sits: a cache packed into a
     study's bundle, or copied to another machine, serves the programs it holds. (JAX's own
@@ -118,6 +119,7 @@ def test_a_cache_moved_elsewhere_still_hits(tmp_path):
     assert _entries(tmp_path / "b") == first  # a hit writes no new entry
 
 
+@pytest.mark.slow  # two child processes, ~15 s
 def test_counting_tells_a_hit_from_a_compile(tmp_path):
     """What a CLI prints at its end: a cold cache compiles and writes the program, a warm one
     (here a copy, as a bundle carries it) loads it."""

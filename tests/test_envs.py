@@ -125,10 +125,13 @@ def test_programs_share_one_trace_of_the_physics():
     calls = []
     inner = env.brax_env.step
     object.__setattr__(env.brax_env, "step", lambda s, a: calls.append(1) or inner(s, a))
-    one = env._state_shapes  # abstract: lowering needs shapes only, and nothing compiles
 
     def batch(n):
-        states = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), one)
+        # abstract: lowering needs shapes only, and nothing compiles. The env's own batched
+        # reset gives them, so that Warp's data (whose contact buffers have no batch axis)
+        # comes out as the physics makes it
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        states = jax.eval_shape(jax.vmap(env.reset), keys)
         return states, jax.ShapeDtypeStruct((n, env.action_size), jnp.float32)
 
     def steps(n):

@@ -49,6 +49,7 @@ def test_an_evaluation_runs_on_the_host_and_comes_back_with_its_tag():
     ev.close()
 
 
+@pytest.mark.slow  # three child processes, ~33 s
 def test_an_abandoned_evaluation_ends_before_the_process_exits_cleanly(tmp_path):
     # a child submits an evaluation (JAX work after a pause, then a mark in a file), abandons
     # it, and exits. A daemon thread was killed where the interpreter's exit found it, and

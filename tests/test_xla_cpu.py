@@ -127,6 +127,7 @@ def test_apply_sets_xla_flags_once():
         assert xla_cpu.apply(env) is False  # already there
 
 
+@pytest.mark.slow  # a child process, ~20 s
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 def test_importing_relayjax_avoids_the_hang():
     assert _finishes(None, timeout=120), "concurrent Choleskys hung although relayjax set the flag"
@@ -184,6 +185,7 @@ def test_widen_pool_only_where_devices_fill_it():
         assert env == {"PJRT_NPROC": str(many + 1)}
 
 
+@pytest.mark.slow  # a child process, ~18 s
 @pytest.mark.skipif(not xla_cpu.needs_workaround(), reason="this jaxlib has no such hang")
 @pytest.mark.skipif(xla_cpu.cores() < 2, reason="needs two cores")
 def test_two_cpu_devices_do_not_hang():
