@@ -37,6 +37,7 @@ from bench_jobs import steady_rate  # noqa: E402
 from common import device_info, print_table, write_json  # noqa: E402
 
 from relayjax.agents import get_agent  # noqa: E402
+from relayjax.evaluate import wilson_interval  # noqa: E402
 from relayjax.train import read_metrics  # noqa: E402
 from relayjax.train.stopping import EXIT_STOPPED  # noqa: E402
 
@@ -97,6 +98,30 @@ def evaluations(run_dir: Path, seeds: int) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def tail(rows: list[dict[str, Any]], n: int, episodes: int) -> dict[str, Any] | None:
+    """The end of training, steadier than one evaluation: the last `n` evaluations' falls
+    pooled (`episodes` per row, all seeds), with a 95% Wilson interval, their mean return, and
+    each seed's mean return and failure rate over them. None before `n` evaluations."""
+    last = rows[-n:]
+    if n < 1 or len(last) < n:
+        return None
+    falls = round(sum(r["failure_rate"] * episodes for r in last))
+    seeds = range(len(last[0]["returns"]))
+    return {
+        "from_env_steps": last[0]["env_steps"],
+        "evaluations": n,
+        "episodes": n * episodes,
+        "falls": falls,
+        "failure_rate": falls / (n * episodes),
+        "ci95": list(wilson_interval(falls, n * episodes)),
+        "return": statistics.mean(r["return"] for r in last),
+        "per_seed_return": [statistics.mean(r["returns"][s] for r in last) for s in seeds],
+        "per_seed_failure_rate": [
+            statistics.mean(r["failure_rates"][s] for r in last) for s in seeds
+        ],
+    }
 
 
 def steps_per_s(run_dir: Path) -> float:
@@ -167,6 +192,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=20, help="episodes per seed")
     p.add_argument("--budget-s", type=float, default=400.0, help="wall time of every run")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, all runs")
+    p.add_argument("--tail", type=int, default=5, help="evaluations pooled as the end of training")
     p.add_argument("--runs", default=None, help="folder for the runs (default: a temp dir)")
     p.add_argument(
         "--resume",
@@ -195,6 +221,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{r['preset']}: {r['steps_per_s_per_seed']:.0f} env steps/s per seed")
         cols = ["wall_s", "env_steps", "return", "return_std", "failure_rate"]
         print_table(r["evaluations"], cols)
+        r["tail"] = tail(r["evaluations"], a.tail, a.seeds * a.eval_episodes)
+        if r["tail"] is not None:
+            t = r["tail"]
+            lo, hi = (100 * x for x in t["ci95"])
+            print(
+                f"last {a.tail} evaluations (from {t['from_env_steps']:,} steps): return "
+                f"{t['return']:.0f}, falls {100 * t['failure_rate']:.1f}% ({lo:.1f}-{hi:.1f})"
+            )
     payload = {**info, "command": " ".join(sys.argv), "env": a.env, "algo": a.algo}
     payload.update(seeds=a.seeds, eval_episodes=a.eval_episodes, budget_s=a.budget_s)
     payload.update(resumed=a.resume, runs=rows)

@@ -90,3 +90,19 @@ def test_an_evaluation_logged_again_by_a_resume_counts_each_seed_once(tmp_path):
     (got,) = bench_presets.evaluations(tmp_path, seeds=2)
     assert got["return"] == pytest.approx(4.0) and got["failure_rate"] == pytest.approx(0.25)
     assert got["wall_s"] == 81.0
+
+
+def test_the_tail_pools_the_last_evaluations_falls_and_keeps_each_seed():
+    rows = [
+        {"env_steps": 100 * i, "return": 10.0 * i, "failure_rate": 0.1 * i}
+        | {"returns": [10.0 * i - 1, 10.0 * i + 1], "failure_rates": [0.0, 0.2 * i]}
+        for i in range(4)
+    ]
+    t = bench_presets.tail(rows, 2, episodes=40)
+    assert t["from_env_steps"] == 200 and t["episodes"] == 80
+    assert t["falls"] == 20 and t["failure_rate"] == pytest.approx(0.25)  # 8 + 12 of 80
+    assert t["ci95"][0] < 0.25 < t["ci95"][1]
+    assert t["return"] == pytest.approx(25.0)
+    assert t["per_seed_return"] == pytest.approx([24.0, 26.0])
+    assert t["per_seed_failure_rate"] == pytest.approx([0.0, 0.5])
+    assert bench_presets.tail(rows, 5, episodes=40) is None
