@@ -164,15 +164,19 @@ def run_presets(a: argparse.Namespace, root: Path) -> list[dict[str, Any]]:
     if bad:
         tails = "\n".join(dirs[p].with_suffix(".log").read_text()[-2000:] for p in bad)
         raise RuntimeError(f"training failed with exit codes {bad}\n{tails}")
-    return [
-        {
-            "preset": p,
-            "finished": codes[p] == 0,
-            "steps_per_s_per_seed": steps_per_s(dirs[p]),
-            "evaluations": evaluations(dirs[p], a.seeds),
-        }
-        for p in a.presets
-    ]
+    rows = []
+    for p in a.presets:
+        evals = evaluations(dirs[p], a.seeds)
+        rows.append(
+            {
+                "preset": p,
+                "finished": codes[p] == 0,
+                "steps_per_s_per_seed": steps_per_s(dirs[p]),
+                "evaluations": evals,
+                "tail": tail(evals, a.tail, a.seeds * a.eval_episodes),
+            }
+        )
+    return rows
 
 
 def parser() -> argparse.ArgumentParser:
@@ -221,7 +225,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{r['preset']}: {r['steps_per_s_per_seed']:.0f} env steps/s per seed")
         cols = ["wall_s", "env_steps", "return", "return_std", "failure_rate"]
         print_table(r["evaluations"], cols)
-        r["tail"] = tail(r["evaluations"], a.tail, a.seeds * a.eval_episodes)
         if r["tail"] is not None:
             t = r["tail"]
             lo, hi = (100 * x for x in t["ci95"])
