@@ -132,6 +132,29 @@ def test_a_callback_stop_checkpoints_its_chunk_and_the_resume_goes_on_from_it(cl
 
 
 @pytest.mark.slow
+def test_a_stop_after_the_last_chunk_finishes_and_a_run_left_unexported_resumes(tmp_path):
+    # 760 steps end in chunk 10 at 800 (80 a chunk): a run goes past its steps by up to a chunk
+    out = tmp_path / "odd"
+
+    def stop_at_chunk_10(info):
+        if info["chunk"] == 10:
+            raise train.StopTraining("time is up")
+
+    train.train(ENV, "sac", 2, 760, out, callback=stop_at_chunk_10, **KWARGS)
+    assert train.is_finished(out)
+    before = [_policy(out, s) for s in (0, 1)]
+    # a run checkpointed after its last chunk but not exported (as a stop there once left
+    # it): its resume only exports, though its 800 steps are more than its own 760
+    (out / train.SUMMARY_FILE).unlink()
+    shutil.rmtree(out / "policies")
+    train.resume(out, progress=False, tensorboard=False)
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), before[s], exact=True)
+    with pytest.raises(ValueError, match="--steps 700 is fewer than the 800 env steps"):
+        train.resume(out, 700, progress=False, tensorboard=False)
+
+
+@pytest.mark.slow
 def test_budget_s_stops_with_exit_3_and_the_resume_goes_on_from_it(cli_run, tmp_path, capsys):
     out = tmp_path / "budget"
     # 16 s of budget, 15 of them kept for the end: spent before the first chunk is played

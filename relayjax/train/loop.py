@@ -385,9 +385,15 @@ def _chunk_step(setup: _Setup, prog: _Progress, bar: Any) -> None:
         try:
             callback({"chunk": prog.chunks, "env_steps": prog.steps_now, "rows": rows})
         except StopTraining:
-            if setup.ckpt.latest_step() != prog.chunks:
-                _save(setup, prog)
-            raise
+            if done:  # only the export is left, which is quick: finish rather than stop
+                print(
+                    f"note: a stop came after the last chunk ({prog.chunks}); the run finishes",
+                    file=sys.stderr,
+                )
+            else:
+                if setup.ckpt.latest_step() != prog.chunks:
+                    _save(setup, prog)
+                raise
     if done or time.time() - prog.t_ckpt >= 60.0 * spec.checkpoint_minutes:
         _save(setup, prog)
 

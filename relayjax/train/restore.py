@@ -17,7 +17,7 @@ from relayjax.train.buffers import (
     with_sharding,
 )
 from relayjax.train.population import Population
-from relayjax.train.spec import RunSpec
+from relayjax.train.spec import RunSpec, load_spec
 
 
 def restore_checkpoint(
@@ -37,7 +37,9 @@ def restore_checkpoint(
     template = checkpoint_payload(abstract, save_replay)
     payload, info, step, damaged = ckpt.restore_intact(with_sharding(template, pop.sharding))
     done = min(int(x) for x in info.get("env_steps", [0]))
-    if spec.steps < done:
+    # a run goes past its steps by up to a chunk; one checkpointed after its last chunk but
+    # not yet exported (stopped there) resumes to its own steps and only exports
+    if spec.steps < done and spec.steps != load_spec(run_dir).steps:
         raise ValueError(
             f"--steps {spec.steps} is fewer than the {done} env steps per seed that {run_dir} "
             "has done; give at least that many"
