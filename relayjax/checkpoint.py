@@ -364,18 +364,23 @@ class TrainCheckpointer:
             raise ValueError(f"{path}: checkpoint info is not a json object")
         return info
 
-    def restore_intact(self, template: Any) -> tuple[Any, dict[str, Any], int, list[str]]:
+    def restore_intact(
+        self, template: Any | Callable[[int], Any]
+    ) -> tuple[Any, dict[str, Any], int, list[str]]:
         """The newest checkpoint that restores: (state, info, its step, one line per newer
-        damaged one, naming its step and the cause). Raises `CheckpointDamaged` where none
-        does, FileNotFoundError where there is none. Writes nothing: `set_aside` moves the
-        damaged ones out of the way once the caller goes on."""
+        damaged one, naming its step and the cause). `template`: the restore target, or a
+        function of the step that gives it (checkpoints of one run may differ in form).
+        Raises `CheckpointDamaged` where none does, FileNotFoundError where there is none.
+        Writes nothing: `set_aside` moves the damaged ones out of the way once the caller
+        goes on."""
         damaged: list[str] = []
         steps = self.steps()
         if not steps:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         for step in steps:
             try:
-                state, info = self.restore(template, step)
+                target = template(step) if callable(template) else template
+                state, info = self.restore(target, step)
             except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds
                 damaged.append(f"checkpoint {step} is damaged ({one_line(e)})")
                 continue

@@ -146,6 +146,32 @@ def restore_into(state: State, snap: Snapshot) -> State:
     return state.replace(pipeline_state=ps, obs=snap.obs, reward=zero, done=zero)
 
 
+def restorable(state: State) -> State:
+    """`state` with None for every pipeline-state leaf that the next `mjx.step` recomputes
+    (kinematics, contacts, the solver's matrices; about nine tenths of a Humanoid state's
+    bytes): it keeps what `restore_into` writes, the time and the constraint types. With zeros
+    for the Nones, one step later the state is bit-identical to the original's next one, on
+    the JAX implementation (Warp's restore starts from a template instead: keep its states
+    whole). The state's obs, reward, done, metrics and info stay. Training checkpoints keep
+    their envs so (`relayjax.resets.lean`)."""
+    ps = state.pipeline_state
+    blank = jax.tree.map(lambda _: None, ps)
+    kept = blank.replace(
+        qpos=ps.qpos,
+        q=ps.q,
+        qvel=ps.qvel,
+        qd=ps.qd,
+        ctrl=ps.ctrl,
+        qacc_warmstart=ps.qacc_warmstart,
+        x=blank.x.replace(pos=ps.x.pos, rot=ps.x.rot),
+        time=ps.time,  # the physics does not read it, but it goes on counting
+    )
+    impl = getattr(ps, "_impl", None)
+    if hasattr(impl, "efc_type"):  # set once by make_data, not by a step (nor read by it)
+        kept = kept.replace(_impl=blank._impl.replace(efc_type=impl.efc_type))
+    return state.replace(pipeline_state=kept)
+
+
 @dataclasses.dataclass(frozen=True)
 class Env:
     """A paper environment on the MJX backend. Hashable, so it can be closed over by jitted code.

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
 
-from relayjax.envs import Env, Snapshot, restore_into, snapshot
+from relayjax.envs import Env, Snapshot, restorable, restore_into, snapshot
 
 
 @struct.dataclass
@@ -105,6 +105,14 @@ def init(env: Env, key: jax.Array, num_envs: int, d0_size: int | None = None) ->
 
 def refresh_d0(env: Env, state: EnvState, key: jax.Array) -> EnvState:
     return state.replace(d0=d0_bank(env, key, len(state.d0)))
+
+
+def lean(state: EnvState) -> EnvState:
+    """What a training checkpoint keeps of a batch of envs (JAX physics): each env's
+    `restorable` part and no d0 bank (None leaves; zeros once restored), as every training
+    chunk draws a fresh bank (`refresh_d0`) before it steps. A Humanoid PPO population's
+    checkpoint (5 seeds x 2,048 envs, its buffers aside) is 39 MiB so, 225 whole."""
+    return state.replace(core=restorable(state.core), d0=jax.tree.map(lambda _: None, state.d0))
 
 
 def no_pool_plan(state: EnvState) -> ResetPlan:

@@ -2,10 +2,11 @@
 
 Per env, B trajectories of K steps of random actions, each beside an unrelated one that serves as
 a "dirty" target for the fast restore; snapshot the originals, restore them with `env.restore`
-and with `restore_into` the dirty states, then step the originals and both restored batches N more
-steps with the same actions. On the CPU all three must agree bit for bit. Every batch of B steps
+and with `restore_into` the dirty states, and keep a lean copy of them (`restorable`, what a
+training checkpoint keeps), then step the originals and the three copies N more steps with the
+same actions. On the CPU all four must agree bit for bit. Every batch of B steps
 through ONE compiled program (a K-step scan; N = 2K steps are two calls of it), so rows are
-compared at the same batch positions of the same executable: stacking the three into one batch
+compared at the same batch positions of the same executable: stacking them into one batch
 would compare rows that XLA may round differently, which tests the compiler, not the restore.
 (One program for all the stepping also keeps the test's MJX compiles to one reset and one step
 per env; `env.restore` has no physics to compile.)
@@ -22,7 +23,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from relayjax.envs import ENV_NAMES, PAPER_ENVS, Snapshot, make_env, restore_into, snapshot
+from relayjax.envs import (
+    ENV_NAMES,
+    PAPER_ENVS,
+    Snapshot,
+    make_env,
+    restorable,
+    restore_into,
+    snapshot,
+)
 
 # Every program here compiles with XLA's cheap CPU passes (conftest.cheap_compiles): compiling
 # MJX dominates these tests (a restore test steps 8 envs 15 + 30 times), and what they pin (three
@@ -49,8 +58,8 @@ def _programs(env):
 
 def _fidelity(env):
     """The snapshots, the recorded and both restored observations, and the N-step trajectories
-    (qpos, obs, reward, terminated) [3, N, B, ...] of the originals, the full restores and the
-    fast restores, in that order."""
+    (qpos, obs, reward, terminated) [4, N, B, ...] of the originals, the full restores, the
+    fast restores and the lean copies (`restorable`, zeros filled in), in that order."""
     reset, roll, restore = _programs(env)
     ks = jax.random.split(jax.random.PRNGKey(3), 4)
     acts = lambda k, t: jax.random.uniform(k, (t, B, env.action_size), minval=-1)  # noqa: E731
@@ -62,9 +71,11 @@ def _fidelity(env):
     # the full restore builds fresh metrics / info: give the others the same containers
     orig = orig.replace(metrics=full.metrics, info=full.info)
     fast = fast.replace(metrics=full.metrics, info=full.info)
+    # a training checkpoint's lean copy: what restore_into writes, the rest zeros
+    lean = jax.tree.map(lambda a, r: jnp.zeros_like(a) if r is None else r, orig, restorable(orig))
     later = acts(ks[3], N)
     trajs = []
-    for s in (orig, full, fast):
+    for s in (orig, full, fast, lean):
         s, first = roll(s, later[:K])
         trajs.append(
             jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, roll(s, later[K:])[1])
@@ -89,6 +100,7 @@ def test_restore_is_bit_exact(name):
         arr = np.asarray(arr)
         np.testing.assert_array_equal(arr[1], arr[0])
         np.testing.assert_array_equal(arr[2], arr[0])
+        np.testing.assert_array_equal(arr[3], arr[0])
     assert np.all(np.isfinite(np.asarray(trajs[1])))
 
 

@@ -243,18 +243,20 @@ def test_learns_inverted_pendulum(pendulum, setup, trained, evaluate):
 
 
 @pytest.mark.slow
-def test_resume_equals_uninterrupted(tmp_path, setup):
+@pytest.mark.parametrize("lean", [False, True])
+def test_resume_equals_uninterrupted(tmp_path, setup, lean):
     agent, cfg, _, init, step = setup
     s0 = init(_keys(2))
     straight, _ = step(step(s0)[0])
     s1, _ = step(s0)
-    # through train.py's payload (orbax refuses MJX's zero-size leaves; they come back as zeros)
+    # through train.py's payload (orbax refuses MJX's zero-size leaves; they come back as zeros;
+    # lean: the envs' derived physics and d0 bank too, which the next chunk recomputes)
     from relayjax import train
 
     ckpt = checkpoint.TrainCheckpointer(tmp_path / "ckpt")
-    ckpt.save(1, train.checkpoint_payload(s1, True), {"config": "ppo"})
+    ckpt.save(1, train.checkpoint_payload(s1, True, lean), {"config": "ppo"})
     ckpt.close()
-    template = train.checkpoint_payload(s0, True)
+    template = train.checkpoint_payload(s0, True, lean)
     payload, info = checkpoint.TrainCheckpointer(tmp_path / "ckpt").restore(template)
     assert info == {"config": "ppo"}
     restored = train.from_payload(s0, payload, None)

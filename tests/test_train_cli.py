@@ -155,6 +155,34 @@ def test_a_stop_after_the_last_chunk_finishes_and_a_run_left_unexported_resumes(
 
 
 @pytest.mark.slow
+def test_checkpoints_keep_envs_lean_and_a_whole_one_still_resumes(cli_run, tmp_path, monkeypatch):
+    from relayjax.train import loop
+
+    out = tmp_path / "whole"
+
+    def stop_at_chunk_8(info):
+        if info["chunk"] == 8:
+            raise train.StopTraining("time is up")
+
+    # checkpoints as they were before lean envs: whole, and their info without the key
+    monkeypatch.setattr(loop._Setup, "lean_envs", property(lambda self: False))
+    with pytest.raises(train.StopTraining):
+        train.train(ENV, "sac", 2, STEPS, out, callback=stop_at_chunk_8, **KWARGS)
+    ckpt = checkpoint.TrainCheckpointer(out / "checkpoints")
+    info = ckpt.read_info(8)
+    ckpt.close()
+    assert info[train.LEAN_ENVS] is False
+    monkeypatch.undo()
+    train.resume(out, progress=False, tensorboard=False)
+    for s in (0, 1):
+        _assert_same_policy(_policy(out, s), _policy(cli_run, s), exact=True)
+    assert _rows(out) == _rows(cli_run)
+    ckpt = checkpoint.TrainCheckpointer(out / "checkpoints")
+    assert ckpt.read_info(ckpt.latest_step())[train.LEAN_ENVS] is True
+    ckpt.close()
+
+
+@pytest.mark.slow
 def test_budget_s_stops_with_exit_3_and_the_resume_goes_on_from_it(cli_run, tmp_path, capsys):
     out = tmp_path / "budget"
     # 16 s of budget, 15 of them kept for the end: spent before the first chunk is played

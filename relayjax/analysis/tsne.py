@@ -345,7 +345,7 @@ def load_sta_pool(run_dir: str | os.PathLike, seed_index: int = 0) -> dict[str, 
         dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         template = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
-            train.checkpoint_payload(abstract, with_replay),
+            train.payload_template(abstract, with_replay, ckpt.read_info(ckpt.latest_step())),
         )
         restored, _ = ckpt.restore(template)
     finally:

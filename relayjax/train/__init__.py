@@ -36,12 +36,14 @@ The package, one module per idea: `spec` (what a run is: RunSpec, run.json, --se
 from relayjax.agents import get_agent
 from relayjax.train.buffers import (
     BUFFERS_DIR,
+    LEAN_ENVS,
     REPLAY_AUTO_LIMIT,
     buffer_nodes,
     buffers_payload,
     checkpoint_payload,
     from_payload,
     is_buffer,
+    payload_template,
     replay_bytes,
     replay_in_checkpoints,
     with_buffers,
@@ -92,6 +94,7 @@ from relayjax.train.spec import (
 
 __all__ = [
     "BUFFERS_DIR",
+    "LEAN_ENVS",
     "METRICS_FILE",
     "REPLAY_AUTO_LIMIT",
     "REPLAY_MODES",
@@ -126,6 +129,7 @@ __all__ = [
     "host_eval_program",
     "is_buffer",
     "is_finished",
+    "payload_template",
     "jsonable",
     "load_spec",
     "main",

@@ -10,9 +10,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from relayjax import replay, sta
+from relayjax import replay, resets, sta
 
 BUFFERS_DIR = "buffers"  # beside checkpoints/: --checkpoint-replay local's buffers (this machine)
+LEAN_ENVS = "lean_envs"  # a checkpoint info's key: True where its envs were saved lean
 REPLAY_AUTO_LIMIT = 4 << 30  # bytes of replay (all seeds) that 'auto' still puts in checkpoints
 
 
@@ -47,27 +48,39 @@ def _is_empty(x: Any) -> bool:
     return hasattr(x, "shape") and math.prod(x.shape) == 0
 
 
-def checkpoint_payload(state: Any, with_replay: bool) -> Any:
+def checkpoint_payload(state: Any, with_replay: bool, lean_envs: bool = False) -> Any:
     """What goes into a checkpoint: `state` without zero-size leaves (orbax refuses them; MJX
-    states have some) and, unless `with_replay`, without its buffers (`is_buffer`: replay,
-    STA's pool and history; None instead)."""
+    states have some), unless `with_replay` without its buffers (`is_buffer`: replay, STA's
+    pool and history; None instead) and with `lean_envs` its envs lean (`resets.lean`: what
+    a step recomputes left out; JAX physics only). A checkpoint's info says which
+    (`LEAN_ENVS`): `payload_template` restores either kind."""
+
+    def keep(n: Any) -> bool:
+        return is_buffer(n) or isinstance(n, resets.EnvState)
 
     def drop(n: Any) -> Any:
         if (is_buffer(n) and not with_replay) or _is_empty(n):
             return None
-        return _without_empty(n) if is_buffer(n) else n
+        if isinstance(n, resets.EnvState) and lean_envs:
+            n = resets.lean(n)
+        return _without_empty(n) if keep(n) else n
 
-    return jax.tree.map(drop, state, is_leaf=is_buffer)
+    return jax.tree.map(drop, state, is_leaf=keep)
+
+
+def payload_template(abstract: Any, with_replay: bool, info: dict[str, Any]) -> Any:
+    """The restore template of a checkpoint saved with `info` (lean envs or whole)."""
+    return checkpoint_payload(abstract, with_replay, bool(info.get(LEAN_ENVS)))
 
 
 def _without_empty(buffer: Any) -> Any:
-    """A buffer node with its zero-size leaves None (orbax refuses them)."""
+    """A node with its zero-size leaves None (orbax refuses them)."""
     return jax.tree.map(lambda x: None if _is_empty(x) else x, buffer)
 
 
 def _fill(a: Any, r: Any, sharding: Any) -> Any:
     """Restored node `r` of abstract node `a`, zeros where the payload left it out (None: a
-    dropped buffer, a zero-size leaf)."""
+    dropped buffer, a zero-size leaf, what a lean env recomputes)."""
 
     def zeros(x: Any) -> Any:
         z = jax.tree.map(lambda y: jnp.zeros(y.shape, y.dtype), x)
@@ -75,7 +88,7 @@ def _fill(a: Any, r: Any, sharding: Any) -> Any:
 
     if is_buffer(a):
         return zeros(a) if r is None else jax.tree.map(lambda x, y: _fill(x, y, sharding), a, r)
-    return zeros(a) if _is_empty(a) else r
+    return zeros(a) if r is None or _is_empty(a) else r
 
 
 def from_payload(abstract: Any, restored: Any, sharding: Any) -> Any:

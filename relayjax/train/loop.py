@@ -23,6 +23,7 @@ from relayjax import checkpoint, host_eval, nonfinite, outputs
 from relayjax.relay_probe import RelayProbe
 from relayjax.train.buffers import (
     BUFFERS_DIR,
+    LEAN_ENVS,
     buffers_payload,
     checkpoint_payload,
     replay_bytes,
@@ -214,6 +215,11 @@ class _Setup:
     def eval_every(self) -> float:
         """Env steps per seed between evaluations."""
         return self.spec.steps / self.spec.evals if self.spec.evals else math.inf
+
+    @property
+    def lean_envs(self) -> bool:
+        """Checkpoints keep the envs lean (`resets.lean`): exact on JAX physics only."""
+        return self.pop.env.physics == "jax"
 
     def wall_s(self) -> float:
         """Seconds of training of the whole run so far (across resumes)."""
@@ -513,7 +519,7 @@ def _save(setup: _Setup, prog: _Progress) -> None:
     """Checkpoint the progress (and, with --checkpoint-replay local, the buffers beside it)."""
     # an evaluation still playing is logged first: a checkpoint holds all it has started
     _log_host_eval(setup, prog, wait=True)
-    payload = checkpoint_payload(prog.state, setup.save_replay)
+    payload = checkpoint_payload(prog.state, setup.save_replay, setup.lean_envs)
     # the buffers first: a kill between the two leaves a checkpoint whose token they lack
     bufs, chunks = setup.bufs, prog.chunks
     token = uuid.uuid4().hex if bufs is not None else None
@@ -524,6 +530,7 @@ def _save(setup: _Setup, prog: _Progress) -> None:
         payload,
         {
             "buffers_token": token,
+            LEAN_ENVS: setup.lean_envs,
             "chunks": chunks,
             "env_steps": [int(x) for x in prog.steps_now],
             "evals_done": prog.evals_done,

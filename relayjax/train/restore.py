@@ -11,8 +11,8 @@ from relayjax import checkpoint
 from relayjax.train.buffers import (
     BUFFERS_DIR,
     buffers_payload,
-    checkpoint_payload,
     from_payload,
+    payload_template,
     with_buffers,
     with_sharding,
 )
@@ -34,8 +34,12 @@ def restore_checkpoint(
     its buffers came back with it, after the checks that it may go on to `spec.steps`. A
     damaged newer one is reported, with what is played again, and moved aside (to
     checkpoints.damaged/); nothing else is written."""
-    template = checkpoint_payload(abstract, save_replay)
-    payload, info, step, damaged = ckpt.restore_intact(with_sharding(template, pop.sharding))
+
+    def template(step: int) -> Any:  # lean envs or whole, as the checkpoint's info says
+        info = ckpt.read_info(step)
+        return with_sharding(payload_template(abstract, save_replay, info), pop.sharding)
+
+    payload, info, step, damaged = ckpt.restore_intact(template)
     done = min(int(x) for x in info.get("env_steps", [0]))
     # a run goes past its steps by up to a chunk; one checkpointed after its last chunk but
     # not yet exported (stopped there) resumes to its own steps and only exports
