@@ -673,6 +673,32 @@ def test_a_big_bundle_goes_in_parts_that_unpack_together_and_only_together(tmp_p
     assert study.unpack_bundle(out / "b.tar.gz", tmp_path / "f4", print) == 2
 
 
+def test_a_file_larger_than_a_part_goes_in_pieces_and_comes_back_whole(tmp_path):
+    tree, rng = tmp_path / "tree", np.random.default_rng(1)
+    files = {
+        "runs/ppo/checkpoints/28/d/big": rng.bytes(700_000),  # incompressible, 2.8 parts
+        "runs/ppo/run.json": b"{}",
+        "matrix/pairs/p.npz": rng.bytes(50_000),
+    }
+    for rel, data in files.items():
+        (tree / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tree / rel).write_bytes(data)
+    out = tmp_path / "out"
+    parts = study.write_bundle(tree, out / "b.tar.gz", print, part_bytes=250_000)
+    assert len(parts) == 4  # the pieces 3 parts of their own, the small files one more
+    assert all(p.stat().st_size < 250_000 + 4096 for p in parts)
+    fresh = tmp_path / "fresh"
+    assert study.unpack_bundle(out / "b.tar.gz", fresh, print) == len(files)
+    assert {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()} == set(files)
+    assert all((fresh / rel).read_bytes() == data for rel, data in files.items())
+    big = tree / "runs/ppo/checkpoints/28/d/big"
+    assert (fresh / "runs/ppo/checkpoints/28/d/big").stat().st_mtime == int(big.stat().st_mtime)
+    # a part of the pieces missing is an error naming it, as for any part
+    parts[2].rename(tmp_path / "gone.tar.gz")
+    with pytest.raises(FileNotFoundError, match="b.2.tar.gz is missing"):
+        study.unpack_bundle(out / "b.tar.gz", tmp_path / "f2", print)
+
+
 @pytest.mark.slow
 def test_study_end_to_end(done, tmp_path, monkeypatch, capsys):
     out, bundle = done

@@ -1,7 +1,8 @@
 """Bundles: the study directory packed into tar.gz parts for a later call elsewhere.
 
 Whatever carries a bundle between calls may limit it (a file size, a number of files, a total):
-`BundleLimits`, given by the caller, none by default."""
+`BundleLimits`, given by the caller, none by default. A file larger than a part (a training
+checkpoint) goes in pieces, a part each, joined again on unpacking."""
 
 from __future__ import annotations
 
@@ -25,16 +26,19 @@ BUNDLE_INDEX = ".relayjax-bundle.json"  # the last member of every part
 # what a member's tar header and padding, the index and the parts' ends may add beyond the
 # sizes measured before a member goes in (a 44 MiB bundle came out 10 kB over without it)
 BUNDLE_CLOSE_SLACK = 64 << 10
+# a file larger than a part travels in pieces, one part each: NAME.relayjax-piece-K-of-N
+PIECE = re.compile(r"(.+)\.relayjax-piece-(\d+)-of-(\d+)")
 
 
 @dataclasses.dataclass(frozen=True)
 class BundleLimits:
     """What a bundle must keep within, in compressed bytes (None: no limit). part_bytes: a
-    further part starts where the next member would take a part past it (a member larger than
-    it still goes whole into a part of its own, and gzip may hold back up to ~128 KiB, so keep
-    it some MiB under a hard limit). max_parts, total_bytes: the parts at most and their bytes
-    in all; only the compile cache's entries are left out to keep within them, and a bundle
-    past them with the study's own files is written with a warning."""
+    further part starts where the next member would take a part past it, and a member larger
+    than it goes in pieces of a part each (gzip may hold back up to ~128 KiB and cannot shrink
+    what is already compressed, so keep it some MiB under a hard limit). max_parts,
+    total_bytes: the parts at most and their bytes in all; only the compile cache's entries
+    are left out to keep within them, and a bundle past them with the study's own files is
+    written with a warning."""
 
     part_bytes: int | None = None
     max_parts: int | None = None
@@ -162,6 +166,12 @@ class _PartWriter:
         self.tar.add(f, arcname=arcname, recursive=False)
         self.n += 1
 
+    def add_bytes(self, data: bytes, arcname: str, mtime: float) -> None:
+        info = tarfile.TarInfo(arcname)
+        info.size, info.mtime = len(data), int(mtime)
+        self.tar.addfile(info, io.BytesIO(data))
+        self.n += 1
+
     def close(self, index: dict[str, Any]) -> None:
         data = json.dumps(index, sort_keys=True).encode()
         info = tarfile.TarInfo(BUNDLE_INDEX)
@@ -195,10 +205,11 @@ def write_bundle(
 ) -> list[Path]:
     """Pack `bundle_members(out)` into the tar.gz `path`, going on in `bundle_part(path, k)`
     for k = 1, 2, ... whenever a part would pass `part_bytes` compressed (`BundleLimits`; None:
-    one part). Each part ends with a `BUNDLE_INDEX` member, {id, part, last}, the same id in
-    every part, so `unpack_bundle` takes exactly this bundle's parts. Parts are written to
-    temporary names and renamed at the end, and the parts of an older, longer bundle at the
-    same place are deleted. Returns the parts' paths.
+    one part); a file larger than a part goes in pieces, one part each. Each part ends with a
+    `BUNDLE_INDEX` member, {id, part, last}, the same id in every part, so `unpack_bundle`
+    takes exactly this bundle's parts. Parts are written to temporary names and renamed at the
+    end, and the parts of an older, longer bundle at the same place are deleted. Returns the
+    parts' paths.
 
     The entries of a JAX compile cache `cache` (`--compile-cache`) inside `out` go last,
     newest first, and only while the bundle stays within `total_bytes` and `max_parts`: a
@@ -239,20 +250,43 @@ def _pack(
                 return True
         return new_part and limits.parts_over(len(parts) + 1)
 
+    def next_part() -> None:
+        nonlocal closed
+        parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
+        closed += parts[-1].tmp.stat().st_size  # what it came to, the held-back bytes too
+        nxt = bundle_part(path, len(parts))
+        parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
+
     for f in study_files + cached:
         size = f.stat().st_size
         new_part = parts[-1].n > 0 and limits.part_over(parts[-1].size() + size)
         if f in optional and no_room(size, new_part):
             left_out.append(f)
             continue
+        arcname = str(f.relative_to(out))
+        if limits.part_bytes is not None and limits.part_over(size + BUNDLE_CLOSE_SLACK):
+            _add_in_pieces(f, arcname, limits.part_bytes, parts, next_part)
+            continue
         if new_part:
-            parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": False})
-            closed += parts[-1].tmp.stat().st_size  # what it came to, the held-back bytes too
-            nxt = bundle_part(path, len(parts))
-            parts.append(_PartWriter(nxt.with_name(nxt.name + ".tmp")))
-        parts[-1].add(f, str(f.relative_to(out)))
+            next_part()
+        parts[-1].add(f, arcname)
     parts[-1].close({"id": bundle_id, "part": len(parts) - 1, "last": True})
     return parts, left_out
+
+
+def _add_in_pieces(
+    f: Path, arcname: str, part_bytes: int, parts: list[_PartWriter], next_part: Callable
+) -> None:
+    """File `f`, larger than a part, as pieces of one part each (`PIECE` names them), so that
+    no part passes `part_bytes` by more than gzip's framing: `_read_part` joins them."""
+    piece = max(1, part_bytes - min(BUNDLE_CLOSE_SLACK, part_bytes // 16))
+    n = -(-f.stat().st_size // piece)
+    mtime = f.stat().st_mtime
+    with open(f, "rb") as src:
+        for k in range(n):
+            if parts[-1].n > 0:
+                next_part()
+            parts[-1].add_bytes(src.read(piece), f"{arcname}.relayjax-piece-{k}-of-{n}", mtime)
 
 
 def _log_bundle(
@@ -302,7 +336,8 @@ def _read_part(path: Path, out: Path, root: Path) -> tuple[dict[str, Any] | None
                 assert src is not None
                 index = json.loads(src.read())
                 continue
-            target = (out / m.name).resolve()
+            piece = PIECE.fullmatch(m.name)
+            target = (out / (piece[1] if piece else m.name)).resolve()
             if root not in target.parents or not m.isfile():
                 raise ValueError(f"{path}: member {m.name!r} is not a file inside the bundle root")
             if target.exists():
@@ -310,11 +345,16 @@ def _read_part(path: Path, out: Path, root: Path) -> tuple[dict[str, Any] | None
             target.parent.mkdir(parents=True, exist_ok=True)
             src = tar.extractfile(m)
             assert src is not None
+            k, last = (int(piece[2]), int(piece[3]) - 1) if piece else (0, 0)
             tmp = target.with_name(target.name + ".tmp")
-            tmp.write_bytes(src.read())
-            os.utime(tmp, (m.mtime, m.mtime))
-            os.replace(tmp, target)
-            n += 1
+            if k > 0 and not tmp.is_file():
+                raise ValueError(f"{path}: {m.name} comes without the pieces before it")
+            with open(tmp, "ab" if k > 0 else "wb") as dst:
+                dst.write(src.read())
+            if k == last:  # the file is whole
+                os.utime(tmp, (m.mtime, m.mtime))
+                os.replace(tmp, target)
+                n += 1
     return index, n
 
 

@@ -165,9 +165,9 @@ def _add_call_args(g: Any) -> None:
         type=float,
         default=None,
         metavar="MIB",
-        help="start a further part of the bundle where a part would pass MIB MiB compressed "
-        "(default: one part), for whatever carries it with a per-file limit: some MiB under "
-        "that limit, e.g. 14 for files of at most 16 MiB",
+        help="start a further part of the bundle where a part would pass MIB MiB compressed, "
+        "a larger file in pieces of a part each (default: one part), for whatever carries it "
+        "with a per-file limit: some MiB under that limit, e.g. 14 for files of at most 16 MiB",
     )
     g.add_argument(
         "--bundle-max-parts",
