@@ -132,8 +132,15 @@ def restore_into(state: State, snap: Snapshot) -> State:
     Exact because the next `mjx.step` recomputes every derived field from the ones written here.
     This is the fast path used by the vectorised resets (a select, no forward pass).
     """
-    ps = state.pipeline_state
-    ps = ps.replace(
+    ps = _write_snapshot(state.pipeline_state, snap)
+    zero = jnp.zeros_like(state.reward)
+    return state.replace(pipeline_state=ps, obs=snap.obs, reward=zero, done=zero)
+
+
+def _write_snapshot(ps: Any, snap: Snapshot) -> Any:
+    """Pipeline state `ps` with the fields a snapshot holds written over (brax keeps q / qd
+    beside MJX's qpos / qvel)."""
+    return ps.replace(
         qpos=snap.qpos,
         q=snap.qpos,
         qvel=snap.qvel,
@@ -142,8 +149,6 @@ def restore_into(state: State, snap: Snapshot) -> State:
         qacc_warmstart=snap.qacc_warmstart,
         x=ps.x.replace(pos=snap.xpos, rot=snap.xquat),
     )
-    zero = jnp.zeros_like(state.reward)
-    return state.replace(pipeline_state=ps, obs=snap.obs, reward=zero, done=zero)
 
 
 def restorable(state: State) -> State:
@@ -156,16 +161,8 @@ def restorable(state: State) -> State:
     their envs so (`relayjax.resets.lean`)."""
     ps = state.pipeline_state
     blank = jax.tree.map(lambda _: None, ps)
-    kept = blank.replace(
-        qpos=ps.qpos,
-        q=ps.q,
-        qvel=ps.qvel,
-        qd=ps.qd,
-        ctrl=ps.ctrl,
-        qacc_warmstart=ps.qacc_warmstart,
-        x=blank.x.replace(pos=ps.x.pos, rot=ps.x.rot),
-        time=ps.time,  # the physics does not read it, but it goes on counting
-    )
+    # the time: the physics does not read it, but it goes on counting
+    kept = _write_snapshot(blank, snapshot(state)).replace(time=ps.time)
     impl = getattr(ps, "_impl", None)
     if hasattr(impl, "efc_type"):  # set once by make_data, not by a step (nor read by it)
         kept = kept.replace(_impl=blank._impl.replace(efc_type=impl.efc_type))
