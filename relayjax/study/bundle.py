@@ -264,7 +264,7 @@ def _pack(
             left_out.append(f)
             continue
         arcname = str(f.relative_to(out))
-        if limits.part_bytes is not None and limits.part_over(size + BUNDLE_CLOSE_SLACK):
+        if limits.part_bytes is not None and size > _piece_bytes(limits.part_bytes):
             _add_in_pieces(f, arcname, limits.part_bytes, parts, next_part)
             continue
         if new_part:
@@ -274,12 +274,17 @@ def _pack(
     return parts, left_out
 
 
+def _piece_bytes(part_bytes: int) -> int:
+    """The bytes of a piece: a part less room for its tar headers, index and gzip's framing."""
+    return max(1, part_bytes - min(BUNDLE_CLOSE_SLACK, part_bytes // 16))
+
+
 def _add_in_pieces(
     f: Path, arcname: str, part_bytes: int, parts: list[_PartWriter], next_part: Callable
 ) -> None:
     """File `f`, larger than a part, as pieces of one part each (`PIECE` names them), so that
     no part passes `part_bytes` by more than gzip's framing: `_read_part` joins them."""
-    piece = max(1, part_bytes - min(BUNDLE_CLOSE_SLACK, part_bytes // 16))
+    piece = _piece_bytes(part_bytes)
     n = -(-f.stat().st_size // piece)
     mtime = f.stat().st_mtime
     with open(f, "rb") as src:
