@@ -677,6 +677,7 @@ def test_a_file_larger_than_a_part_goes_in_pieces_and_comes_back_whole(tmp_path)
     tree, rng = tmp_path / "tree", np.random.default_rng(1)
     files = {
         "runs/ppo/checkpoints/28/d/big": rng.bytes(700_000),  # incompressible, 2.8 parts
+        "runs/ppo/checkpoints/28/d/mid": rng.bytes(200_000),  # within a piece: whole
         "runs/ppo/run.json": b"{}",
         "matrix/pairs/p.npz": rng.bytes(50_000),
     }
@@ -685,8 +686,14 @@ def test_a_file_larger_than_a_part_goes_in_pieces_and_comes_back_whole(tmp_path)
         (tree / rel).write_bytes(data)
     out = tmp_path / "out"
     parts = study.write_bundle(tree, out / "b.tar.gz", print, part_bytes=250_000)
-    assert len(parts) == 4  # the pieces 3 parts of their own, the small files one more
+    assert len(parts) == 5  # big's 3 pieces a part each, mid one, the small files with them
     assert all(p.stat().st_size < 250_000 + 4096 for p in parts)
+    names = []
+    for p in parts:
+        with tarfile.open(p) as tar:
+            names += tar.getnames()
+    assert sum(".relayjax-piece-" in n for n in names) == 3
+    assert "runs/ppo/checkpoints/28/d/mid" in names
     fresh = tmp_path / "fresh"
     assert study.unpack_bundle(out / "b.tar.gz", fresh, print) == len(files)
     assert {str(p.relative_to(fresh)) for p in fresh.rglob("*") if p.is_file()} == set(files)
