@@ -236,6 +236,24 @@ def test_local_buffers_resume_exactly_here_and_refill_without_them(cli_run, tmp_
 
 
 @pytest.mark.slow
+def test_local_buffers_go_with_a_stop_not_with_periodic_checkpoints(tmp_path):
+    out = tmp_path / "killed"
+
+    def crash_at_chunk_8(info):  # a kill after chunk 7's periodic checkpoint
+        if info["chunk"] == 8:
+            raise _Crash
+
+    kw = dict(KWARGS, checkpoint_replay="local")
+    with pytest.raises(_Crash):
+        train.train(ENV, "sac", 2, STEPS, out, callback=crash_at_chunk_8, **kw)
+    assert checkpoint.TrainCheckpointer(out / "checkpoints").latest_step() == 7
+    assert not (out / train.BUFFERS_DIR).is_dir() or not any((out / train.BUFFERS_DIR).iterdir())
+    train.resume(out, progress=False, tensorboard=False)  # from 7, the buffers refilled
+    meta = checkpoint.load_policy(out / "policies" / "sac_s0.policy").meta
+    assert meta["buffers_lost"] == [7 * 80]
+
+
+@pytest.mark.slow
 def test_resume_without_replay_in_checkpoints_refills(cli_run, tmp_path):
     out = tmp_path / "noreplay"
 

@@ -153,8 +153,9 @@ def _add_checkpoint_flags(g: Any) -> None:
         choices=REPLAY_MODES,
         help=f"put replay buffers (and STA's pools) in checkpoints: auto (default) = when all "
         f"seeds' buffers take <= {REPLAY_AUTO_LIMIT >> 30} GiB (otherwise a resume starts with "
-        f"empty buffers); local = beside them in {BUFFERS_DIR}/, for a resume on this machine, "
-        "while the checkpoints stay small enough to travel (the study's bundles)",
+        f"empty buffers); local = beside the checkpoints of a stop and of the end in "
+        f"{BUFFERS_DIR}/, for a resume on this machine, while the checkpoints stay small "
+        "enough to travel (the study's bundles); a resume from a periodic one refills them",
     )
     g.add_argument(
         "--eval-on-host",

@@ -401,7 +401,9 @@ def _chunk_step(setup: _Setup, prog: _Progress, bar: Any) -> None:
                     _save(setup, prog)
                 raise
     if done or time.time() - prog.t_ckpt >= 60.0 * spec.checkpoint_minutes:
-        _save(setup, prog)
+        # local buffers (GBs, 10-25 s a save on a GPU host) only where the run stops or ends:
+        # a periodic checkpoint is there for a kill, and a kill of the machine takes them too
+        _save(setup, prog, buffers=done)
 
 
 def _rows(setup: _Setup, prog: _Progress, metrics: dict[str, np.ndarray]) -> list[dict[str, Any]]:
@@ -515,13 +517,14 @@ def _submit_host_eval(setup: _Setup, prog: _Progress, keys: jax.Array) -> None:
     evaluator.submit(program, params, norm, keys, tag)
 
 
-def _save(setup: _Setup, prog: _Progress) -> None:
-    """Checkpoint the progress (and, with --checkpoint-replay local, the buffers beside it)."""
+def _save(setup: _Setup, prog: _Progress, buffers: bool = True) -> None:
+    """Checkpoint the progress (and, with --checkpoint-replay local and `buffers`, the buffers
+    beside it)."""
     # an evaluation still playing is logged first: a checkpoint holds all it has started
     _log_host_eval(setup, prog, wait=True)
     payload = checkpoint_payload(prog.state, setup.save_replay, setup.lean_envs)
     # the buffers first: a kill between the two leaves a checkpoint whose token they lack
-    bufs, chunks = setup.bufs, prog.chunks
+    bufs, chunks = setup.bufs if buffers else None, prog.chunks
     token = uuid.uuid4().hex if bufs is not None else None
     if bufs is not None:
         bufs.save(chunks, buffers_payload(prog.state), {"chunks": chunks, "token": token})
