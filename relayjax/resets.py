@@ -111,7 +111,7 @@ def lean(state: EnvState) -> EnvState:
     """What a training checkpoint keeps of a batch of envs (JAX physics): each env's
     `restorable` part and no d0 bank (None leaves; zeros once restored), as every training
     chunk draws a fresh bank (`refresh_d0`) before it steps. A Humanoid PPO population's
-    checkpoint (5 seeds x 2,048 envs, its buffers aside) is 39 MiB so, 225 whole."""
+    checkpoint (5 seeds x 2,048 envs) takes 39 MiB with lean envs, 225 with whole ones."""
     return state.replace(core=restorable(state.core), d0=jax.tree.map(lambda _: None, state.d0))
 
 
